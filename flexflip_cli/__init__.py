@@ -1,0 +1,3 @@
+"""flexflip: run, record and fit flex-and-flip grasping experiments."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,3 @@
+from flexflip_cli.cli import main
+
+main()

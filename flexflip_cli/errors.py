@@ -1,0 +1,52 @@
+"""Typed errors; each carries the exit code the CLI maps it to."""
+
+
+class FlexflipError(Exception):
+    """Base of every error flexflip reports as one line."""
+
+    exit_code = 1
+
+
+class InputError(FlexflipError):
+    """Bad input from the user: options, files, profiles. Exit 2, nothing written."""
+
+    exit_code = 2
+
+
+class ProfileError(InputError):
+    """A hardware profile that does not validate; the message names the key."""
+
+
+class GridError(InputError):
+    """A grid specification that cannot be enumerated."""
+
+
+class StoreError(InputError):
+    """A run directory that is missing, not a run, or already holds a run."""
+
+
+class SafetyError(InputError):
+    """A planned pose or pressure outside the profile's limits."""
+
+
+class HardwareError(FlexflipError):
+    """A device failed. Recoverable ones make the trial a `fault` and are retried."""
+
+    exit_code = 3
+    recoverable = True
+
+
+class SafetyStop(HardwareError):
+    """Protective or emergency stop, or a limit hit at run time: the sweep must stop."""
+
+    recoverable = False
+
+
+class LocalizationError(HardwareError):
+    """The strip's tag was not found or its pose is implausible (a trial fault)."""
+
+
+class Interrupted(FlexflipError):
+    """The sweep was interrupted by a signal; the run is resumable."""
+
+    exit_code = 130
