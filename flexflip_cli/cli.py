@@ -1,0 +1,255 @@
+"""The `flexflip` command line: parses, builds library objects, calls one function, prints.
+
+Exit codes: 0 ok; 2 bad input (one line on stderr, nothing written); 3 hardware error;
+130 interrupted (the run is resumable).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import typer
+
+from flexflip_cli.errors import FlexflipError, InputError, SafetyError
+
+app = typer.Typer(
+    name="flexflip",
+    help="Run, record and fit flex-and-flip grasping experiments.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_INTERRUPTED = 0, 2, 3, 130
+
+
+def fail(message: str, code: int = EXIT_INPUT) -> None:
+    typer.echo(f"flexflip: error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn library errors into one line on stderr and their documented exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except FlexflipError as exc:
+            fail(str(exc), exc.exit_code)
+
+    return wrapper
+
+
+# --- shared option groups -----------------------------------------------------------------
+
+ProfileOpt = typer.Option(None, "--profile", "-p", help="Hardware profile TOML (default: the built-in mock rig).")
+XOpt = typer.Option(None, "--x", help="x range START:STOP:STEP in mm (inclusive). Default 30:90:10.")
+ZOpt = typer.Option(None, "--z", help="z range in mm. Default 116:135:1.")
+ThetaOpt = typer.Option(None, "--theta", help="θ range in degrees. Default 0:12:1.")
+RepeatsOpt = typer.Option(None, "--repeats", help="Trials per configuration. Default 5.")
+GridOpt = typer.Option(None, "--grid", help="Grid TOML file (x, z, theta, repeats); options above override it.")
+OrderOpt = typer.Option("random", "--order", help="random | serpentine | blocked.")
+SeedOpt = typer.Option(0, "--seed", help="Seed of the random order and of the mock rig.")
+
+
+def _grid(grid_file: Path | None, x: str | None, z: str | None, theta: str | None, repeats: int | None):
+    from dataclasses import replace
+
+    from flexflip_cli.grid import AxisRange, GridError, GridSpec
+
+    spec = GridSpec.from_toml(grid_file) if grid_file else GridSpec.paper()
+    changes: dict[str, Any] = {}
+    for name, text in (("x", x), ("z", z), ("theta", theta)):
+        if text is not None:
+            changes[name] = AxisRange.parse(text, name)
+    if repeats is not None:
+        if repeats < 1:
+            raise GridError(f"--repeats must be >= 1, got {repeats}")
+        changes["repeats"] = repeats
+    return replace(spec, **changes)
+
+
+def _hms(seconds: float) -> str:
+    seconds = max(0, int(round(seconds)))
+    d, rem = divmod(seconds, 86400)
+    h, rem = divmod(rem, 3600)
+    m, s = divmod(rem, 60)
+    return (f"{d}d " if d else "") + f"{h:d}:{m:02d}:{s:02d}"
+
+
+# --- plan ---------------------------------------------------------------------------------
+
+
+@app.command()
+@reports_errors
+def plan(
+    profile: Optional[Path] = ProfileOpt,
+    x: Optional[str] = XOpt,
+    z: Optional[str] = ZOpt,
+    theta: Optional[str] = ThetaOpt,
+    repeats: Optional[int] = RepeatsOpt,
+    grid: Optional[Path] = GridOpt,
+    order: str = OrderOpt,
+    seed: int = SeedOpt,
+    json_out: bool = typer.Option(False, "--json", help="Print the plan summary as JSON."),
+) -> None:
+    """Trial count, order, estimated rig time, and every pose checked against the profile's limits."""
+    from flexflip_cli.grid import plan_order
+    from flexflip_cli.profile import load_profile
+    from flexflip_cli.runner import check_plan, estimate_rig_time
+
+    prof = load_profile(profile)
+    spec = _grid(grid, x, z, theta, repeats)
+    trials = plan_order(spec, order, seed)
+    check = check_plan(prof, trials)
+    rig_s = estimate_rig_time(prof, trials)
+    summary = {
+        "profile": prof.name,
+        "n_configs": spec.n_configs,
+        "n_trials": len(trials),
+        "order": order,
+        "seed": seed,
+        "grid": spec.to_mapping(),
+        "estimated_rig_time_s": round(rig_s, 1),
+        "poses_checked": check.n_poses,
+        "violations": check.violations,
+    }
+    if json_out:
+        typer.echo(json.dumps(summary, indent=2))
+    else:
+        typer.echo(f"profile    {prof.name} ({prof.source})")
+        typer.echo(f"grid       x {spec.x.as_list()}  z {spec.z.as_list()}  θ {spec.theta.as_list()}  × {spec.repeats}")
+        typer.echo(f"trials     {len(trials)} ({spec.n_configs} configurations), order {order}, seed {seed}")
+        typer.echo(f"rig time   ≈ {_hms(rig_s)} ({rig_s / max(1, len(trials)):.1f} s per trial)")
+        typer.echo(f"poses      {check.n_poses} checked against the workspace and minimum TCP height")
+    if not check.ok:
+        for v in check.violations[:20]:
+            typer.echo(f"flexflip: violation: {v}", err=True)
+        more = len(check.violations) - 20
+        fail(f"{len(check.violations)} pose/pressure limit violation(s)" + (f" ({more} more not shown)" if more > 0 else ""))
+
+
+# --- sweep --------------------------------------------------------------------------------
+
+
+@app.command()
+@reports_errors
+def sweep(
+    profile: Optional[Path] = ProfileOpt,
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="New run directory (refused if it holds a run)."),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run in this directory."),
+    x: Optional[str] = XOpt,
+    z: Optional[str] = ZOpt,
+    theta: Optional[str] = ThetaOpt,
+    repeats: Optional[int] = RepeatsOpt,
+    grid: Optional[Path] = GridOpt,
+    order: str = OrderOpt,
+    seed: int = SeedOpt,
+    dry_run: bool = typer.Option(False, "--dry-run", help="Mock every device but keep the profile's geometry and limits."),
+    label: str = typer.Option("", "--label", help="A label stored with the run."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+) -> None:
+    """Run a sweep (or resume one), journalling every trial."""
+    from flexflip_cli import sweeps
+
+    if resume is not None:
+        given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
+                                ("--repeats", repeats), ("--grid", grid)) if v is not None]  # fmt: skip
+        if given or dry_run:
+            raise InputError(f"--resume takes the grid, order and profile from the run; drop {', '.join(given) or '--dry-run'}")
+        store, prof = sweeps.open_run(resume)
+    else:
+        spec = _grid(grid, x, z, theta, repeats)
+        prof = sweeps.prepare_profile(profile, dry_run)
+        out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{prof.name}"
+        store = sweeps.create_run(out, prof, spec, order, seed, label=label, command="sweep")
+        typer.echo(f"run        {store.path}", err=True)
+    _run(store, prof, progress)
+
+
+def _run(store, prof, show_progress: bool) -> None:
+    from flexflip_cli import sweeps
+
+    with sweeps.progress_display(enabled=show_progress) as on_progress:
+        result = sweeps.run_stored(store, prof, on_progress=on_progress, on_pause=_ask_to_continue)
+    c = result.counts
+    judged = c.get("success", 0) + c.get("failure", 0)
+    rate = f"{100 * c.get('success', 0) / judged:.1f} %" if judged else "n/a"
+    typer.echo(
+        f"{result.status}: {result.done}/{result.total} trials, success {c.get('success', 0)}/{judged} ({rate}), "
+        f"faults {c.get('fault', 0)}, rig time {_hms(result.rig_time_s)}, wall {result.wall_s:.1f} s",
+        err=True,
+    )
+    typer.echo(str(store.path))
+    if result.status != "finished":
+        typer.echo(f"flexflip: {result.message or 'not finished'}", err=True)
+        raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def _ask_to_continue(reason: str) -> bool:
+    """The `pause` policy: ask the operator at a terminal; without one, stop."""
+    if not sys.stdin.isatty():
+        return False
+    typer.echo(f"flexflip: paused: {reason}", err=True)
+    return typer.confirm("Rig is safe. Fix the cause, then continue?", default=False, err=True)
+
+
+# --- fit, export --------------------------------------------------------------------------
+
+
+@app.command()
+@reports_errors
+def fit(
+    path: Path = typer.Argument(..., help="A run directory or a CSV with x_mm, z_mm, theta_deg, success."),
+    threshold: float = typer.Option(0.6, "--threshold", help="Feasible when the success rate is at least this."),
+    x_fraction: float = typer.Option(0.7, "--x-fraction", help="x interval: counts at least this fraction of the best."),
+    json_out: bool = typer.Option(False, "--json", help="Print JSON with the pinned keys."),
+) -> None:
+    """Fit the affine z–θ law and the x interval (the paper's threshold method)."""
+    from flexflip_cli.fit import fit_law, format_fit, load_trials
+
+    result = fit_law(load_trials(path), threshold=threshold, x_fraction=x_fraction)
+    typer.echo(json.dumps(result.to_json(), indent=2) if json_out else format_fit(result))
+
+
+@app.command()
+@reports_errors
+def export(
+    run: Path = typer.Argument(..., help="A run directory."),
+    csv: Optional[Path] = typer.Option(None, "--csv", help="Write the trial table as CSV here."),
+    parquet: Optional[Path] = typer.Option(None, "--parquet", help="Write it as Parquet (needs pyarrow)."),
+) -> None:
+    """Export a run's trial table."""
+    from flexflip_cli.store import export_run
+
+    if csv is None and parquet is None:
+        raise InputError("give --csv PATH and/or --parquet PATH")
+    for written in export_run(run, csv=csv, parquet=parquet):
+        typer.echo(str(written))
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: usage errors become one line and exit 2, like every other bad input."""
+    command = typer.main.get_command(app)
+    try:
+        rv = command.main(args=argv, prog_name="flexflip", standalone_mode=False)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except typer.Abort:
+        sys.exit(EXIT_INTERRUPTED)
+    except typer.TyperException as exc:  # usage errors: unknown option, bad value, missing argument
+        typer.echo(f"flexflip: error: {exc.format_message()}", err=True)
+        sys.exit(EXIT_INPUT if exc.exit_code in (1, 2) else exc.exit_code)
+    except FlexflipError as exc:
+        typer.echo(f"flexflip: error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    sys.exit(rv if isinstance(rv, int) else EXIT_OK)
+
+
+__all__ = ["app", "main", "SafetyError"]

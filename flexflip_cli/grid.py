@@ -1,0 +1,184 @@
+"""The sweep grid: inclusive ranges of x, z, θ, repeats, and the order trials run in."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flexflip_cli.errors import GridError
+
+ORDERS = ("random", "serpentine", "blocked")
+
+
+@dataclass(frozen=True)
+class AxisRange:
+    """An inclusive range START:STOP:STEP (STOP is included when it lies on the step)."""
+
+    start: float
+    stop: float
+    step: float
+
+    @classmethod
+    def parse(cls, text: str, name: str) -> AxisRange:
+        """Parse 'START:STOP:STEP' or a single value 'V'."""
+        parts = text.strip().split(":")
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            raise GridError(f"--{name}: expected START:STOP:STEP, got {text!r}") from None
+        if len(values) == 1:
+            values = [values[0], values[0], 1.0]
+        if len(values) != 3:
+            raise GridError(f"--{name}: expected START:STOP:STEP, got {text!r}")
+        return cls.checked(*values, name=name)
+
+    @classmethod
+    def checked(cls, start: float, stop: float, step: float, name: str) -> AxisRange:
+        if not all(math.isfinite(v) for v in (start, stop, step)):
+            raise GridError(f"{name}: values must be finite numbers")
+        if step <= 0:
+            raise GridError(f"{name}: step must be > 0, got {step:g}")
+        if stop < start:
+            raise GridError(f"{name}: range is reversed ({start:g} > {stop:g})")
+        return cls(float(start), float(stop), float(step))
+
+    def values(self) -> np.ndarray:
+        n = int(math.floor((self.stop - self.start) / self.step + 1e-9)) + 1
+        # Rounding keeps 0.1-steps from drifting to 0.30000000000000004.
+        return np.round(self.start + self.step * np.arange(n), 9)
+
+    def as_list(self) -> list[float]:
+        return [self.start, self.stop, self.step]
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """The configurations x × z × θ, each run `repeats` times."""
+
+    x: AxisRange
+    z: AxisRange
+    theta: AxisRange
+    repeats: int = 5
+
+    def __post_init__(self) -> None:
+        if self.repeats < 1:
+            raise GridError(f"repeats must be >= 1, got {self.repeats}")
+
+    @classmethod
+    def paper(cls) -> GridSpec:
+        """The paper's Table I: x 30–90/10 mm, z 116–135/1 mm, θ 0–12/1°, 5 repeats."""
+        return cls(AxisRange(30, 90, 10), AxisRange(116, 135, 1), AxisRange(0, 12, 1), 5)
+
+    @classmethod
+    def from_toml(cls, path: Path) -> GridSpec:
+        """A grid file: `x = [start, stop, step]` (or "start:stop:step"), z, theta, repeats."""
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise GridError(f"grid file not found: {path}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise GridError(f"cannot read grid file {path}: {exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise GridError(f"grid file {path}: malformed TOML: {exc}") from None
+        return cls.from_mapping(data, where=str(path))
+
+    @classmethod
+    def from_mapping(cls, data: dict, where: str = "grid") -> GridSpec:
+        unknown = set(data) - {"x", "z", "theta", "repeats"}
+        if unknown:
+            raise GridError(f"{where}: unknown key {sorted(unknown)[0]!r}")
+        default = cls.paper()
+        axes = {}
+        for name in ("x", "z", "theta"):
+            value = data.get(name)
+            if value is None:
+                axes[name] = getattr(default, name)
+            elif isinstance(value, str):
+                axes[name] = AxisRange.parse(value, name)
+            elif (
+                isinstance(value, list)
+                and len(value) == 3
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+            ):
+                axes[name] = AxisRange.checked(*value, name=f"{where}: {name}")
+            else:
+                raise GridError(f"{where}: {name} must be [start, stop, step]")
+        repeats = data.get("repeats", default.repeats)
+        if not isinstance(repeats, int) or isinstance(repeats, bool):
+            raise GridError(f"{where}: repeats must be an integer")
+        return cls(axes["x"], axes["z"], axes["theta"], repeats)
+
+    def to_mapping(self) -> dict:
+        return {
+            "x": self.x.as_list(),
+            "z": self.z.as_list(),
+            "theta": self.theta.as_list(),
+            "repeats": self.repeats,
+        }
+
+    def configs(self) -> np.ndarray:
+        """All (x, z, θ) in lexicographic order; row i is configuration index i."""
+        xs, zs, ts = self.x.values(), self.z.values(), self.theta.values()
+        mesh = np.stack(np.meshgrid(xs, zs, ts, indexing="ij"), axis=-1)
+        return mesh.reshape(-1, 3)
+
+    @property
+    def n_configs(self) -> int:
+        return len(self.x.values()) * len(self.z.values()) * len(self.theta.values())
+
+    @property
+    def n_trials(self) -> int:
+        return self.n_configs * self.repeats
+
+
+@dataclass(frozen=True)
+class PlannedTrial:
+    """One trial of the plan; `trial_index` is its position in the run order."""
+
+    trial_index: int
+    config_index: int
+    repeat: int
+    x_mm: float
+    z_mm: float
+    theta_deg: float
+
+
+def plan_order(grid: GridSpec, order: str = "random", seed: int = 0) -> list[PlannedTrial]:
+    """The trials in the order they will run.
+
+    random: every trial shuffled (seeded), so drift over days cannot masquerade as an effect.
+    blocked: configurations shuffled (seeded), each configuration's repeats back to back.
+    serpentine: boustrophedon over x, z, θ so consecutive configurations are grid neighbours
+    (least arm travel), repeats back to back.
+    """
+    if order not in ORDERS:
+        raise GridError(f"--order must be one of {', '.join(ORDERS)}, got {order!r}")
+    configs = grid.configs()
+    nx, nz, nt = len(grid.x.values()), len(grid.z.values()), len(grid.theta.values())
+    reps = grid.repeats
+    if order == "random":
+        rng = np.random.default_rng(seed)
+        flat = rng.permutation(len(configs) * reps)
+        pairs = [(int(i // reps), int(i % reps)) for i in flat]
+    elif order == "blocked":
+        rng = np.random.default_rng(seed)
+        pairs = [(int(c), r) for c in rng.permutation(len(configs)) for r in range(reps)]
+    else:
+        pairs = []
+        step = 0
+        for ix in range(nx):
+            zs = range(nz) if ix % 2 == 0 else range(nz - 1, -1, -1)
+            for iz in zs:
+                ts = range(nt) if step % 2 == 0 else range(nt - 1, -1, -1)
+                step += 1
+                for it in ts:
+                    c = (ix * nz + iz) * nt + it
+                    pairs.extend((c, r) for r in range(reps))
+    return [
+        PlannedTrial(i, c, r, float(configs[c, 0]), float(configs[c, 1]), float(configs[c, 2]))
+        for i, (c, r) in enumerate(pairs)
+    ]

@@ -1,0 +1,472 @@
+"""The trial state machine and the sweep loop, with the devices injected.
+
+One trial (DESIGN.md): safe start → localize → approach → fix → flex → judge → reset → record.
+On any exception or signal the rig is made safe first (arm stopped, both regulators vented),
+then the attempt is recorded, then the error goes on. Nothing here imports a hardware library.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
+
+from flexflip_cli.backends.base import Arm, Camera, Clock, Judgement, Localizer, Regulators, StripFix, SuccessJudge, TrialContext
+from flexflip_cli.errors import HardwareError, Interrupted, LocalizationError, SafetyError, SafetyStop
+from flexflip_cli.geometry import Pose
+from flexflip_cli.grid import PlannedTrial
+from flexflip_cli.profile import PlanCheck, Profile
+from flexflip_cli.store import RunStore, TrialRow, utc_now
+
+
+@dataclass
+class Rig:
+    """The devices of one sweep and the clock their phases run on."""
+
+    arm: Arm
+    regulators: Regulators
+    camera: Camera
+    localizer: Localizer
+    judge: SuccessJudge
+    clock: Clock
+
+    def make_safe(self) -> list[str]:
+        """Stop the arm, then vent both regulators; each step runs even if the other fails."""
+        problems = []
+        try:
+            self.arm.stop()
+        except Exception as exc:  # noqa: BLE001 - safing must go on whatever the arm says
+            problems.append(f"arm stop failed: {exc}")
+        try:
+            self.regulators.vent()
+        except Exception as exc:  # noqa: BLE001
+            problems.append(f"venting failed: {exc}")
+        return problems
+
+    def close(self) -> None:
+        self.make_safe()
+        for device in (self.regulators, self.arm, self.camera):
+            try:
+                device.close()
+            except Exception:  # noqa: BLE001 - closing is best effort once the rig is safe
+                pass
+
+
+class StopControl:
+    """Ctrl-C policy: the first finishes the current trial and stops; the second stops now.
+
+    SIGTERM stops now. While a journal write is in progress (`critical`), an immediate stop is
+    held back until the write has committed, so no row is ever half-recorded.
+    """
+
+    def __init__(self, notify: Callable[[str], None] | None = None) -> None:
+        self.stop_requested = False
+        self.abort_requested = False
+        self._critical = 0
+        self._notify = notify or (lambda msg: print(msg, file=sys.stderr))
+
+    def request_stop(self) -> None:
+        self.stop_requested = True
+
+    def request_abort(self) -> None:
+        self.abort_requested = True
+        if self._critical == 0:
+            raise Interrupted("interrupted: rig made safe, trial recorded as aborted; resume with --resume")
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        if not self.stop_requested:
+            self.stop_requested = True
+            self._notify("flexflip: finishing the current trial, then stopping (Ctrl-C again to stop now)")
+            return
+        self.request_abort()
+
+    def _on_sigterm(self, signum: int, frame: Any) -> None:
+        self.stop_requested = True
+        self.request_abort()
+
+    @contextmanager
+    def installed(self) -> Iterator[StopControl]:
+        """Install the handlers for the duration of a sweep (main thread only)."""
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        old_int = signal.signal(signal.SIGINT, self._on_sigint)
+        old_term = signal.signal(signal.SIGTERM, self._on_sigterm)
+        try:
+            yield self
+        finally:
+            signal.signal(signal.SIGINT, old_int)
+            signal.signal(signal.SIGTERM, old_term)
+
+    @contextmanager
+    def critical(self) -> Iterator[None]:
+        self._critical += 1
+        try:
+            yield
+        finally:
+            self._critical -= 1
+        if self._critical == 0 and self.abort_requested:
+            raise Interrupted("interrupted: rig made safe; resume with --resume")
+
+
+@dataclass(frozen=True)
+class SweepProgress:
+    """What a progress display needs after each trial."""
+
+    done: int
+    total: int
+    successes: int
+    failures: int
+    faults: int
+    rig_time_s: float
+    rig_s_per_trial: float
+    last: PlannedTrial | None = None
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """How a sweep ended: `finished`, `stopped` (first Ctrl-C) or `aborted` (a fault limit)."""
+
+    status: str
+    done: int
+    total: int
+    counts: dict[str, int]
+    rig_time_s: float
+    wall_s: float
+    message: str = ""
+
+
+def check_plan(profile: Profile, plan: list[PlannedTrial], strip: Pose | None = None) -> PlanCheck:
+    """Every target and approach pose (and the observe pose) against the profile's limits."""
+    strip = strip or profile.nominal_strip()
+    violations = [f"observe pose: {v}" for v in profile.pose_violations(profile.observe_pose(), "observe pose")]
+    seen: set[tuple[float, float, float]] = set()
+    for t in plan:
+        key = (t.x_mm, t.z_mm, t.theta_deg)
+        if key in seen:
+            continue
+        seen.add(key)
+        pre, target = profile.target_poses(strip, *key)
+        where = f"x={t.x_mm:g} z={t.z_mm:g} θ={t.theta_deg:g}"
+        violations += profile.pose_violations(target, f"target {where}")
+        violations += profile.pose_violations(pre, f"approach {where}")
+    p = profile.pressures
+    for name, value in (("p1", p.p1_mpa), ("p2", p.p2_mpa)):
+        try:
+            p.check(value, name)
+        except SafetyError as exc:
+            violations.append(str(exc))
+    return PlanCheck(n_poses=2 * len(seen) + 1, violations=violations)
+
+
+def estimate_rig_time(profile: Profile, plan: list[PlannedTrial]) -> float:
+    """Seconds the real rig would take, from a dry run of a sample of the plan on mocks."""
+    from flexflip_cli.backends.mock import MockArm, VirtualClock
+
+    timing = profile.section("timing")
+    arm_cfg = profile.section("arm")
+    clock = VirtualClock()
+    arm = MockArm(clock, profile.observe_pose(), overhead_s=timing["move_overhead_s"], record_calls=False)
+    strip = profile.nominal_strip()
+    fixed = timing["localize_s"] + timing["fix_s"] + timing["flex_s"] + timing["judge_s"] + timing["reset_s"]
+    for t in plan:
+        pre, target = profile.target_poses(strip, t.x_mm, t.z_mm, t.theta_deg)
+        _approach(arm, pre, target, arm_cfg)
+        _retreat(arm, pre, profile.observe_pose(), arm_cfg)
+    return clock.now() + fixed * len(plan)
+
+
+def _approach(arm: Arm, pre: Pose, target: Pose, arm_cfg: dict[str, Any]) -> None:
+    arm.move_to(pre, speed_mm_s=arm_cfg["speed_mm_s"], accel_mm_s2=arm_cfg["accel_mm_s2"])
+    arm.move_to(target, speed_mm_s=arm_cfg["approach_speed_mm_s"], accel_mm_s2=arm_cfg["accel_mm_s2"])
+
+
+def _retreat(arm: Arm, pre: Pose, observe: Pose, arm_cfg: dict[str, Any]) -> None:
+    arm.move_to(pre, speed_mm_s=arm_cfg["approach_speed_mm_s"], accel_mm_s2=arm_cfg["accel_mm_s2"])
+    arm.move_to(observe, speed_mm_s=arm_cfg["speed_mm_s"], accel_mm_s2=arm_cfg["accel_mm_s2"])
+
+
+@dataclass
+class _TrialOutcome:
+    judgement: Judgement
+    tcp_mm: tuple[float, float, float] | None
+    p1_readback: float | None
+    p2_readback: float | None
+    phases: dict[str, float] = field(default_factory=dict)
+
+
+class Sweep:
+    """Runs the remaining trials of a run on a rig, journalling each one."""
+
+    def __init__(
+        self,
+        store: RunStore,
+        profile: Profile,
+        rig: Rig,
+        *,
+        control: StopControl | None = None,
+        on_progress: Callable[[SweepProgress], None] | None = None,
+        on_pause: Callable[[str], bool] | None = None,
+    ) -> None:
+        self.store = store
+        self.profile = profile
+        self.rig = rig
+        self.control = control or StopControl()
+        self.on_progress = on_progress or (lambda p: None)
+        self.on_pause = on_pause or (lambda reason: False)
+        self.arm_cfg = profile.section("arm")
+        self.timing = profile.section("timing")
+        self.runner_cfg = profile.section("runner")
+        self.pressures = profile.pressures
+        self.observe = profile.observe_pose()
+        self._strip: StripFix | None = None
+        self._since_localized = 0
+
+    # --- one trial -----------------------------------------------------------------------
+
+    def _localize(self) -> StripFix:
+        frame = self.rig.camera.grab()
+        fix = self.rig.localizer.locate(frame, self.rig.arm.read_pose())
+        nominal = self.profile.nominal_strip()
+        offset = fix.base_strip.distance_mm(nominal)
+        limit = self.profile.section("strip")["max_offset_mm"]
+        if offset > limit:
+            raise LocalizationError(
+                f"strip found {offset:.1f} mm from where the profile expects it (limit {limit:g} mm); put it back"
+            )
+        return fix
+
+    def _check_targets(self, pre: Pose, target: Pose) -> None:
+        problems = self.profile.pose_violations(target, "target") + self.profile.pose_violations(pre, "approach")
+        for pose, what in ((pre, "approach"), (target, "target")):
+            if not self.rig.arm.is_pose_safe(pose):
+                problems.append(f"{what}: outside the robot's safety limits")
+        if problems:
+            # The plan passed with the nominal strip: the strip must have moved. Never move.
+            raise LocalizationError("; ".join(problems))
+
+    def _set(self, channel: int, p_mpa: float) -> None:
+        self.pressures.check(p_mpa, f"channel {channel}")
+        self.rig.regulators.set_pressure(channel, p_mpa)
+
+    def _readback(self, channel: int, expected_mpa: float) -> float | None:
+        value = self.rig.regulators.read_pressure(channel)
+        tol = self.profile.section("regulators")["readback_tolerance_mpa"]
+        if value is not None and abs(value - expected_mpa) > tol:
+            raise HardwareError(
+                f"regulator {channel} reads {value:.3f} MPa, commanded {expected_mpa:.3f} MPa (tolerance {tol:g})"
+            )
+        return value
+
+    def run_trial(self, t: PlannedTrial) -> _TrialOutcome:
+        rig, clock, timing = self.rig, self.rig.clock, self.timing
+        phases: dict[str, float] = {}
+        mark = clock.now()
+
+        def lap(name: str) -> None:
+            nonlocal mark
+            now = clock.now()
+            phases[name] = round(phases.get(name, 0.0) + now - mark, 4)
+            mark = now
+
+        rig.regulators.vent()
+        every = self.runner_cfg["relocalize_every"]
+        if self._strip is None or self._since_localized >= every:
+            self._strip = None
+            self._strip = self._localize()
+            self._since_localized = 0
+        self._since_localized += 1
+        lap("localize")
+
+        pre, target = self.profile.target_poses(self._strip.base_strip, t.x_mm, t.z_mm, t.theta_deg)
+        self._check_targets(pre, target)
+        _approach(rig.arm, pre, target, self.arm_cfg)
+        tcp = rig.arm.read_pose().t_mm
+        lap("move")
+
+        self._set(1, self.pressures.p1_mpa)
+        clock.sleep(timing["fix_s"])
+        p1 = self._readback(1, self.pressures.p1_mpa)
+        lap("fix")
+
+        self._set(2, self.pressures.p2_mpa)
+        clock.sleep(timing["flex_s"])
+        p2 = self._readback(2, self.pressures.p2_mpa)
+        lap("flex")
+
+        ctx = TrialContext(t.trial_index, t.x_mm, t.z_mm, t.theta_deg, target, self._strip)
+        judgement = rig.judge.judge(ctx)
+        lap("judge")
+
+        # Vent finger #2 first so the strip, still held by finger #1, does not fly off.
+        rig.regulators.set_pressure(2, 0.0)
+        rig.regulators.set_pressure(1, 0.0)
+        rig.regulators.vent()
+        clock.sleep(timing["reset_s"])
+        _retreat(rig.arm, pre, self.observe, self.arm_cfg)
+        lap("reset")
+        return _TrialOutcome(judgement, tuple(round(v, 3) for v in tcp), p1, p2, phases)
+
+    # --- the loop --------------------------------------------------------------------------
+
+    def run(self) -> SweepResult:
+        store, rig, control = self.store, self.rig, self.control
+        wall0 = time.monotonic()
+        plan = store.plan()
+        done = store.done_indices()
+        counts = {k: v for k, v in store.counts().items()}
+        rig_time0 = float(store.state().get("rig_time_s") or 0.0)
+        clock_offset = rig_time0 - rig.clock.now()
+        self._recover_crashed_trial(done)
+        fault_attempts = self._fault_attempts()
+        consecutive = 0
+        max_retries = self.runner_cfg["max_retries"]
+        limit = self.runner_cfg["max_consecutive_faults"]
+        remaining = [t for t in plan if t.trial_index not in done]
+        n_done = len(done)
+        status, message = "finished", ""
+
+        def rig_now() -> float:
+            return rig.clock.now() + clock_offset
+
+        def progress(last: PlannedTrial | None) -> None:
+            per = (rig_now() - rig_time0) / max(1, n_done - len(done)) if n_done > len(done) else 0.0
+            self.on_progress(
+                SweepProgress(
+                    n_done, len(plan), counts.get("success", 0), counts.get("failure", 0),
+                    counts.get("fault", 0), rig_now(), per, last,
+                )
+            )  # fmt: skip
+
+        with control.critical():
+            store.set_status("running")
+        self._safe_start()
+        progress(None)
+        try:
+            for t in remaining:
+                if control.stop_requested:
+                    status, message = "stopped", "stopped after the current trial; resume with --resume"
+                    break
+                while True:
+                    attempt = fault_attempts.get(t.trial_index, 0)
+                    started_at, t0, w0 = utc_now(), rig_now(), time.monotonic()
+                    with control.critical():
+                        store.begin_trial(t.trial_index, t0)
+                    try:
+                        out = self.run_trial(t)
+                    except Interrupted:
+                        rig.make_safe()
+                        with control.critical():
+                            store.record_attempt(t.trial_index, attempt + 1, "aborted", "interrupted", started_at, rig_now() - t0)
+                            store.set_status("interrupted", current_trial="")
+                        raise
+                    except HardwareError as exc:
+                        problems = rig.make_safe()
+                        self._strip = None
+                        consecutive += 1
+                        reason = str(exc) + (f" (and: {'; '.join(problems)})" if problems else "")
+                        fault_attempts[t.trial_index] = attempt + 1
+                        final = exc.recoverable and attempt + 1 > max_retries
+                        with control.critical():
+                            if final:
+                                row = TrialRow(t, "fault", None, reason, started_at, rig_now() - t0,
+                                               time.monotonic() - w0, attempt + 1)  # fmt: skip
+                                store.record_trial(row, rig_now())
+                                counts["fault"] = counts.get("fault", 0) + 1
+                                n_done += 1
+                            else:
+                                store.record_attempt(t.trial_index, attempt + 1, "fault", reason, started_at, rig_now() - t0)
+                        if problems:
+                            raise SafetyStop(f"{reason}; the rig may not be safe") from exc
+                        if not exc.recoverable:
+                            with control.critical():
+                                store.set_status("aborted", current_trial="")
+                            raise
+                        if consecutive >= limit:
+                            why = f"{consecutive} consecutive faults, last: {reason}"
+                            if self.runner_cfg["on_consecutive_faults"] == "pause" and self.on_pause(why):
+                                consecutive = 0
+                            else:
+                                with control.critical():
+                                    store.set_status("aborted", current_trial="")
+                                raise HardwareError(f"sweep aborted after {why}; resume with --resume") from exc
+                        if final:
+                            break
+                        continue
+                    consecutive = 0
+                    j = out.judgement
+                    outcome = j.outcome
+                    row = TrialRow(
+                        t, outcome, j.failure_mode, None if outcome == "success" else j.failure_mode,
+                        started_at, rig_now() - t0, time.monotonic() - w0, attempt + 1, out.tcp_mm,
+                        out.p1_readback, out.p2_readback, out.phases, j.evidence or None,
+                    )  # fmt: skip
+                    with control.critical():
+                        store.record_trial(row, rig_now())
+                    counts[outcome] = counts.get(outcome, 0) + 1
+                    n_done += 1
+                    break
+                progress(t)
+        finally:
+            rig.make_safe()
+        with control.critical():
+            store.set_status("finished" if n_done == len(plan) else status, current_trial="", rig_time_s=f"{rig_now():.3f}")
+        return SweepResult(status, n_done, len(plan), counts, rig_now(), time.monotonic() - wall0, message)
+
+    def _safe_start(self) -> None:
+        self.rig.regulators.vent()
+        problems = self.profile.pose_violations(self.observe, "observe pose")
+        if problems:
+            raise SafetyError(problems[0])
+        self.rig.arm.move_to(self.observe, speed_mm_s=self.arm_cfg["speed_mm_s"], accel_mm_s2=self.arm_cfg["accel_mm_s2"])
+
+    def _recover_crashed_trial(self, done: set[int]) -> None:
+        """A trial that was in progress when the process ended is recorded as aborted, then rerun."""
+        current = self.store.state().get("current_trial", "")
+        if current and int(current) not in done:
+            with self.control.critical():
+                self.store.record_attempt(int(current), 0, "aborted", "the sweep process ended during this trial", utc_now(), 0.0)
+
+    def _fault_attempts(self) -> dict[int, int]:
+        rows = self.store.conn.execute(
+            "SELECT trial_index, COUNT(*) FROM attempts WHERE outcome = 'fault' GROUP BY trial_index"
+        ).fetchall()
+        return {int(i): int(n) for i, n in rows}
+
+
+def build_mock_rig(profile: Profile, seed: int, *, fault_rates: dict[str, float] | None = None) -> Rig:
+    """The mock rig for a profile: its geometry, limits, timing and outcome model."""
+    from flexflip_cli.backends.mock import (
+        FaultInjector, MockArm, MockCamera, MockJudge, MockLocalizer, MockRegulators, VirtualClock,
+    )  # fmt: skip
+
+    timing = profile.section("timing")
+    rates = dict(profile.section("faults"))
+    if fault_rates:
+        rates.update(fault_rates)
+    faults = FaultInjector(rates, seed=seed)
+    clock = VirtualClock()
+    return Rig(
+        arm=MockArm(clock, profile.observe_pose(), overhead_s=timing["move_overhead_s"], faults=faults, seed=seed, record_calls=False),
+        regulators=MockRegulators(profile.pressures.ceiling_mpa, faults=faults, seed=seed, record_calls=False),
+        camera=MockCamera(clock, faults=faults),
+        localizer=MockLocalizer(clock, profile.nominal_strip(), localize_s=timing["localize_s"], seed=seed, faults=faults),
+        judge=MockJudge(outcome_model(profile), clock, seed=seed, judge_s=timing["judge_s"]),
+        clock=clock,
+    )
+
+
+def outcome_model(profile: Profile) -> Any:
+    """The mock judge's model: the calibrated surrogate, or the mechanics simulator."""
+    from flexflip_cli.backends.surrogate import SurrogateOutcome
+
+    if profile.outcome_model == "mechanics":
+        raise HardwareError("the mechanics outcome model is not available in this build")
+    return SurrogateOutcome.from_mapping(profile.section("surrogate"))
+
+

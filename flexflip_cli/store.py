@@ -1,0 +1,338 @@
+"""The run directory: `manifest.json` + `trials.sqlite`, a journal with one committed row per trial.
+
+Tables of the journal (WAL mode, so readers never block the sweep):
+
+- `plan`: every planned trial in run order (`trial_index` is the position in that order);
+- `trials`: one final row per planned trial, written once and never updated;
+- `attempts`: every attempt that did not give the final row (faults, aborted, crashed);
+- `state`: `status`, `current_trial`, `rig_time_s`, `updated_at`, for live status readers.
+
+A run is created in a sibling temporary directory and renamed into place, so a failed start
+leaves nothing behind; an existing run is never overwritten.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import platform
+import shutil
+import socket
+import sqlite3
+import sys
+import tempfile
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from flexflip_cli import __version__
+from flexflip_cli.errors import StoreError
+from flexflip_cli.grid import PlannedTrial
+
+FORMAT = "flexflip-run/1"
+MANIFEST = "manifest.json"
+JOURNAL = "trials.sqlite"
+
+TRIAL_COLUMNS = (
+    "trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "outcome", "failure_mode",
+    "success", "reason", "started_at", "duration_s", "wall_s", "attempt", "tcp_x_mm", "tcp_y_mm",
+    "tcp_z_mm", "p1_readback_mpa", "p2_readback_mpa", "phase_s", "evidence",
+)  # fmt: skip
+
+_SCHEMA = """
+CREATE TABLE plan (
+    trial_index INTEGER PRIMARY KEY, config_index INTEGER NOT NULL, repeat INTEGER NOT NULL,
+    x_mm REAL NOT NULL, z_mm REAL NOT NULL, theta_deg REAL NOT NULL);
+CREATE TABLE trials (
+    trial_index INTEGER PRIMARY KEY REFERENCES plan(trial_index),
+    config_index INTEGER NOT NULL, repeat INTEGER NOT NULL,
+    x_mm REAL NOT NULL, z_mm REAL NOT NULL, theta_deg REAL NOT NULL,
+    outcome TEXT NOT NULL CHECK (outcome IN ('success', 'failure', 'fault', 'excluded')),
+    failure_mode TEXT, success INTEGER CHECK (success IN (0, 1)), reason TEXT,
+    started_at TEXT NOT NULL, duration_s REAL, wall_s REAL, attempt INTEGER NOT NULL,
+    tcp_x_mm REAL, tcp_y_mm REAL, tcp_z_mm REAL, p1_readback_mpa REAL, p2_readback_mpa REAL,
+    phase_s TEXT, evidence TEXT);
+CREATE TABLE attempts (
+    id INTEGER PRIMARY KEY AUTOINCREMENT, trial_index INTEGER NOT NULL, attempt INTEGER NOT NULL,
+    outcome TEXT NOT NULL, reason TEXT, started_at TEXT NOT NULL, duration_s REAL);
+CREATE TABLE state (key TEXT PRIMARY KEY, value TEXT);
+"""
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+@dataclass(frozen=True)
+class TrialRow:
+    """The final record of one trial."""
+
+    trial: PlannedTrial
+    outcome: str
+    failure_mode: str | None
+    reason: str | None
+    started_at: str
+    duration_s: float
+    wall_s: float
+    attempt: int
+    tcp_mm: tuple[float, float, float] | None = None
+    p1_readback_mpa: float | None = None
+    p2_readback_mpa: float | None = None
+    phase_s: dict[str, float] | None = None
+    evidence: dict[str, Any] | None = None
+
+    def values(self) -> tuple:
+        t = self.trial
+        success = {"success": 1, "failure": 0}.get(self.outcome)
+        tcp = self.tcp_mm or (None, None, None)
+        return (
+            t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, self.outcome,
+            self.failure_mode, success, self.reason, self.started_at, self.duration_s, self.wall_s,
+            self.attempt, *tcp, self.p1_readback_mpa, self.p2_readback_mpa,
+            json.dumps(self.phase_s) if self.phase_s is not None else None,
+            json.dumps(self.evidence, default=float) if self.evidence is not None else None,
+        )  # fmt: skip
+
+
+def _versions() -> dict[str, str]:
+    from importlib import metadata
+
+    out = {"flexflip": __version__, "python": sys.version.split()[0]}
+    for dist in ("numpy", "pandas", "scipy", "ur-rtde", "pyserial", "opencv-python-headless", "pupil-apriltags"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def is_run(path: Path) -> bool:
+    return (path / MANIFEST).is_file() and (path / JOURNAL).is_file()
+
+
+class RunStore:
+    """An open run: its manifest, its journal connection and the lock that makes it ours."""
+
+    def __init__(self, path: Path, manifest: dict[str, Any], conn: sqlite3.Connection, lock_fd: int) -> None:
+        self.path = path
+        self.manifest = manifest
+        self.conn = conn
+        self._lock_fd = lock_fd
+
+    # --- creating and opening -------------------------------------------------------------
+
+    @classmethod
+    def create(cls, path: Path, manifest: dict[str, Any], plan: list[PlannedTrial], *, sync: str = "full") -> RunStore:
+        """Create a new run at `path` (which must not exist, or be an empty directory)."""
+        path = Path(path)
+        if path.exists():
+            if is_run(path) or (path / MANIFEST).exists():
+                raise StoreError(f"{path} already holds a run; use `flexflip sweep --resume {path}` to continue it")
+            if not path.is_dir():
+                raise StoreError(f"{path} exists and is not a directory")
+            if any(path.iterdir()):
+                raise StoreError(f"{path} exists and is not empty; choose a new --out")
+        parent = path.resolve().parent
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=parent))
+        except OSError as exc:
+            raise StoreError(f"cannot create {path}: {exc.strerror}") from None
+        try:
+            full = {
+                "format": FORMAT,
+                "created_at": utc_now(),
+                "flexflip_version": __version__,
+                "host": socket.gethostname(),
+                "platform": platform.platform(),
+                "versions": _versions(),
+                "n_trials": len(plan),
+                **manifest,
+            }
+            conn = sqlite3.connect(tmp / JOURNAL)
+            conn.executescript(_SCHEMA)
+            conn.executemany(
+                "INSERT INTO plan VALUES (?, ?, ?, ?, ?, ?)",
+                [(t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg) for t in plan],
+            )
+            conn.executemany(
+                "INSERT INTO state VALUES (?, ?)",
+                [("status", "created"), ("current_trial", ""), ("rig_time_s", "0"), ("updated_at", utc_now())],
+            )
+            conn.commit()
+            conn.close()
+            _write_json_atomic(tmp / MANIFEST, full)
+            os.rename(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return cls.open(path, sync=sync)
+
+    @classmethod
+    def open(cls, path: Path, *, sync: str = "full") -> RunStore:
+        """Open an existing run for writing, taking its lock (one sweep per run at a time)."""
+        path = Path(path)
+        manifest = read_manifest(path)
+        fd = os.open(path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise StoreError(f"{path} is in use by another sweep") from None
+        conn = sqlite3.connect(path / JOURNAL, isolation_level=None)
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute(f"PRAGMA synchronous={'FULL' if sync == 'full' else 'NORMAL'}")
+        return cls(path, manifest, conn, fd)
+
+    def close(self) -> None:
+        self.conn.close()
+        os.close(self._lock_fd)
+
+    # --- reading ----------------------------------------------------------------------------
+
+    def plan(self) -> list[PlannedTrial]:
+        rows = self.conn.execute("SELECT * FROM plan ORDER BY trial_index").fetchall()
+        return [PlannedTrial(int(r[0]), int(r[1]), int(r[2]), r[3], r[4], r[5]) for r in rows]
+
+    def done_indices(self) -> set[int]:
+        return {r[0] for r in self.conn.execute("SELECT trial_index FROM trials")}
+
+    def state(self) -> dict[str, str]:
+        return dict(self.conn.execute("SELECT key, value FROM state").fetchall())
+
+    def counts(self) -> dict[str, int]:
+        return dict(self.conn.execute("SELECT outcome, COUNT(*) FROM trials GROUP BY outcome").fetchall())
+
+    # --- writing (each call is one committed transaction) ------------------------------------
+
+    def _set_state(self, **values: Any) -> None:
+        values["updated_at"] = utc_now()
+        self.conn.executemany(
+            "INSERT OR REPLACE INTO state VALUES (?, ?)", [(k, str(v)) for k, v in values.items()]
+        )
+
+    def begin_trial(self, trial_index: int, rig_time_s: float) -> None:
+        """Mark a trial as in progress, so a crash during it is known on resume."""
+        with self._transaction():
+            self._set_state(current_trial=trial_index, rig_time_s=f"{rig_time_s:.3f}", status="running")
+
+    def record_trial(self, row: TrialRow, rig_time_s: float) -> None:
+        with self._transaction():
+            self.conn.execute(f"INSERT INTO trials VALUES ({', '.join('?' * len(TRIAL_COLUMNS))})", row.values())
+            self._set_state(current_trial="", rig_time_s=f"{rig_time_s:.3f}")
+
+    def record_attempt(
+        self, trial_index: int, attempt: int, outcome: str, reason: str, started_at: str, duration_s: float
+    ) -> None:
+        with self._transaction():
+            self.conn.execute(
+                "INSERT INTO attempts (trial_index, attempt, outcome, reason, started_at, duration_s)"
+                " VALUES (?, ?, ?, ?, ?, ?)",
+                (trial_index, attempt, outcome, reason, started_at, duration_s),
+            )
+
+    def set_status(self, status: str, **extra: Any) -> None:
+        with self._transaction():
+            self._set_state(status=status, **extra)
+
+    def _transaction(self) -> _Transaction:
+        return _Transaction(self.conn)
+
+
+class _Transaction:
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.conn = conn
+
+    def __enter__(self) -> None:
+        self.conn.execute("BEGIN IMMEDIATE")
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.conn.execute("COMMIT")
+        else:
+            self.conn.execute("ROLLBACK")
+
+
+def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, default=str)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.exists():
+        raise StoreError(f"run directory not found: {path}")
+    if not path.is_dir():
+        raise StoreError(f"not a run directory: {path}")
+    if not is_run(path):
+        raise StoreError(f"{path} is not a flexflip run (no {MANIFEST} and {JOURNAL})")
+    try:
+        manifest = json.loads((path / MANIFEST).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise StoreError(f"{path / MANIFEST}: unreadable manifest: {exc}") from None
+    if manifest.get("format") != FORMAT:
+        raise StoreError(f"{path}: unknown run format {manifest.get('format')!r}")
+    return manifest
+
+
+def connect_readonly(path: Path) -> sqlite3.Connection:
+    """A read-only connection that never blocks or disturbs a sweep writing the journal."""
+    uri = f"file:{Path(path) / JOURNAL}?mode=ro"
+    return sqlite3.connect(uri, uri=True, timeout=5.0)
+
+
+def read_trials(path: Path) -> pd.DataFrame:
+    """The final trial rows of a run, in run order."""
+    read_manifest(path)
+    conn = connect_readonly(path)
+    try:
+        return pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", conn)
+    finally:
+        conn.close()
+
+
+def read_attempts(path: Path) -> pd.DataFrame:
+    read_manifest(path)
+    conn = connect_readonly(path)
+    try:
+        return pd.read_sql_query("SELECT * FROM attempts ORDER BY id", conn)
+    finally:
+        conn.close()
+
+
+def export_run(path: Path, csv: Path | None = None, parquet: Path | None = None) -> list[Path]:
+    """Write the trial table as CSV and/or Parquet (Parquet needs pyarrow)."""
+    df = read_trials(path)
+    written = []
+    for target in (csv, parquet):
+        if target is not None and Path(target).exists():
+            raise StoreError(f"{target} already exists; not overwriting it")
+    if parquet is not None:
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            raise StoreError("Parquet export needs pyarrow (pip install pyarrow)") from None
+    for target, write in ((csv, lambda p: df.to_csv(p, index=False)), (parquet, lambda p: df.to_parquet(p, index=False))):
+        if target is None:
+            continue
+        target = Path(target)
+        tmp = target.with_name(f".{target.name}.tmp")
+        try:
+            write(tmp)
+            os.replace(tmp, target)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise StoreError(f"cannot write {target}: {exc.strerror}") from None
+        written.append(target)
+    return written
+
+

@@ -1,0 +1,141 @@
+"""Sweeps as the CLI starts them: profile → plan → checked → run directory → rig → journal."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator
+
+from flexflip_cli.errors import SafetyError
+from flexflip_cli.grid import GridSpec, plan_order
+from flexflip_cli.profile import Profile, load_profile, profile_from_manifest
+from flexflip_cli.runner import Rig, StopControl, Sweep, SweepProgress, SweepResult, build_mock_rig, check_plan, estimate_rig_time
+from flexflip_cli.store import RunStore
+
+
+def prepare_profile(path: Path | None, dry_run: bool) -> Profile:
+    prof = load_profile(path)
+    return prof.as_dry_run() if dry_run else prof
+
+
+def journal_sync(prof: Profile) -> str:
+    """FULL (fsync every commit) on a real rig; NORMAL on mocks, where a commit still survives
+    a killed process (WAL) and only a power cut could lose the last rows."""
+    choice = prof.section("runner")["journal_sync"]
+    if choice != "auto":
+        return choice
+    return "normal" if prof.is_mock else "full"
+
+
+def create_run(
+    out: Path,
+    prof: Profile,
+    spec: GridSpec,
+    order: str,
+    seed: int,
+    *,
+    label: str = "",
+    command: str = "sweep",
+    extra: dict | None = None,
+) -> RunStore:
+    """Plan and check everything, then create the run; bad input writes nothing."""
+    trials = plan_order(spec, order, seed)
+    check = check_plan(prof, trials)
+    if not check.ok:
+        raise SafetyError(f"{len(check.violations)} limit violation(s), first: {check.violations[0]} (see `flexflip plan`)")
+    manifest = {
+        "command": command,
+        "label": label,
+        "seed": seed,
+        "order": order,
+        "grid": spec.to_mapping(),
+        "dry_run": prof.dry_run,
+        "profile_source": prof.source,
+        "profile": prof.data,
+        "estimated_rig_time_s": round(estimate_rig_time(prof, trials), 1),
+        **(extra or {}),
+    }
+    return RunStore.create(out, manifest, trials, sync=journal_sync(prof))
+
+
+def open_run(path: Path) -> tuple[RunStore, Profile]:
+    from flexflip_cli.store import read_manifest
+
+    manifest = read_manifest(path)
+    prof = profile_from_manifest(manifest["profile"], f"{path}/manifest.json", bool(manifest.get("dry_run")))
+    return RunStore.open(path, sync=journal_sync(prof)), prof
+
+
+def build_rig(prof: Profile, seed: int) -> Rig:
+    """The mock rig when every device is a mock; the real backends otherwise."""
+    if prof.is_mock:
+        return build_mock_rig(prof, seed)
+    from flexflip_cli.backends.real import build_real_rig
+
+    return build_real_rig(prof)
+
+
+def run_stored(
+    store: RunStore,
+    prof: Profile,
+    *,
+    on_progress: Callable[[SweepProgress], None] | None = None,
+    on_pause: Callable[[str], bool] | None = None,
+    rig: Rig | None = None,
+    control: StopControl | None = None,
+) -> SweepResult:
+    """Run the remaining trials of an open run; the rig is safe and closed however it ends."""
+    control = control or StopControl()
+    try:
+        rig = rig or build_rig(prof, int(store.manifest.get("seed", 0)))
+        try:
+            with control.installed():
+                return Sweep(store, prof, rig, control=control, on_progress=on_progress, on_pause=on_pause).run()
+        finally:
+            rig.close()
+    finally:
+        store.close()
+
+
+@contextmanager
+def progress_display(enabled: bool = True) -> Iterator[Callable[[SweepProgress], None]]:
+    """A rich progress bar: trials done, success so far, ETA in wall time and in rig time."""
+    import time
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    console = Console(stderr=True)
+    if not enabled or not console.is_terminal:
+        yield lambda p: None
+        return
+    bar = Progress(
+        TextColumn("[bold]sweep"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("success {task.fields[success]}"),
+        TextColumn("faults {task.fields[faults]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        TextColumn("rig ETA {task.fields[rig_eta]}"),
+        console=console,
+        refresh_per_second=4,
+        transient=False,
+    )
+    task = bar.add_task("sweep", total=None, success="-", faults=0, rig_eta="-")
+    last = [0.0]
+
+    def update(p: SweepProgress) -> None:
+        now = time.monotonic()
+        if now - last[0] < 0.1 and p.done < p.total:
+            return
+        last[0] = now
+        judged = p.successes + p.failures
+        rate = f"{p.successes}/{judged} ({100 * p.successes / judged:.0f}%)" if judged else "-"
+        rig_eta = p.rig_s_per_trial * (p.total - p.done)
+        h, rem = divmod(int(rig_eta), 3600)
+        bar.update(task, total=p.total, completed=p.done, success=rate, faults=p.faults, rig_eta=f"{h}:{rem // 60:02d}:{rem % 60:02d}")
+
+    with bar:
+        yield update

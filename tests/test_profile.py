@@ -1,0 +1,58 @@
+import tomllib
+
+import pytest
+
+from flexflip_cli.errors import ProfileError
+from flexflip_cli.profile import load_profile, parse_profile
+from helpers import MOCK_PROFILE, PAPER_PROFILE
+
+
+def raw(path=MOCK_PROFILE):
+    return tomllib.loads(path.read_text())
+
+
+def test_builtin_mock_is_the_shipped_file():
+    assert load_profile().data == load_profile(MOCK_PROFILE).data
+
+
+def test_paper_profile_has_the_papers_rig():
+    p = load_profile(PAPER_PROFILE)
+    assert p.pressures.p1_mpa == 0.15 and p.pressures.p2_mpa == 0.30
+    assert p.section("strip")["length_mm"] == 295 and p.section("strip")["gsm"] == 80
+    assert p.devices["arm"] == "ur_rtde" and not p.is_mock
+    dry = p.as_dry_run()
+    assert dry.is_mock and dry.dry_run and dry.section("safety") == p.section("safety")
+
+
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (lambda d: d["arm"].update(speeed_mm_s=1.0), "arm.speeed_mm_s"),
+        (lambda d: d.update(colour="red"), "profile.colour"),
+        (lambda d: d["arm"].update(speed_mm_s="fast"), "arm.speed_mm_s"),
+        (lambda d: d["regulators"].update(p2_mpa=0.6), "regulators.p2_mpa"),
+        (lambda d: d["regulators"].update(max_mpa=0.7), "regulators.max_mpa"),
+        (lambda d: d["regulators"].update(p1_mpa=-0.1), "regulators.p1_mpa"),
+        (lambda d: d["safety"].update(workspace_min_mm=[1000.0, 0.0, 0.0]), "safety.workspace_min_mm"),
+        (lambda d: d["timing"].update(flex_s=-1.0), "timing.flex_s"),
+        (lambda d: d["devices"].update(arm="kuka"), "devices.arm"),
+        (lambda d: d["surrogate"].update(peak_success=1.5), "surrogate.peak_success"),
+        (lambda d: d["faults"].update(tag_lost=2.0), "faults.tag_lost"),
+        (lambda d: d.pop("safety"), "profile.safety"),
+    ],
+)
+def test_errors_name_the_key(edit, key):
+    d = raw()
+    edit(d)
+    with pytest.raises(ProfileError) as err:
+        parse_profile(d)
+    assert str(err.value).startswith(key)
+
+
+def test_malformed_and_missing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = 'x'\n[arm\n")
+    with pytest.raises(ProfileError, match="malformed TOML"):
+        load_profile(bad)
+    with pytest.raises(ProfileError, match="not found"):
+        load_profile(tmp_path / "nope.toml")

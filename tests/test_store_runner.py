@@ -1,0 +1,191 @@
+import sqlite3
+
+import numpy as np
+import pytest
+
+from flexflip_cli import sweeps
+from flexflip_cli.errors import HardwareError, Interrupted, StoreError
+from flexflip_cli.fit import fit_law
+from flexflip_cli.grid import plan_order
+from flexflip_cli.profile import load_profile
+from flexflip_cli.runner import StopControl, build_mock_rig
+from flexflip_cli.store import RunStore, read_attempts, read_trials
+from helpers import small_grid, tree
+
+
+def new_run(path, seed=0, grid=None, order="random", profile=None):
+    prof = profile or load_profile()
+    return sweeps.create_run(path, prof, grid or small_grid(), order, seed), prof
+
+
+def test_a_run_journals_every_planned_trial_in_order(tmp_path):
+    store, prof = new_run(tmp_path / "run")
+    result = sweeps.run_stored(store, prof)
+    assert result.status == "finished" and result.done == small_grid().n_trials
+    df = read_trials(tmp_path / "run")
+    plan = plan_order(small_grid(), "random", 0)
+    assert list(df.trial_index) == list(range(len(plan)))
+    assert list(zip(df.x_mm, df.z_mm, df.theta_deg)) == [(t.x_mm, t.z_mm, t.theta_deg) for t in plan]
+    assert set(df.outcome) <= {"success", "failure"}
+    assert (df.success == (df.outcome == "success")).all()
+    assert (df.duration_s > 0).all()
+    assert df.phase_s.str.contains('"flex"').all()
+    assert df.failure_mode[df.outcome == "failure"].isin(["no_contact", "stuck_on_table", "tip_not_pocketed"]).all()
+
+
+def test_out_is_never_overwritten(tmp_path):
+    store, prof = new_run(tmp_path / "run")
+    store.close()
+    before = (tmp_path / "run" / "trials.sqlite").read_bytes()
+    with pytest.raises(StoreError, match="already holds a run"):
+        new_run(tmp_path / "run")
+    assert (tmp_path / "run" / "trials.sqlite").read_bytes() == before
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.txt").write_text("x")
+    with pytest.raises(StoreError, match="not empty"):
+        new_run(tmp_path / "full")
+    assert tree(tmp_path / "full") == ["notes.txt"]
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+
+
+def test_one_sweep_per_run(tmp_path):
+    store, _ = new_run(tmp_path / "run")
+    with pytest.raises(StoreError, match="in use"):
+        RunStore.open(tmp_path / "run")
+    store.close()
+
+
+def test_resume_after_a_stop_equals_an_uninterrupted_run(tmp_path):
+    store, prof = new_run(tmp_path / "whole", seed=4)
+    sweeps.run_stored(store, prof)
+    store, prof = new_run(tmp_path / "parts", seed=4)
+    control = StopControl(notify=lambda m: None)
+
+    def stop_after_10(p):
+        if p.done >= 10:
+            control.request_stop()
+
+    first = sweeps.run_stored(store, prof, control=control, on_progress=stop_after_10)
+    assert first.status == "stopped" and first.done == 10
+    store, prof = sweeps.open_run(tmp_path / "parts")
+    assert sweeps.run_stored(store, prof).status == "finished"
+    whole, parts = read_trials(tmp_path / "whole"), read_trials(tmp_path / "parts")
+    cols = ["trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "outcome", "failure_mode"]
+    assert whole[cols].equals(parts[cols])
+
+
+def _spy_rig(prof, seed, rates):
+    """A mock rig whose every fault is checked: arm stopped and both channels vented after it."""
+    rig = build_mock_rig(prof, seed, fault_rates=rates)
+    original = rig.make_safe
+    seen = []
+
+    def make_safe():
+        problems = original()
+        seen.append((rig.arm.moving, rig.regulators.vented))
+        return problems
+
+    rig.make_safe = make_safe
+    return rig, seen
+
+
+def test_faults_are_recorded_retried_and_never_failures(tmp_path):
+    prof = load_profile()
+    rates = {"serial_timeout": 0.03, "dropped_frame": 0.03, "tag_lost": 0.03, "rtde_drop": 0.02}
+    store, _ = new_run(tmp_path / "faulty", seed=2)
+    rig, seen = _spy_rig(prof, 2, rates)
+    result = sweeps.run_stored(store, prof, rig=rig)
+    assert result.status == "finished"
+    attempts = read_attempts(tmp_path / "faulty")
+    assert len(attempts) > 5 and set(attempts.outcome) == {"fault"}
+    assert len(seen) >= len(attempts) and all(not moving and vented for moving, vented in seen)
+    df = read_trials(tmp_path / "faulty")
+    assert len(df) == small_grid().n_trials and df.trial_index.is_unique
+    # The same run without faults decides every trial the same way: faults cost time, not data.
+    store, _ = new_run(tmp_path / "clean", seed=2)
+    sweeps.run_stored(store, prof)
+    clean = read_trials(tmp_path / "clean")
+    judged = df[df.outcome != "fault"]
+    assert (judged.outcome.values == clean.set_index("trial_index").loc[judged.trial_index].outcome.values).all()
+    a = fit_law(judged)
+    b = fit_law(clean[clean.trial_index.isin(judged.trial_index)])
+    assert a.law == b.law and a.x_interval_mm == b.x_interval_mm
+
+
+def test_consecutive_faults_abort_with_the_rig_safe_and_the_run_resumable(tmp_path):
+    prof = load_profile()
+    store, _ = new_run(tmp_path / "dead", seed=1)
+    rig, seen = _spy_rig(prof, 1, {"serial_disconnect": 1.0})
+    with pytest.raises(HardwareError, match="consecutive faults"):
+        sweeps.run_stored(store, prof, rig=rig)
+    assert seen and all(not moving and vented for moving, vented in seen)
+    assert len(read_trials(tmp_path / "dead")) <= 2
+    store, prof = sweeps.open_run(tmp_path / "dead")
+    assert sweeps.run_stored(store, prof).status == "finished"
+    assert len(read_trials(tmp_path / "dead")) == small_grid().n_trials
+
+
+def test_protective_stop_stops_the_sweep(tmp_path):
+    prof = load_profile()
+    store, _ = new_run(tmp_path / "pstop", seed=1)
+    rig, seen = _spy_rig(prof, 1, {"protective_stop": 0.2})
+    with pytest.raises(HardwareError, match="protective stop"):
+        sweeps.run_stored(store, prof, rig=rig)
+    assert seen[-1] == (False, True)
+    conn = sqlite3.connect(tmp_path / "pstop" / "trials.sqlite")
+    assert conn.execute("SELECT value FROM state WHERE key='status'").fetchone()[0] == "aborted"
+
+
+def test_second_interrupt_stops_now_and_records_aborted(tmp_path):
+    prof = load_profile()
+    store, _ = new_run(tmp_path / "int", seed=1)
+    rig = build_mock_rig(prof, 1)
+    control = StopControl(notify=lambda m: None)
+    real_judge = rig.judge.judge
+
+    def judge(ctx):
+        if ctx.trial_index == 7:
+            control.request_stop()
+            control.request_abort()  # the second Ctrl-C arrives mid-trial
+        return real_judge(ctx)
+
+    rig.judge.judge = judge
+    with pytest.raises(Interrupted):
+        sweeps.run_stored(store, prof, rig=rig, control=control)
+    assert rig.regulators.vented and not rig.arm.moving
+    att = read_attempts(tmp_path / "int")
+    assert list(att.outcome) == ["aborted"] and list(att.trial_index) == [7]
+    assert list(read_trials(tmp_path / "int").trial_index) == list(range(7))
+
+
+def test_limits_are_checked_before_anything_moves(tmp_path):
+    import tomllib
+
+    from flexflip_cli.errors import SafetyError
+    from flexflip_cli.profile import parse_profile
+    from helpers import MOCK_PROFILE
+
+    d = tomllib.loads(MOCK_PROFILE.read_text())
+    d["safety"]["min_tcp_height_mm"] = 125.0
+    prof = parse_profile(d)
+    with pytest.raises(SafetyError, match="below the minimum"):
+        new_run(tmp_path / "low", profile=prof)
+    assert not (tmp_path / "low").exists()
+
+
+def test_surrogate_band_matches_the_paper():
+    from flexflip_cli.backends.surrogate import SurrogateOutcome
+
+    m = SurrogateOutcome.from_mapping(load_profile().section("surrogate"))
+    z = np.arange(116, 136)
+    law = -0.90 * z + 120.5
+    assert np.all(np.abs((m.slope_deg_per_mm * z + m.intercept_deg) - law) < 1.0)
+    assert m.width_deg(60) == m.width_deg(50) == m.width_deg(70) > 2 * m.width_deg(40) > 2 * m.width_deg(30)
+    rng = np.random.default_rng(0)
+    assert m.decide(60, 135, 12, rng).failure_mode == "no_contact"
+    assert m.decide(60, 116, 0, rng).failure_mode == "stuck_on_table"
+    from collections import Counter
+
+    modes = Counter(m.decide(80, 127, m.slope_deg_per_mm * 127 + m.intercept_deg, rng).failure_mode for _ in range(400))
+    del modes[None]
+    assert modes.most_common(1)[0][0] == "tip_not_pocketed"
