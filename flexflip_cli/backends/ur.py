@@ -1,0 +1,335 @@
+"""The UR arm over ur_rtde: the only place that speaks metres and camelCase.
+
+ur_rtde has no connect timeout, and against a host that accepts TCP but never speaks RTDE its
+constructors block forever *holding the GIL* (checked with ur_rtde 1.6.5: no other Python thread
+runs meanwhile), so a watchdog thread alone cannot rescue the process. Hence `probe_rtde` first
+does the RTDE protocol-version handshake itself with socket timeouts; only a host that answers it
+is handed to the constructors, which then run under a watchdog thread as a second line of defence.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from flexflip_cli.backends.base import ArmStatus
+from flexflip_cli.backends.hw_config import ArmConfig, SafetyConfig
+from flexflip_cli.errors import HardwareError, SafetyStop
+from flexflip_cli.geometry import Pose
+
+RTDE_PORT = 30004
+# RTDE package types (UR's RTDE guide): request protocol version 'V', controller version 'v'.
+_RTDE_REQUEST_PROTOCOL_VERSION = 86
+_RTDE_PROTOCOL_VERSION = 2
+# stopL's deceleration (m/s²): ur_rtde's own default, hard enough to stop within millimetres.
+_STOP_DECEL_M_S2 = 10.0
+
+SAFETY_MODES = {
+    1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
+    6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
+    10: "VALIDATE_JOINT_ID", 11: "UNDEFINED_SAFETY_MODE", 12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
+    13: "SYSTEM_THREE_POSITION_ENABLING_STOP",
+}
+ROBOT_MODES = {
+    -1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
+    4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE",
+}
+# Safety modes in which the arm will not move: a move attempted there fails or is unsafe.
+_STOPPED_SAFETY_MODES = {3, 5, 6, 7, 8, 9, 12, 13}
+
+Factory = Callable[[str, float], Any]
+
+
+def check_pose_limits(pose: Pose, safety: SafetyConfig) -> list[str]:
+    """What is wrong with a TCP target (base frame, mm) under the profile's limits; [] if ok."""
+    problems: list[str] = []
+    for i, axis in enumerate("xyz"):
+        v = pose.t_mm[i]
+        lo, hi = safety.workspace_min_mm[i], safety.workspace_max_mm[i]
+        if not lo <= v <= hi:
+            problems.append(f"{axis} = {v:.1f} mm outside the workspace [{lo:g}, {hi:g}] mm")
+    height_mm = pose.t_mm[2] - safety.table_z_mm
+    if height_mm < safety.min_tcp_height_mm:
+        problems.append(
+            f"TCP {height_mm:.1f} mm over the table, below the minimum "
+            f"{safety.min_tcp_height_mm:g} mm"
+        )
+    return problems
+
+
+def probe_rtde(host: str, timeout_s: float, port: int = RTDE_PORT) -> None:
+    """Check within `timeout_s` that `host:port` accepts TCP and answers an RTDE handshake."""
+    where = f"{host}:{port}"
+    deadline = time.monotonic() + timeout_s
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout_s)
+    except ConnectionRefusedError:
+        raise HardwareError(f"nothing listening at {where} (connection refused)") from None
+    except TimeoutError:
+        raise HardwareError(f"no TCP answer from {where} within {timeout_s:g} s") from None
+    except OSError as e:
+        raise HardwareError(f"cannot reach {where}: {e.strerror or e}") from None
+    with sock:
+        try:
+            payload = struct.pack(">H", _RTDE_PROTOCOL_VERSION)
+            sock.sendall(struct.pack(">HB", 3 + len(payload), _RTDE_REQUEST_PROTOCOL_VERSION)
+                         + payload)
+            reply = b""
+            while len(reply) < 4:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError
+                sock.settimeout(remaining)
+                chunk = sock.recv(64)
+                if not chunk:
+                    raise HardwareError(f"{where} closed the connection without an RTDE answer")
+                reply += chunk
+        except TimeoutError:
+            raise HardwareError(
+                f"no RTDE answer from {where} within {timeout_s:g} s"
+            ) from None
+        except OSError as e:
+            raise HardwareError(f"RTDE handshake with {where} failed: {e}") from None
+    _size, kind, accepted = struct.unpack(">HBB", reply[:4])
+    if kind != _RTDE_REQUEST_PROTOCOL_VERSION:
+        raise HardwareError(f"{where} does not speak RTDE (reply type {kind})")
+    if not accepted:
+        raise HardwareError(f"{where} refused RTDE protocol version {_RTDE_PROTOCOL_VERSION}")
+
+
+def construct_with_watchdog(build: Callable[[], Any], timeout_s: float, what: str,
+                            discard: Callable[[Any], None]) -> Any:
+    """Run `build()` on a daemon thread; HardwareError if it takes longer than `timeout_s`.
+
+    A build that finishes after we gave up is handed to `discard`, so no connection outlives
+    the caller's decision.
+    """
+    lock = threading.Lock()
+    box: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            value = build()
+        except BaseException as e:  # noqa: BLE001 - handed to the waiting thread
+            with lock:
+                box["error"] = e
+            return
+        with lock:
+            if box.get("abandoned"):
+                late = True
+            else:
+                box["value"] = value
+                late = False
+        if late:
+            discard(value)
+
+    thread = threading.Thread(target=run, name=f"flexflip-connect-{what}", daemon=True)
+    thread.start()
+    thread.join(timeout_s)
+    with lock:
+        if "value" in box:
+            return box["value"]
+        if "error" in box:
+            e = box["error"]
+            raise HardwareError(f"{what}: {e}") from e
+        box["abandoned"] = True
+    raise HardwareError(f"{what}: no answer within {timeout_s:g} s")
+
+
+def _real_control(host: str, frequency: float) -> Any:
+    import rtde_control
+
+    return rtde_control.RTDEControlInterface(host, frequency)
+
+
+def _real_receive(host: str, frequency: float) -> Any:
+    import rtde_receive
+
+    return rtde_receive.RTDEReceiveInterface(host, frequency)
+
+
+def _disconnect(iface: Any) -> None:
+    try:
+        iface.disconnect()
+    except Exception:  # noqa: BLE001 - best effort on a link that may be gone
+        pass
+
+
+class UrArm:
+    """A UR arm: moveL with every target checked before it is sent; stops become SafetyStop."""
+
+    def __init__(
+        self,
+        config: ArmConfig,
+        safety: SafetyConfig,
+        *,
+        control_factory: Factory | None = None,
+        receive_factory: Factory | None = None,
+        probe: Callable[[str, float], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.safety = safety
+        real = control_factory is None and receive_factory is None
+        if probe is None and real:
+            probe = probe_rtde
+        make_control = control_factory or _real_control
+        make_receive = receive_factory or _real_receive
+        host, timeout_s = config.host, config.connect_timeout_s
+        frequency = config.rtde_frequency_hz if config.rtde_frequency_hz is not None else -1.0
+        if probe is not None:
+            probe(host, timeout_s)
+        where = f"{host}:{RTDE_PORT}"
+        self._receive: Any = None
+        self._control: Any = None
+        self._receive = construct_with_watchdog(
+            lambda: make_receive(host, frequency), timeout_s, f"RTDE receive at {where}",
+            _disconnect)
+        try:
+            self._control = construct_with_watchdog(
+                lambda: make_control(host, frequency), timeout_s, f"RTDE control at {where}",
+                _disconnect)
+            self.set_tcp(config.tcp_offset)
+        except BaseException:
+            self.close()
+            raise
+
+    # -- queries ---------------------------------------------------------------------------
+
+    def _call(self, what: str, fn: Callable[[], Any]) -> Any:
+        if self._control is None or self._receive is None:
+            raise HardwareError("UR arm: not connected (closed)")
+        try:
+            return fn()
+        except RuntimeError as e:
+            raise HardwareError(f"UR arm: {what} failed: {e}") from e
+
+    def read_pose(self) -> Pose:
+        """The actual TCP pose in the base frame (mm, rotvec)."""
+        return Pose.from_ur(self._call("getActualTCPPose", self._receive_().getActualTCPPose))
+
+    def is_pose_safe(self, pose: Pose) -> bool:
+        """The robot's own limits: safety planes, orientation limits and reach."""
+        ur = pose.to_ur()
+        return bool(self._call("isPoseWithinSafetyLimits",
+                               lambda: self._control_().isPoseWithinSafetyLimits(ur)))
+
+    def status(self) -> ArmStatus:
+        """Connection and safety state as the controller reports it."""
+        if self._control is None or self._receive is None:
+            return ArmStatus(connected=False, safety_mode="UNKNOWN", robot_mode="UNKNOWN")
+        rx = self._receive
+
+        def read() -> ArmStatus:
+            safety = int(rx.getSafetyMode())
+            robot = int(rx.getRobotMode())
+            return ArmStatus(
+                connected=bool(rx.isConnected() and self._control_().isConnected()),
+                protective_stopped=bool(rx.isProtectiveStopped()),
+                emergency_stopped=bool(rx.isEmergencyStopped()),
+                safety_mode=SAFETY_MODES.get(safety, f"MODE_{safety}"),
+                robot_mode=ROBOT_MODES.get(robot, f"MODE_{robot}"),
+            )
+
+        return self._call("reading the safety state", read)
+
+    def _stop_reason(self) -> str | None:
+        """Why the arm cannot move (emergency / protective / other safety stop), or None."""
+        rx = self._receive_()
+        if rx.isEmergencyStopped():
+            return "emergency stop"
+        if rx.isProtectiveStopped():
+            return "protective stop"
+        mode = int(rx.getSafetyMode())
+        if mode in _STOPPED_SAFETY_MODES:
+            return f"safety mode {SAFETY_MODES.get(mode, mode)}"
+        return None
+
+    # -- commands --------------------------------------------------------------------------
+
+    def set_tcp(self, offset: Sequence[float]) -> None:
+        """The TCP offset from the flange as a UR pose (m, rad)."""
+        values = [float(v) for v in offset]
+        if len(values) != 6:
+            raise ValueError(f"a TCP offset is a UR pose of 6 numbers, got {len(values)}")
+        if not self._call("setTcp", lambda: self._control_().setTcp(values)):
+            raise HardwareError("UR arm: setTcp was refused")
+
+    def move_to(self, pose: Pose, *, speed_mm_s: float, accel_mm_s2: float) -> None:
+        """Linear move to `pose` (base frame, mm); refuses (SafetyStop) before sending if unsafe."""
+        problems = check_pose_limits(pose, self.safety)
+        top_speed = max(self.config.speed_mm_s, self.config.approach_speed_mm_s)
+        if not 0.0 < speed_mm_s <= top_speed:
+            problems.append(f"speed {speed_mm_s:g} mm/s outside (0, {top_speed:g}]")
+        if not 0.0 < accel_mm_s2 <= self.config.accel_mm_s2:
+            problems.append(f"acceleration {accel_mm_s2:g} mm/s² outside "
+                            f"(0, {self.config.accel_mm_s2:g}]")
+        if problems:
+            raise SafetyStop(f"refusing move to {_fmt(pose)}: " + "; ".join(problems))
+        reason = self._call("reading the safety state", self._stop_reason)
+        if reason is not None:
+            raise SafetyStop(f"UR arm in {reason}; clear it on the pendant before moving")
+        if not self.is_pose_safe(pose):
+            raise SafetyStop(f"refusing move to {_fmt(pose)}: outside the robot's safety limits")
+        target = pose.to_ur()
+        try:
+            arrived = self._control_().moveL(target, speed_mm_s / 1000.0, accel_mm_s2 / 1000.0,
+                                             asynchronous=False)
+        except RuntimeError as e:
+            self._stop_quietly()
+            raise HardwareError(f"UR arm: moveL failed: {e}") from e
+        try:
+            reason = self._stop_reason()
+        except RuntimeError as e:
+            self._stop_quietly()
+            raise HardwareError(f"UR arm: lost after moveL: {e}") from e
+        if reason is not None:
+            self._stop_quietly()
+            raise SafetyStop(f"UR arm: {reason} during move to {_fmt(pose)}")
+        if not arrived:
+            self._stop_quietly()
+            raise HardwareError(f"UR arm: moveL to {_fmt(pose)} did not complete")
+
+    def stop(self) -> None:
+        """Decelerate the TCP to rest now."""
+        self._call("stopL", lambda: self._control_().stopL(_STOP_DECEL_M_S2))
+
+    def _stop_quietly(self) -> None:
+        try:
+            if self._control is not None:
+                self._control.stopL(_STOP_DECEL_M_S2)
+        except Exception:  # noqa: BLE001 - already on an error path; the first error wins
+            pass
+
+    def close(self) -> None:
+        """Disconnect both interfaces; idempotent."""
+        control, receive = self._control, self._receive
+        self._control = self._receive = None
+        if control is not None:
+            _disconnect(control)
+        if receive is not None:
+            _disconnect(receive)
+
+    def _control_(self) -> Any:
+        if self._control is None:
+            raise HardwareError("UR arm: not connected (closed)")
+        return self._control
+
+    def _receive_(self) -> Any:
+        if self._receive is None:
+            raise HardwareError("UR arm: not connected (closed)")
+        return self._receive
+
+    def __enter__(self) -> UrArm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _fmt(pose: Pose) -> str:
+    x, y, z = pose.t_mm
+    return f"({x:.1f}, {y:.1f}, {z:.1f}) mm"

@@ -1,0 +1,80 @@
+"""Connecting to a UR that is not there, or that accepts TCP and never speaks RTDE.
+
+These use the real ur_rtde constructors behind UrArm's probe: the constructors hang forever,
+holding the GIL, against a silent listener, so the probe must refuse before they are called.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from flexflip_cli.backends.hw_config import ArmConfig, SafetyConfig
+from flexflip_cli.backends.ur import UrArm, construct_with_watchdog, probe_rtde
+from flexflip_cli.errors import HardwareError
+from tests.fakes.listeners import tcp_listener, unused_loopback_host
+
+SAFETY = SafetyConfig((-900.0, -900.0, -50.0), (900.0, 200.0, 600.0), -20.0, 100.0)
+
+
+def test_nothing_listening_is_a_clear_error_quickly() -> None:
+    host = unused_loopback_host()
+    t0 = time.monotonic()
+    with pytest.raises(HardwareError, match=f"nothing listening at {host}:30004"):
+        UrArm(ArmConfig(host=host, connect_timeout_s=2.0), SAFETY)
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_silent_listener_times_out_within_the_connect_timeout() -> None:
+    with tcp_listener("silent") as host:
+        t0 = time.monotonic()
+        with pytest.raises(HardwareError) as err:
+            UrArm(ArmConfig(host=host, connect_timeout_s=0.5), SAFETY)
+        elapsed = time.monotonic() - t0
+    assert str(err.value) == f"no RTDE answer from {host}:30004 within 0.5 s"
+    assert 0.4 < elapsed < 1.5
+    assert err.value.recoverable
+
+
+def test_probe_accepts_a_host_that_answers_the_rtde_handshake() -> None:
+    with tcp_listener("rtde") as host:
+        probe_rtde(host, 1.0)
+
+
+def test_watchdog_gives_up_and_discards_a_late_connection() -> None:
+    release = threading.Event()
+    discarded: list[str] = []
+
+    def slow_build() -> str:
+        release.wait(5.0)
+        return "late link"
+
+    t0 = time.monotonic()
+    with pytest.raises(HardwareError, match=r"^RTDE receive at h:30004: no answer within 0\.2 s$"):
+        construct_with_watchdog(slow_build, 0.2, "RTDE receive at h:30004", discarded.append)
+    assert time.monotonic() - t0 < 0.6
+    release.set()
+    deadline = time.monotonic() + 2.0
+    while not discarded and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert discarded == ["late link"]
+    assert not [t for t in threading.enumerate() if t.name.startswith("flexflip-connect")]
+
+
+def test_watchdog_passes_constructor_errors_through() -> None:
+    def refuse() -> None:
+        raise RuntimeError("One of the RTDE input registers are already in use!")
+
+    with pytest.raises(HardwareError, match="input registers are already in use"):
+        construct_with_watchdog(refuse, 1.0, "RTDE control at h:30004", lambda _: None)
+
+
+def test_no_thread_outlives_a_failed_connect() -> None:
+    before = set(threading.enumerate())
+    with tcp_listener("silent") as host:
+        with pytest.raises(HardwareError):
+            UrArm(ArmConfig(host=host, connect_timeout_s=0.3), SAFETY)
+    time.sleep(0.05)
+    assert set(threading.enumerate()) <= before
