@@ -251,10 +251,10 @@ class SerialSettings:
             tt.finish()
         for name, tpl in templates.items():
             try:
-                tpl.format(ch=1, kpa=100.0)
+                tpl.format(ch=1, kpa=100.0, mpa=0.1)
             except (KeyError, IndexError, ValueError) as e:
                 raise ProfileError(
-                    f"{where}.templates.{name}: bad template {tpl!r} (fields: ch, kpa): {e}"
+                    f"{where}.templates.{name}: bad template {tpl!r} (fields: ch, kpa, mpa): {e}"
                 ) from None
         replies = dict(DEFAULT_REPLIES)
         rt = t.sub("replies")
