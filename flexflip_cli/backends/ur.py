@@ -152,7 +152,7 @@ def _real_receive(host: str, frequency: float) -> Any:
     return rtde_receive.RTDEReceiveInterface(host, frequency)
 
 
-def _disconnect(iface: Any) -> None:
+def disconnect_quietly(iface: Any) -> None:
     try:
         iface.disconnect()
     except Exception:  # noqa: BLE001 - best effort on a link that may be gone
@@ -187,11 +187,11 @@ class UrArm:
         self._control: Any = None
         self._receive = construct_with_watchdog(
             lambda: make_receive(host, frequency), timeout_s, f"RTDE receive at {where}",
-            _disconnect)
+            disconnect_quietly)
         try:
             self._control = construct_with_watchdog(
                 lambda: make_control(host, frequency), timeout_s, f"RTDE control at {where}",
-                _disconnect)
+                disconnect_quietly)
             self.set_tcp(config.tcp_offset)
         except BaseException:
             self.close()
@@ -309,9 +309,9 @@ class UrArm:
         control, receive = self._control, self._receive
         self._control = self._receive = None
         if control is not None:
-            _disconnect(control)
+            disconnect_quietly(control)
         if receive is not None:
-            _disconnect(receive)
+            disconnect_quietly(receive)
 
     def _control_(self) -> Any:
         if self._control is None:
