@@ -164,7 +164,8 @@ def test_real_port_err_on_set_vents_both_channels() -> None:
         regs = SerialRegulators(config(name))
         regs.set_pressure(1, 0.15)
         b.mode, b.err_on = "err", ("SET",)
-        with pytest.raises(HardwareError, match="ERR overpressure alarm"):
+        with pytest.raises(HardwareError,
+                           match="^regulators: 'SET 2 300.0' answered ERR overpressure alarm$"):
             regs.set_pressure(2, 0.3)
         assert b.received[-1] == "VENT" and b.kpa == {1: 0.0, 2: 0.0}
         regs.close()

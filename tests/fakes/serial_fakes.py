@@ -81,7 +81,7 @@ class PtyBridge:
         if self.mode == "silent":
             return None
         if self.mode == "err" and word in self.err_on:
-            return "ERR overpressure alarm"
+            return "ERR overpressure alarm\n"
         reply = self._protocol(line)
         return reply[:-1] if self.mode == "partial" else reply
 

@@ -1,0 +1,131 @@
+"""check_arm and check_regulators against absent, silent and answering devices."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import pytest
+
+from flexflip_cli.backends.check import CheckReport, check_arm, check_regulators
+from flexflip_cli.backends.hw_config import (
+    ArmConfig,
+    RegulatorConfig,
+    SafetyConfig,
+    SerialSettings,
+    UrAnalogSettings,
+)
+from tests.fakes.fake_rtde import FakeUr
+from tests.fakes.listeners import tcp_listener, unused_loopback_host
+from tests.fakes.serial_fakes import PtyBridge, pty_bridge
+
+SAFETY = SafetyConfig((-900.0, -900.0, -50.0), (900.0, 200.0, 600.0), -20.0, 100.0)
+
+
+def test_arm_nothing_listening() -> None:
+    host = unused_loopback_host()
+    t0 = time.monotonic()
+    report = check_arm(ArmConfig(host=host, connect_timeout_s=1.0))
+    assert time.monotonic() - t0 < 2.0
+    assert report == CheckReport("arm", False,
+                                 (f"nothing listening at {host}:30004 (connection refused)",))
+    assert report.render() == (f"arm: FAILED: nothing listening at {host}:30004 "
+                               "(connection refused)")
+
+
+def test_arm_silent_listener_within_timeout_plus_one_second() -> None:
+    with tcp_listener("silent") as host:
+        t0 = time.monotonic()
+        report = check_arm(ArmConfig(host=host, connect_timeout_s=0.8))
+        assert time.monotonic() - t0 < 0.8 + 1.0
+    assert not report.ok
+    assert report.lines == (f"no RTDE answer from {host}:30004 within 0.8 s",)
+
+
+def test_arm_found_reports_modes_and_tcp_and_moves_nothing() -> None:
+    ur = FakeUr(tcp_pose=[0.3, -0.4, 0.3, 3.1416, 0.0, 0.0])
+    report = check_arm(ArmConfig(host=ur.host), SAFETY, receive_factory=ur.receive)
+    assert report.ok
+    assert report.lines == (
+        "connected to 192.168.1.10:30004", "robot mode RUNNING", "safety mode NORMAL",
+        "TCP at (300.0, -400.0, 300.0) mm", "TCP inside the profile's limits",
+    )
+    assert ur.names() == ["RTDEReceiveInterface", "receive.disconnect"]
+
+
+def test_arm_in_protective_stop_is_not_ok() -> None:
+    ur = FakeUr(protective_stopped=True)
+    report = check_arm(ArmConfig(host=ur.host), receive_factory=ur.receive)
+    assert not report.ok
+    assert "safety mode PROTECTIVE_STOP" in report.lines
+    assert report.lines[-1] == "protective stop: clear it on the pendant"
+
+
+def serial_config(port: str) -> RegulatorConfig:
+    return RegulatorConfig("serial", 0.35, serial=SerialSettings(port=port, timeout_s=0.3))
+
+
+def test_regulators_on_a_bridge_that_speaks_the_protocol() -> None:
+    bridge = PtyBridge()
+    with pty_bridge(bridge) as name:
+        report = check_regulators(serial_config(name))
+    assert report.ok, report.lines
+    assert report.lines == (
+        f"serial bridge on {name}: itvbridge 1.2 (2 channels)",
+        "channel 1 readback 0.000 MPa after vent",
+        "channel 2 readback 0.000 MPa after vent",
+        "limit 0.35 MPa",
+    )
+    assert bridge.received == ["VENT", "ID?", "GET 1", "GET 2", "VENT"]
+
+
+@pytest.mark.parametrize(
+    ("mode", "line"),
+    [("err", "regulators: 'VENT' answered ERR overpressure alarm"),
+     ("silent", "regulators: timeout: no reply to 'VENT'"),
+     ("partial", "regulators: timeout: no reply to 'VENT'")],
+)
+def test_regulators_that_fail_are_reported_as_such(mode: str, line: str) -> None:
+    with pty_bridge(PtyBridge(mode=mode)) as name:
+        t0 = time.monotonic()
+        report = check_regulators(serial_config(name))
+        assert time.monotonic() - t0 < 2.0
+    assert not report.ok
+    assert report.lines[-1].startswith(line)
+
+
+def test_regulators_err_on_get_keeps_what_was_found() -> None:
+    with pty_bridge(PtyBridge(mode="err", err_on=("GET",))) as name:
+        report = check_regulators(serial_config(name))
+    assert not report.ok
+    assert report.lines == (f"serial bridge on {name}: itvbridge 1.2 (2 channels)",
+                            "regulators: 'GET 1' answered ERR overpressure alarm")
+
+
+def test_regulators_missing_port() -> None:
+    report = check_regulators(serial_config("/dev/flexflip-no-such-port"))
+    assert not report.ok and "cannot open /dev/flexflip-no-such-port" in report.lines[0]
+
+
+def test_regulators_on_ur_analog_outputs() -> None:
+    ur = FakeUr(analog_in=[1.0, 1.0])
+    cfg = RegulatorConfig("ur_analog", 0.35, ur_analog=UrAnalogSettings(
+        host=ur.host, signal="0-10V", monitor_inputs=(0, 1)))
+    report = check_regulators(cfg, io_factory=ur.io, receive_factory=ur.receive)
+    assert report.ok
+    assert report.lines[1:] == ("channel 1 readback 0.000 MPa after vent",
+                                "channel 2 readback 0.000 MPa after vent", "limit 0.35 MPa")
+    no_monitor = dataclasses.replace(cfg, ur_analog=dataclasses.replace(
+        cfg.ur_analog, monitor_inputs=None))
+    report = check_regulators(no_monitor, io_factory=ur.io)
+    assert report.lines[1] == "channel 1 readback none (no monitor input)"
+
+
+def test_regulators_ur_analog_silent_controller() -> None:
+    with tcp_listener("silent") as host:
+        cfg = RegulatorConfig("ur_analog", 0.35,
+                              ur_analog=UrAnalogSettings(host=host, signal="4-20mA"))
+        t0 = time.monotonic()
+        report = check_regulators(cfg, connect_timeout_s=0.5)
+        assert time.monotonic() - t0 < 1.5
+    assert report.lines == (f"no RTDE answer from {host}:30004 within 0.5 s",)
