@@ -185,7 +185,8 @@ def test_no_thread_or_port_left_after_close(bridge: tuple[PtyBridge, str]) -> No
     assert regs._port is None
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(channel=st.sampled_from([1, 2]), p_mpa=st.floats(0.0, 0.35))
 def test_accepted_pressures_round_trip_within_the_bridge_resolution(
         bridge: tuple[PtyBridge, str], channel: int, p_mpa: float) -> None:

@@ -85,7 +85,8 @@ def check_arm(
     ok = True
     if emergency or protective:
         ok = False
-        lines.append(("emergency" if emergency else "protective") + " stop: clear it on the pendant")
+        kind = "emergency" if emergency else "protective"
+        lines.append(f"{kind} stop: clear it on the pendant")
     if safety is not None:
         problems = check_pose_limits(tcp, safety)
         lines.append("TCP inside the profile's limits" if not problems
