@@ -1,0 +1,158 @@
+"""The fitted z–θ law and x interval, shared by the threshold and band methods."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from flexflip_cli.analysis.load import counted_trials
+from flexflip_cli.errors import InputError
+
+NAN_PAIR: tuple[float, float] = (math.nan, math.nan)
+
+
+@dataclass(frozen=True)
+class ConfigCounts:
+    """Per-configuration trial counts: arrays aligned by configuration (mm, deg, counts)."""
+
+    x_mm: np.ndarray
+    z_mm: np.ndarray
+    theta_deg: np.ndarray
+    n: np.ndarray
+    k: np.ndarray
+
+    @property
+    def rate(self) -> np.ndarray:
+        """Observed success rate per configuration (0–1)."""
+        return self.k / self.n
+
+    @property
+    def grid_x_mm(self) -> np.ndarray:
+        """Sorted distinct x values tested (mm)."""
+        return np.unique(self.x_mm)
+
+
+def count_configs(df: pd.DataFrame) -> ConfigCounts:
+    """Successes and counted trials per distinct (x, z, θ); raises InputError if none counted."""
+    counted = counted_trials(df)
+    if counted.empty:
+        raise InputError("no success/failure trials to fit")
+    grouped = (counted.groupby(["x_mm", "z_mm", "theta_deg"], sort=True)["success"]
+               .agg(["size", "sum"]).reset_index())
+    return ConfigCounts(
+        x_mm=grouped["x_mm"].to_numpy(float),
+        z_mm=grouped["z_mm"].to_numpy(float),
+        theta_deg=grouped["theta_deg"].to_numpy(float),
+        n=grouped["size"].to_numpy(np.int64),
+        k=grouped["sum"].to_numpy(float).round().astype(np.int64),
+    )
+
+
+def x_interval_from_counts(counts: np.ndarray, x_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index bounds (inclusive) of the contiguous run around the best x with count ≥ fraction·best.
+
+    `counts` is (..., n_x); the best x is the first maximum. Rows whose best count is 0 get -1.
+    """
+    counts = np.asarray(counts, dtype=float)
+    n_x = counts.shape[-1]
+    best = np.argmax(counts, axis=-1)
+    best_count = np.take_along_axis(counts, best[..., None], axis=-1)
+    ok = counts >= x_fraction * best_count
+    j = np.arange(n_x)
+    # The run ends at the first failing x on either side of the best one.
+    left_bad = np.where(~ok & (j < best[..., None]), j, -1).max(axis=-1)
+    right_bad = np.where(~ok & (j > best[..., None]), j, n_x).min(axis=-1)
+    lo, hi = left_bad + 1, right_bad - 1
+    empty = best_count[..., 0] <= 0
+    return np.where(empty, -1, lo), np.where(empty, -1, hi)
+
+
+@dataclass(frozen=True)
+class LawFit:
+    """θ̂ = slope·z + intercept (deg, mm) and the x interval (mm), with 95 % intervals."""
+
+    method: str
+    n_trials: int
+    n_configs: int
+    n_feasible: int
+    threshold: float
+    x_fraction: float
+    slope_deg_per_mm: float
+    intercept_deg: float
+    r2: float
+    slope_ci95: tuple[float, float]
+    intercept_ci95: tuple[float, float]
+    x_interval_mm: tuple[float, float]
+    x_interval_ci95_mm: tuple[tuple[float, float], tuple[float, float]]
+    feasible_per_x: tuple[tuple[float, int], ...]
+    z_range_mm: tuple[float, float]
+    theta_range_deg: tuple[float, float]
+    residual_sd_deg: float
+
+    def theta_hat_deg(self, z_mm: np.ndarray | float) -> np.ndarray:
+        """The law's wrist angle (deg) at height z (mm)."""
+        return self.slope_deg_per_mm * np.asarray(z_mm, dtype=float) + self.intercept_deg
+
+    def to_json(self) -> dict[str, object]:
+        """The pinned `flexflip fit --json` layout; NaN becomes null."""
+        return {
+            "method": self.method,
+            "n_trials": self.n_trials,
+            "n_configs": self.n_configs,
+            "n_feasible": self.n_feasible,
+            "threshold": self.threshold,
+            "x_fraction": self.x_fraction,
+            "law": {
+                "slope_deg_per_mm": _num(self.slope_deg_per_mm),
+                "intercept_deg": _num(self.intercept_deg),
+                "r2": _num(self.r2),
+                "slope_ci95": [_num(v) for v in self.slope_ci95],
+                "intercept_ci95": [_num(v) for v in self.intercept_ci95],
+                "residual_sd_deg": _num(self.residual_sd_deg),
+            },
+            "x_interval_mm": [_num(v) for v in self.x_interval_mm],
+            "x_interval_ci95_mm": [[_num(v) for v in pair] for pair in self.x_interval_ci95_mm],
+            "feasible_per_x": {_x_key(x): int(c) for x, c in self.feasible_per_x},
+            "z_range_mm": [_num(v) for v in self.z_range_mm],
+        }
+
+
+def _num(value: float) -> float | None:
+    return None if not math.isfinite(value) else float(value)
+
+
+def _x_key(x_mm: float) -> str:
+    return f"{x_mm:g}"
+
+
+def r2_about_line(z_mm: np.ndarray, theta_deg: np.ndarray, slope: float,
+                  intercept: float) -> tuple[float, float]:
+    """R² and residual SD (deg) of points about a given line (not necessarily their OLS line)."""
+    if z_mm.size < 2:
+        return math.nan, math.nan
+    resid = theta_deg - (slope * z_mm + intercept)
+    ss_tot = float(np.sum((theta_deg - theta_deg.mean()) ** 2))
+    ss_res = float(np.sum(resid ** 2))
+    r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else math.nan
+    sd = math.sqrt(ss_res / (z_mm.size - 2)) if z_mm.size > 2 else math.nan
+    return r2, sd
+
+
+def recommended_configs(fit: LawFit, grid_z_mm: np.ndarray) -> pd.DataFrame:
+    """Configurations to use: x in the interval, θ = θ̂(z) for each tested z (mm, deg)."""
+    x_lo, x_hi = fit.x_interval_mm
+    if not (math.isfinite(x_lo) and math.isfinite(fit.slope_deg_per_mm)):
+        return pd.DataFrame(columns=["x_mm", "z_mm", "theta_deg", "theta_in_tested_range"])
+    xs = [x for x, _ in fit.feasible_per_x if x_lo <= x <= x_hi]
+    zs = np.unique(np.asarray(grid_z_mm, dtype=float))
+    rows = []
+    t_lo, t_hi = fit.theta_range_deg
+    for x in xs:
+        for z in zs:
+            theta = float(fit.theta_hat_deg(z))
+            rows.append({"x_mm": x, "z_mm": float(z), "theta_deg": round(theta, 2),
+                         "theta_in_tested_range": bool(t_lo <= theta <= t_hi)})
+    return pd.DataFrame(rows)

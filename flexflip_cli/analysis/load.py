@@ -1,0 +1,96 @@
+"""Read a run directory's trial journal, or a CSV of trials, into a pandas DataFrame."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from flexflip_cli.errors import InputError
+
+REQUIRED_COLUMNS: tuple[str, ...] = ("x_mm", "z_mm", "theta_deg", "success")
+COUNTED_OUTCOMES: frozenset[str] = frozenset({"success", "failure"})
+
+_TRUE_TEXT = {"1", "1.0", "true", "t", "yes", "y", "success"}
+_FALSE_TEXT = {"0", "0.0", "false", "f", "no", "n", "failure"}
+
+
+def connect_readonly(db_path: Path) -> sqlite3.Connection:
+    """Open a journal read-only so a live writer is never blocked or modified."""
+    # mode=ro keeps this process from ever taking a write lock; a short busy timeout lets a
+    # reader wait out a checkpoint instead of failing, without holding anything the writer needs.
+    uri = f"file:{db_path.resolve().as_posix()}?mode=ro"
+    conn = sqlite3.connect(uri, uri=True, timeout=2.0, isolation_level=None)
+    conn.row_factory = sqlite3.Row
+    return conn
+
+
+def _read_journal(run_dir: Path) -> pd.DataFrame:
+    db_path = run_dir / "trials.sqlite"
+    if not db_path.is_file():
+        raise InputError(f"{run_dir} is not a run directory (no trials.sqlite)")
+    try:
+        conn = connect_readonly(db_path)
+        try:
+            return pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", conn)
+        finally:
+            conn.close()
+    except (sqlite3.Error, pd.errors.DatabaseError) as exc:
+        raise InputError(f"cannot read the trials table of {db_path}: {exc}") from None
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    try:
+        return pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else "empty file"
+        raise InputError(f"cannot read {path} as CSV: {first_line}") from None
+
+
+def _success_column(raw: pd.Series, path: Path) -> pd.Series:
+    """Map 0/1, true/false (any case) and blanks to 1.0 / 0.0 / NaN."""
+    if pd.api.types.is_bool_dtype(raw):
+        return raw.astype(float)
+    if pd.api.types.is_numeric_dtype(raw):
+        values = raw.astype(float)
+        bad = values.notna() & ~values.isin([0.0, 1.0])
+    else:
+        text = raw.astype("string").str.strip().str.lower()
+        values = pd.Series(np.nan, index=raw.index, dtype=float)
+        values[text.isin(_TRUE_TEXT).fillna(False).to_numpy(bool)] = 1.0
+        values[text.isin(_FALSE_TEXT).fillna(False).to_numpy(bool)] = 0.0
+        blank = text.isna() | (text == "") | (text == "nan")
+        bad = values.isna() & ~blank
+    if bool(bad.any()):
+        first = raw[bad].iloc[0]
+        raise InputError(f"{path}: column 'success' holds {first!r}; expected 0/1 or true/false")
+    return values
+
+
+def load_trials(path: Path | str) -> pd.DataFrame:
+    """Trials of a run directory (its journal) or a CSV, with `success` as 1.0 / 0.0 / NaN."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path} does not exist")
+    df = _read_journal(path) if path.is_dir() else _read_csv(path)
+    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
+    if missing:
+        raise InputError(f"{path} lacks the column(s) {', '.join(missing)}")
+    df = df.copy()
+    df["success"] = _success_column(df["success"], path)
+    for column in ("x_mm", "z_mm", "theta_deg"):
+        df[column] = pd.to_numeric(df[column], errors="coerce")
+    if "outcome" not in df.columns:
+        # A bare CSV of (x, z, θ, success): every row with a success value is a counted trial.
+        df["outcome"] = np.where(df["success"] == 1.0, "success",
+                                 np.where(df["success"] == 0.0, "failure", "excluded"))
+    return df
+
+
+def counted_trials(df: pd.DataFrame) -> pd.DataFrame:
+    """Only success / failure rows with a finite configuration: the trials success rates count."""
+    keep = df["outcome"].isin(COUNTED_OUTCOMES) & df["success"].isin([0.0, 1.0])
+    keep &= df[["x_mm", "z_mm", "theta_deg"]].notna().all(axis=1)
+    return df.loc[keep]
