@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from pathlib import Path
 
@@ -94,3 +95,17 @@ def counted_trials(df: pd.DataFrame) -> pd.DataFrame:
     keep = df["outcome"].isin(COUNTED_OUTCOMES) & df["success"].isin([0.0, 1.0])
     keep &= df[["x_mm", "z_mm", "theta_deg"]].notna().all(axis=1)
     return df.loc[keep]
+
+
+def read_manifest(run_dir: Path) -> dict[str, object]:
+    """The run's manifest.json as a dict; {} for a CSV or a run without one."""
+    path = Path(run_dir) / "manifest.json"
+    if not path.is_file():
+        return {}
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path} is not valid JSON: {exc}") from None
+    if not isinstance(manifest, dict):
+        raise InputError(f"{path} does not hold a JSON object")
+    return manifest

@@ -1,0 +1,69 @@
+"""The paper's Table II: successes / trials and success rate per validation run, with Wilson CIs."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import pandas as pd
+
+from flexflip_cli.analysis.intervals import wilson_interval
+from flexflip_cli.analysis.load import counted_trials
+
+HEADER = ("Type of paper", "Successes/Trials", "Success rate", "95 % CI (Wilson)")
+
+
+@dataclass(frozen=True)
+class TableRow:
+    """One validation run: counted trials, successes, rate (0–1) and its Wilson 95 % interval."""
+
+    label: str
+    successes: int
+    trials: int
+    rate: float
+    ci95: tuple[float, float]
+
+    def cells(self) -> tuple[str, str, str, str]:
+        """The row as the paper prints it (rates in %, one decimal)."""
+        if self.trials == 0:
+            return self.label, "0/0", "–", "–"
+        lo, hi = self.ci95
+        return (self.label, f"{self.successes}/{self.trials}", f"{100 * self.rate:.1f} %",
+                f"[{100 * lo:.1f}, {100 * hi:.1f}]")
+
+    def to_json(self) -> dict[str, object]:
+        """A JSON record: label, successes, trials, rate and rate_ci95 (fractions, 0–1)."""
+        return {"label": self.label, "successes": self.successes, "trials": self.trials,
+                "rate": self.rate if self.trials else None,
+                "rate_ci95": list(self.ci95) if self.trials else None}
+
+
+def table_rows(runs: Sequence[tuple[str, pd.DataFrame]]) -> list[TableRow]:
+    """One row per (label, trials) run, counting success / failure trials only."""
+    rows = []
+    for label, df in runs:
+        counted = counted_trials(df)
+        n = int(len(counted))
+        k = int(counted["success"].sum())
+        rows.append(TableRow(label=label, successes=k, trials=n, rate=k / n if n else float("nan"),
+                             ci95=wilson_interval(k, n)))
+    return rows
+
+
+def format_table(rows: Sequence[TableRow]) -> str:
+    """Plain-text Table II with aligned columns (label left, numbers right-aligned)."""
+    lines = [HEADER] + [row.cells() for row in rows]
+    widths = [max(len(line[i]) for line in lines) for i in range(len(HEADER))]
+    out = []
+    for i, line in enumerate(lines):
+        label = line[0].ljust(widths[0])
+        rest = [cell.rjust(w) if i else cell.ljust(w) for cell, w in zip(line[1:], widths[1:])]
+        out.append("  ".join([label, *rest]).rstrip())
+        if i == 0:
+            out.append("-" * len(out[0]))
+    return "\n".join(out)
+
+
+def table_records(rows: Sequence[TableRow]) -> list[dict[str, object]]:
+    """The table as JSON records."""
+    return [row.to_json() for row in rows]

@@ -1,0 +1,49 @@
+import numpy as np
+import pandas as pd
+
+from flexflip_cli.analysis.table import format_table, table_records, table_rows
+
+PAPER_TABLE_II = [("Writing Paper (70 gsm)", 51), ("Printing paper (80 gsm)", 56),
+                  ("Laid Paper (100 gsm)", 58), ("Texture Paper (140 gsm)", 62),
+                  ("Kraft Paper (160 gsm)", 59), ("Color Cardboard (200 gsm)", 61)]
+
+
+def _validation_run(successes: int, trials: int = 65, faults: int = 3) -> pd.DataFrame:
+    rng = np.random.default_rng(successes)
+    ok = np.zeros(trials)
+    ok[rng.choice(trials, successes, replace=False)] = 1.0
+    outcome = np.where(ok == 1.0, "success", "failure").tolist() + ["fault"] * faults
+    return pd.DataFrame({"x_mm": 60.0, "z_mm": 122.0, "theta_deg": 10.7,
+                         "outcome": outcome, "success": list(ok) + [np.nan] * faults})
+
+
+def test_table_reproduces_the_paper_layout() -> None:
+    rows = table_rows([(label, _validation_run(k)) for label, k in PAPER_TABLE_II])
+    text = format_table(rows).splitlines()
+    assert text[0].split("  ")[0] == "Type of paper"
+    assert set(text[1]) == {"-"}
+    body = text[2:]
+    assert len(body) == 6
+    printing = body[1].split()
+    assert " ".join(printing[:4]) == "Printing paper (80 gsm)"
+    assert printing[4:] == ["56/65", "86.2", "%", "[75.7,", "92.5]"]
+    rates = [line.split("/65")[1].split()[0] for line in body]
+    # The paper prints 90.7 % for 59/65 (= 90.77 %); rounding gives 90.8.
+    assert rates == ["78.5", "86.2", "89.2", "95.4", "90.8", "93.8"]
+    # Columns line up: every row's "/65" sits at the same column.
+    assert len({line.index("/65") for line in body}) == 1
+
+
+def test_table_records_count_only_success_and_failure() -> None:
+    records = table_records(table_rows([("Kraft Paper (160 gsm)", _validation_run(59))]))
+    assert records[0]["successes"] == 59 and records[0]["trials"] == 65
+    lo, hi = records[0]["rate_ci95"]
+    assert lo < 59 / 65 < hi
+
+
+def test_empty_run_row() -> None:
+    empty = pd.DataFrame({"x_mm": [60.0], "z_mm": [122.0], "theta_deg": [10.0],
+                          "outcome": ["fault"], "success": [np.nan]})
+    rows = table_rows([("nothing", empty)])
+    assert rows[0].cells()[1:] == ("0/0", "–", "–")
+    assert table_records(rows)[0]["rate"] is None
