@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import sqlite3
+import time
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -69,3 +73,125 @@ def make_band_trials(seed: int, truth: PlantedBand = PlantedBand(), *,
         "started_at": started.strftime("%Y-%m-%dT%H:%M:%S.%fZ"), "duration_s": duration,
         "phase_s": phases,
     })
+
+
+# --- A minimal run-store writer following the journal schema (the real store lives in store.py).
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS plan(trial_index INTEGER PRIMARY KEY, config_index INTEGER,
+    repeat INTEGER, x_mm REAL, z_mm REAL, theta_deg REAL);
+CREATE TABLE IF NOT EXISTS trials(trial_index INTEGER PRIMARY KEY, config_index INTEGER,
+    repeat INTEGER, x_mm REAL, z_mm REAL, theta_deg REAL, outcome TEXT, failure_mode TEXT,
+    success REAL, reason TEXT, started_at TEXT, duration_s REAL, attempt INTEGER, phase_s TEXT,
+    evidence TEXT);
+CREATE TABLE IF NOT EXISTS attempts(id INTEGER PRIMARY KEY AUTOINCREMENT, trial_index INTEGER,
+    attempt INTEGER, outcome TEXT, reason TEXT, started_at TEXT, duration_s REAL);
+CREATE TABLE IF NOT EXISTS state(key TEXT PRIMARY KEY, value TEXT);
+"""
+
+TRIAL_COLUMNS = ("trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "outcome",
+                 "failure_mode", "success", "reason", "started_at", "duration_s", "attempt",
+                 "phase_s", "evidence")
+
+
+def manifest_for(df: pd.DataFrame, **extra: object) -> dict[str, object]:
+    """A manifest.json body describing a sweep over df's grid."""
+    def span(col: str) -> list[float]:
+        v = np.unique(df[col])
+        return [float(v[0]), float(v[-1]), float(np.diff(v).min()) if v.size > 1 else 1.0]
+    body: dict[str, object] = {
+        "format": 1, "created_at": "2024-05-01T08:00:00Z", "flexflip_version": "0.1.0",
+        "host": "rig-pc", "seed": 0, "order": "random",
+        "grid": {"x": span("x_mm"), "z": span("z_mm"), "theta": span("theta_deg"),
+                 "repeats": int(df["repeat"].max()) + 1},
+        "n_trials": int(len(df)), "dry_run": True,
+        "profile": {"name": "mock", "timing": {"move": 6.5, "localize": 1.5, "fix": 1.2,
+                                              "flex": 2.2, "judge": 2.5, "reset": 6.5}},
+        "command": "flexflip sweep --profile mock --out run",
+    }
+    body.update(extra)
+    return body
+
+
+def _state(conn: sqlite3.Connection, **values: object) -> None:
+    conn.executemany("INSERT OR REPLACE INTO state(key, value) VALUES (?, ?)",
+                     [(k, str(v)) for k, v in values.items()])
+
+
+def open_journal(db_path: Path) -> sqlite3.Connection:
+    """Create (or open) a journal in WAL mode with the store's tables."""
+    conn = sqlite3.connect(db_path, isolation_level=None, timeout=10.0)
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.executescript(SCHEMA)
+    return conn
+
+
+def _trial_row(row: pd.Series) -> tuple[object, ...]:
+    values = {c: row.get(c) for c in TRIAL_COLUMNS}
+    values["attempt"] = 1
+    values["reason"] = values["reason"] if isinstance(values["reason"], str) else ""
+    values["evidence"] = "{}"
+    out = []
+    for c in TRIAL_COLUMNS:
+        v = values[c]
+        out.append(None if isinstance(v, float) and np.isnan(v) else
+                   (v.item() if isinstance(v, np.generic) else v))
+    return tuple(out)
+
+
+def write_run(run_dir: Path, df: pd.DataFrame, *, done: int | None = None,
+              status: str = "finished", **manifest: object) -> Path:
+    """A complete run directory: manifest, plan of every row, the first `done` trials journaled."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "manifest.json").write_text(json.dumps(manifest_for(df, **manifest), indent=2))
+    done = len(df) if done is None else done
+    conn = open_journal(run_dir / "trials.sqlite")
+    with conn:
+        conn.execute("BEGIN")
+        conn.executemany("INSERT INTO plan VALUES (?, ?, ?, ?, ?, ?)",
+                         df[["trial_index", "config_index", "repeat", "x_mm", "z_mm",
+                             "theta_deg"]].itertuples(index=False, name=None))
+        conn.executemany(f"INSERT INTO trials({', '.join(TRIAL_COLUMNS)}) VALUES "
+                         f"({', '.join('?' * len(TRIAL_COLUMNS))})",
+                         [_trial_row(r) for _, r in df.head(done).iterrows()])
+        _state(conn, status=status, current_trial=done if done < len(df) else "",
+               rig_time_s=float(df["duration_s"].head(done).sum()),
+               updated_at="2024-05-01T12:00:00Z")
+        conn.execute("COMMIT")
+    conn.close()
+    return run_dir
+
+
+def live_writer(db_path: str, n_trials: int, committed: Any, delay_s: float) -> None:
+    """A sweep's journal writer in another process: one transaction per trial, count published."""
+    conn = open_journal(Path(db_path))
+    rng = np.random.default_rng(0)
+    conn.execute("BEGIN")
+    conn.executemany("INSERT INTO plan VALUES (?, ?, ?, ?, ?, ?)",
+                     [(i, i // 5, i % 5, 50.0, 116.0 + (i // 5) % 20, float(i % 13))
+                      for i in range(n_trials)])
+    _state(conn, status="running", current_trial=0, rig_time_s=0.0, updated_at="start")
+    conn.execute("COMMIT")
+    rig_time_s = 0.0
+    for i in range(n_trials):
+        duration_s = 20.0 + (i % 7)
+        outcome = "success" if rng.random() < 0.5 else "failure"
+        conn.execute("BEGIN IMMEDIATE")
+        if i % 10 == 3:
+            conn.execute("INSERT INTO attempts(trial_index, attempt, outcome, reason, started_at,"
+                         " duration_s) VALUES (?, 1, 'fault', 'tag lost', 'now', 5.0)", (i,))
+            rig_time_s += 5.0
+        rig_time_s += duration_s
+        conn.execute(f"INSERT INTO trials({', '.join(TRIAL_COLUMNS)}) VALUES "
+                     f"({', '.join('?' * len(TRIAL_COLUMNS))})",
+                     (i, i // 5, i % 5, 50.0, 116.0 + (i // 5) % 20, float(i % 13), outcome,
+                      "" if outcome == "success" else "stuck_on_table",
+                      1.0 if outcome == "success" else 0.0, "", "now", duration_s, 1, "{}", "{}"))
+        last = i == n_trials - 1
+        _state(conn, status="finished" if last else "running",
+               current_trial="" if last else i + 1, rig_time_s=rig_time_s, updated_at=str(i))
+        conn.execute("COMMIT")
+        with committed.get_lock():
+            committed.value = i + 1
+        time.sleep(delay_s)
+    conn.close()

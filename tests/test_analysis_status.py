@@ -1,0 +1,85 @@
+import multiprocessing
+import sqlite3
+import time
+from pathlib import Path
+
+import pytest
+
+from flexflip_cli.analysis.status import format_duration, format_status, read_status
+from flexflip_cli.errors import InputError
+from tests.synthetic import live_writer, make_band_trials, write_run
+
+
+def test_status_of_a_half_done_run(tmp_path: Path) -> None:
+    df = make_band_trials(0, fault_fraction=0.1).head(400)
+    write_run(tmp_path / "run", df, done=100, status="stopped", label="sweep A")
+    st = read_status(tmp_path / "run")
+    head = df.head(100)
+    assert (st.planned, st.done, st.status, st.label) == (400, 100, "stopped", "sweep A")
+    assert st.successes == int((head["outcome"] == "success").sum())
+    assert st.faults == int((head["outcome"] == "fault").sum())
+    assert st.current_trial == 100
+    row = df.iloc[100]
+    assert st.current_config == (row["x_mm"], row["z_mm"], row["theta_deg"])
+    assert st.rig_time_s == pytest.approx(head["duration_s"].sum())
+    assert st.eta_s == pytest.approx(head["duration_s"].sum() / 100 * 300)
+    text = format_status(st)
+    assert "100/400 trials (25.0 %)" in text and "status: stopped" in text
+    assert f"x {row['x_mm']:g} mm" in text
+
+
+def test_format_duration() -> None:
+    assert format_duration(12.4) == "12 s"
+    assert format_duration(250) == "4 min 10 s"
+    assert format_duration(7500) == "2 h 05 min"
+    assert format_duration(3 * 86400 + 4 * 3600) == "3 d 04 h"
+    assert format_duration(None) == "unknown"
+
+
+def test_not_a_run(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="not a run directory"):
+        read_status(tmp_path)
+
+
+def test_status_follows_a_live_writer_without_disturbing_it(tmp_path: Path) -> None:
+    n_trials = 150
+    db = tmp_path / "trials.sqlite"
+    ctx = multiprocessing.get_context("spawn")
+    committed = ctx.Value("i", 0)
+    writer = ctx.Process(target=live_writer, args=(str(db), n_trials, committed, 0.004))
+    writer.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not db.exists() or committed.value == 0:
+            assert time.monotonic() < deadline, "writer did not start"
+            time.sleep(0.01)
+        polls, last_done, slowest_s = 0, 0, 0.0
+        while writer.is_alive() or polls == 0:
+            before = committed.value
+            t0 = time.monotonic()
+            st = read_status(tmp_path)
+            slowest_s = max(slowest_s, time.monotonic() - t0)
+            after = committed.value
+            assert before <= st.done <= after          # matches the journal at that instant
+            assert st.done >= last_done                  # never goes backwards
+            # One snapshot: the rig time in `state` agrees with the rows counted beside it.
+            expected_rig_s = sum(20.0 + (i % 7) + (5.0 if i % 10 == 3 else 0.0)
+                                 for i in range(st.done))
+            assert st.rig_time_s == pytest.approx(expected_rig_s)
+            assert st.faults == sum(1 for i in range(st.done) if i % 10 == 3)
+            if st.done < n_trials:
+                assert st.current_trial == st.done
+            last_done = st.done
+            polls += 1
+        writer.join(30)
+    finally:
+        if writer.is_alive():
+            writer.kill()
+    assert writer.exitcode == 0                          # the writer never hit "database is locked"
+    assert polls > 10 and slowest_s < 1.0
+    final = read_status(tmp_path)
+    assert (final.done, final.planned, final.status) == (n_trials, n_trials, "finished")
+    assert final.current_trial is None and final.eta_s == 0.0
+    with sqlite3.connect(db) as conn:
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        assert conn.execute("SELECT COUNT(*) FROM trials").fetchone()[0] == n_trials
