@@ -1,0 +1,244 @@
+"""One self-contained HTML page describing a run: plan, outcomes, the law, figures, timing."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from flexflip_cli.analysis.band import band_fit
+from flexflip_cli.analysis.figures import write_figures
+from flexflip_cli.analysis.intervals import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, threshold_fit
+from flexflip_cli.analysis.law import LawFit, recommended_configs
+from flexflip_cli.analysis.load import counted_trials, load_trials, read_manifest
+from flexflip_cli.analysis.status import format_duration, read_status
+from flexflip_cli.errors import InputError
+
+PHASES: tuple[str, ...] = ("move", "localize", "fix", "flex", "judge", "reset")
+
+_CSS = """
+body{font-family:system-ui,sans-serif;margin:2em auto;max-width:70em;color:#222;padding:0 1em}
+h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ccc;margin-top:2em}
+table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:.2em .6em}
+th{background:#f3f3f3;text-align:left}td.n{text-align:right;font-variant-numeric:tabular-nums}
+img{max-width:100%;height:auto;display:block;margin:1em 0}pre{background:#f7f7f7;padding:.5em}
+.note{color:#555;font-size:.9em}
+"""
+
+
+@dataclass(frozen=True)
+class _Fits:
+    threshold: LawFit | None
+    band: LawFit | None
+    threshold_error: str
+    band_error: str
+
+
+def _fit_both(df: pd.DataFrame, threshold: float, x_fraction: float, n_boot: int,
+              seed: int) -> _Fits:
+    """Both fits; a method that cannot fit this run is reported, not raised."""
+    thr = band = None
+    thr_err = band_err = ""
+    try:
+        thr = threshold_fit(df, threshold, x_fraction, n_boot=n_boot, seed=seed)
+    except InputError as exc:
+        thr_err = str(exc)
+    try:
+        band = band_fit(df, threshold, x_fraction, n_draws=n_boot, seed=seed).law
+    except InputError as exc:
+        band_err = str(exc)
+    return _Fits(thr, band, thr_err, band_err)
+
+
+def _e(value: object) -> str:
+    return html.escape(str(value))
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    head = "".join(f"<th>{_e(h)}</th>" for h in header)
+    body = "".join(
+        "<tr>" + "".join(
+            f'<td class="n">{_e(c)}</td>' if isinstance(c, (int, float, np.number))
+            else f"<td>{_e(c)}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _fmt(value: float, digits: int = 3) -> str:
+    return f"{value:.{digits}f}" if math.isfinite(value) else "–"
+
+
+def _ci(pair: tuple[float, float], digits: int = 3) -> str:
+    return f"[{_fmt(pair[0], digits)}, {_fmt(pair[1], digits)}]"
+
+
+def _manifest_section(manifest: dict[str, object]) -> str:
+    if not manifest:
+        return "<p>No manifest.json in this run.</p>"
+    keys = ("label", "created_at", "flexflip_version", "host", "command", "seed", "order",
+            "n_trials", "dry_run", "format")
+    rows = [(k, json.dumps(manifest[k]) if not isinstance(manifest[k], str) else manifest[k])
+            for k in keys if k in manifest]
+    grid = manifest.get("grid")
+    plan = ""
+    if isinstance(grid, dict):
+        axes = [(name, *(grid.get(name) or ["–"] * 3)) for name in ("x", "z", "theta")]
+        unit = {"x": "mm", "z": "mm", "theta": "deg"}
+        plan = "<h3>Plan</h3>" + _table(
+            ("axis", "start", "stop", "step"),
+            [(f"{a[0]} ({unit[a[0]]})", *a[1:4]) for a in axes])
+        plan += f"<p>repeats per configuration: {_e(grid.get('repeats', '–'))}</p>"
+    profile = manifest.get("profile")
+    profile_html = ""
+    if profile is not None:
+        profile_html = ("<details><summary>Profile as loaded</summary><pre>"
+                        f"{_e(json.dumps(profile, indent=2, sort_keys=True))}</pre></details>")
+    return _table(("key", "value"), rows) + plan + profile_html
+
+
+def _counts_section(df: pd.DataFrame) -> str:
+    outcomes = df["outcome"].fillna("(none)").value_counts()
+    out = _table(("outcome", "trials"), [(k, int(v)) for k, v in outcomes.items()])
+    if "failure_mode" in df.columns:
+        failed = df[df["outcome"] == "failure"]
+        modes = failed["failure_mode"].replace("", np.nan).fillna("(unspecified)").value_counts()
+        if len(modes):
+            out += _table(("failure mode", "failures"), [(k, int(v)) for k, v in modes.items()])
+    return out
+
+
+def _law_section(fits: _Fits) -> str:
+    rows = []
+    for name, fit, err in (("threshold (paper)", fits.threshold, fits.threshold_error),
+                           ("band (max. likelihood)", fits.band, fits.band_error)):
+        if fit is None:
+            rows.append((name, f"not fitted: {err}", "", "", "", "", ""))
+            continue
+        (llo, lhi), (hlo, hhi) = fit.x_interval_ci95_mm
+        rows.append((name, f"θ̂ = {_fmt(fit.slope_deg_per_mm)} z + {_fmt(fit.intercept_deg, 2)}",
+                     _ci(fit.slope_ci95), _ci(fit.intercept_ci95, 2), _fmt(fit.r2),
+                     f"{fit.x_interval_mm[0]:g} ≤ x ≤ {fit.x_interval_mm[1]:g} mm",
+                     f"low {_ci((llo, lhi), 0)}, high {_ci((hlo, hhi), 0)}"))
+    ref = fits.threshold or fits.band
+    lead = ""
+    if ref is not None:
+        lead = (f"<p>{ref.n_trials} counted trials over {ref.n_configs} configurations; feasible"
+                f" = success rate ≥ {ref.threshold:g}; the x interval keeps x values whose "
+                f"feasible count is ≥ {ref.x_fraction:g} × the best.</p>")
+    return lead + _table(("method", "law (deg, mm)", "slope 95 % CI", "intercept 95 % CI", "R²",
+                          "x interval", "x interval ends 95 % CI (mm)"), rows)
+
+
+def _recommend_section(df: pd.DataFrame, fits: _Fits) -> str:
+    fit = fits.threshold or fits.band
+    if fit is None:
+        return "<p>No law could be fitted, so nothing is recommended.</p>"
+    z_grid = np.unique(counted_trials(df)["z_mm"])
+    rec = recommended_configs(fit, z_grid)
+    if rec.empty:
+        return "<p>No recommended configurations.</p>"
+    rows = []
+    for r in rec.itertuples(index=False):
+        band_theta = (round(float(fits.band.theta_hat_deg(r.z_mm)), 2)
+                      if fits.band is not None else "–")
+        rows.append((float(r.x_mm), float(r.z_mm), float(r.theta_deg), band_theta,
+                     "yes" if r.theta_in_tested_range else "no (extrapolated)"))
+    return (f"<p>x in the {fit.method} interval, θ = θ̂(z) for each tested z.</p>"
+            + _table(("x (mm)", "z (mm)", f"θ̂ {fit.method} (deg)", "θ̂ band (deg)",
+                      "θ inside tested range"), rows))
+
+
+def _timing_section(df: pd.DataFrame, manifest: dict[str, object]) -> str:
+    planned = {}
+    profile = manifest.get("profile")
+    if isinstance(profile, dict) and isinstance(profile.get("timing"), dict):
+        planned = profile["timing"]
+    measured: dict[str, list[float]] = {}
+    if "phase_s" in df.columns:
+        for text in df["phase_s"].dropna():
+            try:
+                phases = json.loads(text) if isinstance(text, str) else {}
+            except json.JSONDecodeError:
+                continue
+            for name, seconds in (phases.items() if isinstance(phases, dict) else ()):
+                if isinstance(seconds, (int, float)) and math.isfinite(seconds):
+                    measured.setdefault(name, []).append(float(seconds))
+    names = [p for p in PHASES if p in measured or p in planned]
+    names += sorted(set(measured) - set(names))
+    rows = []
+    for name in names:
+        vals = np.array(measured.get(name, []))
+        rows.append((name, len(vals), _fmt(float(vals.mean()), 2) if vals.size else "–",
+                     _fmt(float(np.median(vals)), 2) if vals.size else "–",
+                     _fmt(float(np.percentile(vals, 95)), 2) if vals.size else "–",
+                     format_duration(float(vals.sum())) if vals.size else "–",
+                     planned.get(name, "–")))
+    if not rows:
+        return "<p>No per-phase timing recorded.</p>"
+    total = ""
+    if "duration_s" in df.columns and df["duration_s"].notna().any():
+        d = df["duration_s"].dropna()
+        total = (f"<p>Trial duration: mean {d.mean():.1f} s, total {format_duration(d.sum())}"
+                 f" over {len(d)} trials.</p>")
+    return total + _table(("phase", "trials", "mean (s)", "median (s)", "p95 (s)", "total",
+                           "profile (s)"), rows)
+
+
+def _figures_section(df: pd.DataFrame, fit: LawFit | None, fig_dir: Path) -> str:
+    if fit is None:
+        return "<p>No figures: no law could be fitted.</p>"
+    captions = {
+        "fig5_feasible_3d": "Feasible configurations (rate ≥ threshold) with the fitted law plane"
+                            " (cf. the paper's Fig. 5).",
+        "rate_per_x": "Success rate over (z, θ) at each x, with the law drawn.",
+        "feasible_per_x": "Feasible configurations per x and the chosen x interval.",
+    }
+    out = []
+    for path in write_figures(df, fit, fig_dir):
+        if path.suffix != ".png":
+            continue
+        data = base64.b64encode(path.read_bytes()).decode("ascii")
+        caption = captions.get(path.stem, path.stem)
+        out.append(f'<figure><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
+                   f"<figcaption>{_e(caption)}</figcaption></figure>")
+    return "".join(out)
+
+
+def write_report(run_dir: Path | str, out_dir: Path | str, *,
+                 threshold: float = DEFAULT_THRESHOLD, x_fraction: float = DEFAULT_X_FRACTION,
+                 n_boot: int = 1000, seed: int = 0) -> Path:
+    """Write out_dir/report.html (and the figures it embeds under out_dir/figures); its path."""
+    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    df = load_trials(run_dir)
+    manifest = read_manifest(run_dir) if run_dir.is_dir() else {}
+    status_html = ""
+    if run_dir.is_dir():
+        st = read_status(run_dir)
+        status_html = (f"<p>Status <b>{_e(st.status)}</b>: {st.done}/{st.planned} trials done, "
+                       f"{st.faults} faults retried, rig time {_e(format_duration(st.rig_time_s))}"
+                       f", updated {_e(st.updated_at)}.</p>")
+    fits = _fit_both(df, threshold, x_fraction, n_boot, seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    title = str(manifest.get("label") or run_dir.name)
+    sections = [
+        ("Run", status_html + _manifest_section(manifest)),
+        ("Outcomes", _counts_section(df)),
+        ("Law", _law_section(fits)),
+        ("Recommended configurations", _recommend_section(df, fits)),
+        ("Figures", _figures_section(df, fits.threshold or fits.band, out_dir / "figures")),
+        ("Timing per phase", _timing_section(df, manifest)),
+    ]
+    body = "".join(f"<h2>{_e(name)}</h2>{content}" for name, content in sections)
+    page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>flexflip report: {_e(title)}</title><style>{_CSS}</style></head>"
+            f"<body><h1>flexflip report: {_e(title)}</h1>"
+            f'<p class="note">{_e(run_dir)}</p>{body}</body></html>\n')
+    path = out_dir / "report.html"
+    path.write_text(page, encoding="utf-8")
+    return path
