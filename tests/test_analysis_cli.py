@@ -1,0 +1,83 @@
+import json
+from pathlib import Path
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from flexflip_cli import cli_analysis
+from tests.synthetic import PlantedBand, make_band_trials, write_run
+
+app = typer.Typer()
+for command in (cli_analysis.fit, cli_analysis.report, cli_analysis.table, cli_analysis.status):
+    app.command()(command)
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_run(tmp_path_factory.mktemp("cli") / "run", make_band_trials(2))
+
+
+def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
+    docs = {}
+    for method in ("threshold", "band"):
+        res = runner.invoke(app, ["fit", str(run_dir), "--method", method, "--json",
+                                  "--n-boot", "100", "--plot", str(tmp_path / method)])
+        assert res.exit_code == 0, res.output
+        docs[method] = json.loads(res.stdout)
+        assert len(list((tmp_path / method).glob("*.png"))) == 3
+    assert set(docs["threshold"]) == set(docs["band"])
+    assert set(docs["threshold"]["law"]) == set(docs["band"]["law"])
+    assert docs["band"]["law"]["slope_ci95"][0] < -0.9 < docs["band"]["law"]["slope_ci95"][1]
+
+
+@pytest.mark.parametrize("args", [
+    ["fit", "/nonexistent/run"], ["fit", "{run}", "--method", "magic"],
+    ["fit", "{run}", "--threshold", "2"], ["report", "/nonexistent", "--out", "{tmp}/o"],
+    ["table", "/nonexistent.csv"], ["status", "{tmp}"],
+])
+def test_bad_input_is_one_line_exit_2_nothing_written(args: list[str], run_dir: Path,
+                                                      tmp_path: Path) -> None:
+    args = [a.format(run=run_dir, tmp=tmp_path) for a in args]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("flexflip: error: ")
+    assert "Traceback" not in res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_report_command(run_dir: Path, tmp_path: Path) -> None:
+    res = runner.invoke(app, ["report", str(run_dir), "--out", str(tmp_path / "rep"),
+                              "--n-boot", "50"])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "rep" / "report.html").stat().st_size > 10000
+
+
+def test_table_command_uses_labels(tmp_path: Path) -> None:
+    runs = []
+    for i, label in enumerate(("Writing Paper (70 gsm)", "Kraft Paper (160 gsm)")):
+        df = make_band_trials(i, PlantedBand(x_mm=(60.0,), z_mm=(122.0,), theta_deg=(10.0,),
+                                             repeats=65))
+        runs.append(str(write_run(tmp_path / f"v{i}", df, label=label)))
+    csv = tmp_path / "extra.csv"
+    make_band_trials(9, PlantedBand(x_mm=(60.0,), z_mm=(122.0,), theta_deg=(10.0,),
+                                    repeats=20)).to_csv(csv, index=False)
+    res = runner.invoke(app, ["table", *runs, str(csv)])
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.splitlines()
+    assert lines[0].startswith("Type of paper") and len(lines) == 5
+    assert lines[2].startswith("Writing Paper (70 gsm)") and "/65" in lines[2]
+    assert lines[4].startswith("extra") and "/20" in lines[4]
+    res = runner.invoke(app, ["table", "--json", *runs])
+    assert [r["trials"] for r in json.loads(res.stdout)] == [65, 65]
+
+
+def test_status_command_and_watch(tmp_path: Path) -> None:
+    run = write_run(tmp_path / "live", make_band_trials(0).head(50), done=20, status="running")
+    res = runner.invoke(app, ["status", str(run)])
+    assert res.exit_code == 0 and "20/50 trials (40.0 %)" in res.stdout
+    res = runner.invoke(app, ["status", str(run), "--watch", "--interval-s", "0.01",
+                              "--max-updates", "3"])
+    assert res.exit_code == 0 and res.stdout.count("20/50 trials") == 3
