@@ -5,12 +5,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")  # analysis runs headless; never pick an interactive backend
-
 import numpy as np
 import pandas as pd
+# Figures are built on matplotlib.figure.Figure, never pyplot: saving then renders with Agg
+# (PNG) or the SVG backend, needs no display and leaves the process's backend untouched.
 from matplotlib.figure import Figure
 
 from flexflip_cli.analysis.intervals import config_rates
