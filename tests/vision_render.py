@@ -115,3 +115,15 @@ def render_tag(tag_id: int, size_mm: float, cam_tag: Pose, camera: tuple = C525_
     fx, fy, cx, cy, width, height = camera
     return render(tag_texture(tag_id, size_mm), cam_tag, fx=fx, fy=fy, cx=cx, cy=cy,
                   width=width, height=height, **kwargs)
+
+
+def cam_tag_in_scene(base_tcp: Pose, hand_eye: Pose, base_tag: Pose) -> Pose:
+    """T_cam_tag for a camera at T_base_tcp · T_tcp_cam looking at a tag at T_base_tag (mm)."""
+    return (base_tcp @ hand_eye).inverse() @ base_tag
+
+
+def pose_error(measured: Pose, truth: Pose) -> tuple[float, float]:
+    """(translation error in mm, rotation error in degrees) between two poses."""
+    delta = measured.rotation.inv() * truth.rotation
+    return (float(np.linalg.norm(np.subtract(measured.t_mm, truth.t_mm))),
+            float(np.degrees(delta.magnitude())))

@@ -1,0 +1,161 @@
+"""Cameras: the palm webcam through OpenCV, and a mock that replays or renders frames.
+
+Both implement `backends.base.Camera`: `grab()` returns one undistorted frame (uint8, H×W or
+H×W×3 BGR) or raises a recoverable `HardwareError`, so a dropped frame becomes a trial fault.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Collection, Sequence
+from typing import Any
+
+import numpy as np
+
+from flexflip_cli.errors import HardwareError
+from flexflip_cli.vision.config import CameraConfig
+
+
+class Undistorter:
+    """Removes lens distortion, keeping the camera matrix K (so detection can use it as is)."""
+
+    def __init__(self, config: CameraConfig) -> None:
+        self.config = config
+        self._maps: tuple[Any, Any] | None = None
+        if config.distorted:
+            import cv2
+
+            self._cv2 = cv2
+            k = config.matrix()
+            self._maps = cv2.initUndistortRectifyMap(
+                k, np.asarray(config.dist), None, k, (config.width, config.height), cv2.CV_16SC2
+            )
+
+    def size_problem(self, frame: np.ndarray) -> str | None:
+        """Why `frame` cannot be used with these intrinsics, or None."""
+        h, w = frame.shape[:2]
+        if (w, h) != (self.config.width, self.config.height):
+            return f"the frame is {w}×{h} px, the camera's intrinsics are for {self.config.width}×{self.config.height}"
+        return None
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray:
+        """The undistorted frame; ValueError if its size does not match the intrinsics."""
+        problem = self.size_problem(frame)
+        if problem:
+            raise ValueError(problem)
+        if self._maps is None:
+            return frame
+        return self._cv2.remap(frame, self._maps[0], self._maps[1], self._cv2.INTER_LINEAR)
+
+
+def undistort(frame: np.ndarray, config: CameraConfig) -> np.ndarray:
+    """One frame undistorted with `config`'s intrinsics (a no-op without distortion)."""
+    return Undistorter(config)(frame)
+
+
+class OpenCvCamera:
+    """A camera opened through cv2.VideoCapture: a device index, a device path or a video file."""
+
+    def __init__(self, config: CameraConfig) -> None:
+        import cv2
+
+        self._cv2 = cv2
+        self.config = config
+        self._undistort = Undistorter(config)
+        self._name = f"camera {config.device!r}"
+        timeout_ms = int(config.timeout_s * 1000)
+        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, timeout_ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, timeout_ms]
+        # OpenCV logs its own warnings when a device is missing; the HardwareError says it once.
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        try:
+            cap = cv2.VideoCapture(config.device, cv2.CAP_ANY, params)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
+        if not cap.isOpened():
+            raise HardwareError(f"{self._name}: could not be opened (is it connected, and not in use?)")
+        self._cap = cap
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, config.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, config.height)
+        # A one-frame driver queue keeps frames fresh; not every backend honours it.
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        try:
+            first = self._read()
+        except HardwareError:
+            self.close()
+            raise
+        problem = self._undistort.size_problem(first)
+        if problem:
+            self.close()
+            raise HardwareError(f"{self._name}: {problem}")
+
+    def _read(self) -> np.ndarray:
+        t0 = time.monotonic()
+        ok, frame = self._cap.read()
+        if not ok or frame is None:
+            raise HardwareError(f"{self._name}: dropped a frame (none within {self.config.timeout_s:g} s)")
+        if time.monotonic() - t0 > self.config.timeout_s:
+            raise HardwareError(f"{self._name}: a frame took longer than {self.config.timeout_s:g} s")
+        return frame
+
+    def grab(self) -> np.ndarray:
+        """A fresh undistorted frame (uint8 BGR): the queued stale ones are discarded first."""
+        for _ in range(self.config.drop_frames):
+            self._cap.grab()
+        frame = self._read()
+        try:
+            return self._undistort(frame)
+        except ValueError as exc:
+            raise HardwareError(f"{self._name}: {exc}") from None
+
+    def close(self) -> None:
+        self._cap.release()
+
+
+class MockCamera:
+    """Replays `frames` in turn (cycling) or calls `renderer()` per grab; records every call.
+
+    Faults: each grab is dropped with probability `drop_rate` (seeded), and the grabs whose
+    0-based index is in `drop_at` are always dropped; a dropped frame is a recoverable
+    `HardwareError`, as on the real camera.
+    """
+
+    def __init__(self, frames: Sequence[np.ndarray] | None = None,
+                 renderer: Callable[[], np.ndarray] | None = None, *, seed: int = 0,
+                 drop_rate: float = 0.0, drop_at: Collection[int] = ()) -> None:
+        if (frames is None) == (renderer is None):
+            raise ValueError("give either frames or a renderer")
+        if frames is not None and len(frames) == 0:
+            raise ValueError("frames is empty")
+        if not 0.0 <= drop_rate <= 1.0:
+            raise ValueError(f"drop_rate must be within 0..1, got {drop_rate}")
+        self._frames = list(frames) if frames is not None else None
+        self._renderer = renderer
+        self._rng = np.random.default_rng(seed)
+        self.drop_rate = drop_rate
+        self.drop_at = frozenset(drop_at)
+        self.calls: list[str] = []
+        self.n_grabs = 0
+        self.n_dropped = 0
+        self.closed = False
+
+    def grab(self) -> np.ndarray:
+        """The next frame, or a recoverable HardwareError for a dropped one."""
+        self.calls.append("grab")
+        if self.closed:
+            raise HardwareError("mock camera: grab after close")
+        index = self.n_grabs
+        self.n_grabs += 1
+        # Draw every time so that the fault sequence does not depend on drop_at.
+        dropped = self._rng.random() < self.drop_rate or index in self.drop_at
+        if dropped:
+            self.n_dropped += 1
+            raise HardwareError(f"mock camera: dropped frame {index}")
+        if self._frames is not None:
+            return self._frames[index % len(self._frames)]
+        assert self._renderer is not None
+        return self._renderer()
+
+    def close(self) -> None:
+        self.calls.append("close")
+        self.closed = True
