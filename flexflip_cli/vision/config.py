@@ -9,7 +9,9 @@ rotation vector whose length is the angle in degrees.
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -211,3 +213,19 @@ class TagConfig:
     def cells(self) -> int:
         """Cells across the black square (data bits plus the black border)."""
         return TAG_FAMILIES[self.family][0]
+
+
+def load_vision_tables(path: Path) -> tuple[CameraConfig, TagConfig]:
+    """The `[camera]` and `[tag]` tables of a profile file, validated; ProfileError if not."""
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ProfileError(f"profile not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProfileError(f"cannot read profile {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"{path}: malformed TOML: {exc}") from None
+    for name in ("camera", "tag"):
+        if name not in raw:
+            raise ProfileError(f"{name}: missing (the profile has no [{name}] table)")
+    return CameraConfig.from_mapping(raw["camera"], "camera"), TagConfig.from_mapping(raw["tag"], "tag")

@@ -18,12 +18,13 @@ from __future__ import annotations
 import math
 from collections.abc import Collection
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from flexflip_cli.backends.base import StripFix
-from flexflip_cli.errors import LocalizationError
+from flexflip_cli.errors import InputError, LocalizationError
 from flexflip_cli.geometry import Pose
 from flexflip_cli.vision.config import CameraConfig, TagConfig
 
@@ -215,6 +216,29 @@ def detect_tag_pose(gray: np.ndarray, tag: TagConfig, camera: CameraConfig, *,
         pose_error=error,
         corners_px=tuple((float(u), float(v)) for u, v in corners),
     )
+
+
+def locate_in_image(path: Path, tag: TagConfig, camera: CameraConfig) -> TagPose:
+    """The tag's pose in one raw image file, undistorted with `camera`'s intrinsics first.
+
+    InputError for a missing, unreadable or wrongly sized image; LocalizationError if the tag
+    is not in it.
+    """
+    import cv2
+
+    from flexflip_cli.vision.camera import Undistorter
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"image not found: {path}")
+    frame = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if frame is None:
+        raise InputError(f"cannot read {path} as an image")
+    undistorter = Undistorter(camera)
+    problem = undistorter.size_problem(frame)
+    if problem:
+        raise InputError(f"{path}: {problem}")
+    return detect_tag_pose(undistorter(frame), tag, camera)
 
 
 def tilt_deg(base_strip: Pose) -> float:
