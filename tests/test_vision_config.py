@@ -99,3 +99,17 @@ def test_pose_tables_round_trip_their_rotation_in_degrees(rotvec_deg, t_mm):
                                   "hand_eye": {}})
     np.testing.assert_allclose(np.degrees(tag.tag_to_tip.rotvec), rotvec_deg, atol=1e-9)
     np.testing.assert_allclose(tag.tag_to_tip.t_mm, t_mm)
+
+
+def test_vision_modules_import_no_hardware_library():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import flexflip_cli.vision.config, flexflip_cli.vision.camera, flexflip_cli.vision.localize\n"
+        "import flexflip_cli.vision.tagprint, flexflip_cli.vision.judge, flexflip_cli.cli_vision\n"
+        "print(sorted(m for m in ('cv2', 'pupil_apriltags', 'PIL') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
