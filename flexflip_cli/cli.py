@@ -200,22 +200,7 @@ def _ask_to_continue(reason: str) -> bool:
     return typer.confirm("Rig is safe. Fix the cause, then continue?", default=False, err=True)
 
 
-# --- fit, export --------------------------------------------------------------------------
-
-
-@app.command()
-@reports_errors
-def fit(
-    path: Path = typer.Argument(..., help="A run directory or a CSV with x_mm, z_mm, theta_deg, success."),
-    threshold: float = typer.Option(0.6, "--threshold", help="Feasible when the success rate is at least this."),
-    x_fraction: float = typer.Option(0.7, "--x-fraction", help="x interval: counts at least this fraction of the best."),
-    json_out: bool = typer.Option(False, "--json", help="Print JSON with the pinned keys."),
-) -> None:
-    """Fit the affine z–θ law and the x interval (the paper's threshold method)."""
-    from flexflip_cli.fit import fit_law, format_fit, load_trials
-
-    result = fit_law(load_trials(path), threshold=threshold, x_fraction=x_fraction)
-    typer.echo(json.dumps(result.to_json(), indent=2) if json_out else format_fit(result))
+# --- export, and the commands of the analysis, vision and hardware modules ---------------
 
 
 @app.command()
@@ -232,6 +217,20 @@ def export(
         raise InputError("give --csv PATH and/or --parquet PATH")
     for written in export_run(run, csv=csv, parquet=parquet):
         typer.echo(str(written))
+
+
+def _register() -> None:
+    from flexflip_cli import cli_analysis, cli_vision
+
+    app.command("fit")(cli_analysis.fit)
+    app.command("report")(cli_analysis.report)
+    app.command("table")(cli_analysis.table)
+    app.command("status")(cli_analysis.status)
+    app.command("tag")(cli_vision.tag_command)
+    app.command("locate")(cli_vision.locate_command)
+
+
+_register()
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -12,7 +12,7 @@ import typer
 from flexflip_cli.analysis.figures import write_figures
 from flexflip_cli.analysis.intervals import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.load import load_trials, read_manifest
-from flexflip_cli.analysis.methods import fit_law
+from flexflip_cli.analysis.methods import fit_law, format_fit
 from flexflip_cli.analysis.report import write_report
 from flexflip_cli.analysis.status import format_status, read_status
 from flexflip_cli.analysis.table import format_table, table_records, table_rows
@@ -45,17 +45,7 @@ def fit(
         paths = write_figures(df, law, plot) if plot is not None else []
     except FlexflipError as exc:
         raise _fail(exc) from None
-    if as_json:
-        typer.echo(json.dumps(law.to_json(), indent=2))
-    else:
-        lo, hi = law.slope_ci95
-        blo, bhi = law.intercept_ci95
-        typer.echo(f"{law.method}: θ̂ = {law.slope_deg_per_mm:.3f} z + {law.intercept_deg:.2f}"
-                   f"   slope 95 % CI [{lo:.3f}, {hi:.3f}]   intercept 95 % CI "
-                   f"[{blo:.2f}, {bhi:.2f}]   R² {law.r2:.3f}")
-        typer.echo(f"x interval {law.x_interval_mm[0]:g}–{law.x_interval_mm[1]:g} mm; "
-                   f"{law.n_feasible} feasible of {law.n_configs} configurations, "
-                   f"{law.n_trials} trials")
+    typer.echo(json.dumps(law.to_json(), indent=2) if as_json else format_fit(law))
     for path in paths:
         typer.echo(f"wrote {path}", err=as_json)
 

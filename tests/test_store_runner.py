@@ -5,7 +5,7 @@ import pytest
 
 from flexflip_cli import sweeps
 from flexflip_cli.errors import HardwareError, Interrupted, StoreError
-from flexflip_cli.fit import fit_law
+from flexflip_cli.analysis.methods import fit_law
 from flexflip_cli.grid import plan_order
 from flexflip_cli.profile import load_profile
 from flexflip_cli.runner import StopControl, build_mock_rig
@@ -107,9 +107,9 @@ def test_faults_are_recorded_retried_and_never_failures(tmp_path):
     clean = read_trials(tmp_path / "clean")
     judged = df[df.outcome != "fault"]
     assert (judged.outcome.values == clean.set_index("trial_index").loc[judged.trial_index].outcome.values).all()
-    a = fit_law(judged)
-    b = fit_law(clean[clean.trial_index.isin(judged.trial_index)])
-    assert a.law == b.law and a.x_interval_mm == b.x_interval_mm
+    a = fit_law(df, n_boot=100)  # fault rows included: the fit must ignore them
+    b = fit_law(clean[clean.trial_index.isin(judged.trial_index)], n_boot=100)
+    assert a == b
 
 
 def test_consecutive_faults_abort_with_the_rig_safe_and_the_run_resumable(tmp_path):

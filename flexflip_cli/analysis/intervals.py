@@ -14,7 +14,7 @@ from flexflip_cli.analysis.law import (
 from flexflip_cli.errors import InputError
 
 DEFAULT_THRESHOLD = 0.6   # the paper's 3 of 5
-DEFAULT_X_FRACTION = 0.8  # an x stays in the interval while its feasible count ≥ 80 % of the best
+DEFAULT_X_FRACTION = 0.7  # an x stays in the interval while its feasible count ≥ 70 % of the best
 DEFAULT_N_BOOT = 1000
 
 
