@@ -1,0 +1,165 @@
+"""Elastica closed forms against an independent shooting solution, limits, branches, laws."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq, root
+
+from flexflip_cli.mechanics.elastica import (
+    EULER_LOAD,
+    DimensionalScale,
+    ElasticaSolution,
+    is_reachable,
+    solve_grid,
+    solve_point,
+)
+
+
+def _rhs(_s: float, y: np.ndarray, fx: float, fz: float) -> list[float]:
+    x, z, phi, kappa, _u = y
+    return [np.cos(phi), np.sin(phi), kappa, fx * np.sin(phi) - fz * np.cos(phi), 0.5 * kappa * kappa]
+
+
+def _shoot(start: tuple[float, float], length: float, kappa0: float, fx: float, fz: float) -> np.ndarray:
+    sol = solve_ivp(_rhs, (0.0, length), [start[0], 0.0, 0.0, kappa0, 0.0], args=(fx, fz),
+                    method="DOP853", rtol=1e-13, atol=1e-14)
+    return sol.y[:, -1]
+
+
+def _reference(sol: ElasticaSolution) -> tuple[float, float, float, float]:
+    """Energy, fx, fz, tip angle by shooting R_f φ'' = fx sin φ − fz cos φ from a perturbed guess."""
+    a = sol.lift_off
+    x, z = sol.shape(400)
+    kappa0 = float(np.gradient(np.arctan2(np.gradient(z), np.gradient(x)), 1.0 / 399)[0])
+    if sol.branch == "c_on_table":
+        def resid(v: np.ndarray) -> list[float]:
+            end = _shoot((v[0], 0.0), 1.0 - v[0], 0.0, v[1], v[2])
+            return [end[0] - sol.x, end[1] - sol.z, end[3]]
+        guess = np.array([a * 1.01, sol.fx * 1.01, sol.fz * 0.99])
+        v = root(resid, guess, method="hybr", options={"xtol": 1e-14}).x
+        end = _shoot((v[0], 0.0), 1.0 - v[0], 0.0, v[1], v[2])
+        return end[4], v[1], v[2], np.degrees(end[2])
+
+    def resid(v: np.ndarray) -> list[float]:
+        end = _shoot((0.0, 0.0), 1.0, v[0], v[1], v[2])
+        return [end[0] - sol.x, end[1] - sol.z, end[3]]
+    guess = np.array([kappa0 * 1.01, sol.fx * 1.01, sol.fz * 0.99])
+    v = root(resid, guess, method="hybr", options={"xtol": 1e-14}).x
+    assert np.max(np.abs(resid(v))) < 1e-10
+    end = _shoot((0.0, 0.0), 1.0, v[0], v[1], v[2])
+    return end[4], v[1], v[2], np.degrees(end[2])
+
+
+@pytest.mark.parametrize(
+    ("x", "z", "branch"),
+    [(0.9, 0.05, "s_curve"), (0.6, 0.1, "s_curve"), (0.7, 0.0, "s_curve"), (0.5, 0.4, "c_on_table"),
+     (0.3, 0.3, "c_on_table"), (0.9, 0.38, "c_free"), (0.0, 0.5, "c_free"), (-0.5, 0.3, "c_free")],
+)
+def test_closed_form_matches_shooting(x: float, z: float, branch: str) -> None:
+    sol = solve_point(x, z)
+    assert sol.branch == branch
+    energy, fx, fz, tip = _reference(sol)
+    assert sol.energy == pytest.approx(energy, rel=1e-8, abs=1e-10)
+    assert sol.fx == pytest.approx(fx, rel=1e-8, abs=1e-8)
+    assert sol.fz == pytest.approx(fz, rel=1e-8, abs=1e-8)
+    assert sol.tip_angle_deg == pytest.approx(tip, abs=1e-7)
+    assert sol.force == pytest.approx(np.hypot(fx, fz), rel=1e-8)
+
+
+def test_euler_load_is_the_clamped_pinned_root() -> None:
+    beta = brentq(lambda b: np.sin(b) - b * np.cos(b), 4.0, 4.7)
+    assert EULER_LOAD == pytest.approx(beta**2, rel=1e-12)
+    assert EULER_LOAD == pytest.approx(20.1907, abs=1e-4)
+
+
+@pytest.mark.parametrize("eps", [1e-3, 1e-5, 1e-7])
+def test_near_flat_compression_tends_to_euler_load(eps: float) -> None:
+    sol = solve_point(1.0 - eps, 0.0)
+    assert sol.branch == "s_curve"
+    # |F| = P_E (1 + O(ε)) and U = P_E ε (1 + O(ε)): the work of the Euler load.
+    assert abs(sol.force - EULER_LOAD) < 20.0 * eps
+    assert sol.energy / eps == pytest.approx(EULER_LOAD, rel=20.0 * eps)
+
+
+def test_flat_point_and_outside() -> None:
+    flat = solve_point(1.0, 0.0)
+    assert (flat.branch, flat.energy, flat.force) == ("flat", 0.0, pytest.approx(EULER_LOAD))
+    assert solve_point(0.9, 0.5).branch == "unreachable"
+    assert solve_point(0.5, -0.1).branch == "unreachable"
+    assert not is_reachable(0.9, 0.5) and is_reachable(1.0, 0.0) and is_reachable(0.2, 0.3)
+
+
+@pytest.mark.parametrize(("x", "z_edge"), [(0.3, 0.07), (0.5, 0.22), (0.7, 0.27), (0.9, 0.20)])
+def test_s_band_edge_where_design_quotes_it(x: float, z_edge: float) -> None:
+    z = np.linspace(0.0, 0.4, 401)
+    g = solve_grid(np.full_like(z, x), z)
+    first_c = z[np.argmax(g.branch != "s_curve")]
+    assert np.all(g.branch[z < first_c] == "s_curve")
+    assert g.branch[z == first_c][0] == "c_on_table"
+    assert abs(first_c - z_edge) < 0.02
+
+
+def test_fold_of_the_s_branch_near_flat() -> None:
+    eps = 1e-4
+    ratios = np.array([0.70, 0.73, 0.733, 0.736, 0.74, 0.8])
+    g = solve_grid(np.full(ratios.size, 1.0 - eps), np.sqrt(eps / ratios))
+    assert np.array_equal(np.isfinite(g.s_energy), ratios > 0.7345)
+
+
+def test_force_is_the_energy_gradient() -> None:
+    pts = [(0.8, 0.1), (0.4, 0.4), (0.2, 0.7)]
+    h = 1e-5
+    for x, z in pts:
+        sol = solve_point(x, z)
+        ex = (solve_point(x + h, z).energy - solve_point(x - h, z).energy) / (2 * h)
+        ez = (solve_point(x, z + h).energy - solve_point(x, z - h).energy) / (2 * h)
+        assert (sol.fx, sol.fz) == (pytest.approx(ex, rel=1e-5), pytest.approx(ez, rel=1e-5))
+
+
+def test_mu_min_is_tangential_over_normal() -> None:
+    sol = solve_point(0.6, 0.15)
+    phi = np.radians(sol.tip_angle_deg)
+    t = sol.fx * np.cos(phi) + sol.fz * np.sin(phi)
+    nrm = -sol.fx * np.sin(phi) + sol.fz * np.cos(phi)
+    assert sol.mu_min == pytest.approx(abs(t) / abs(nrm), rel=1e-10)
+
+
+def test_s_from_flat_follows_the_least_energy_s_in_the_band() -> None:
+    g = solve_grid(np.array([0.8, 0.5]), np.array([0.05, 0.4]))
+    assert g.branch[0] == "s_curve" and g.s_energy[0] == pytest.approx(g.energy[0])
+    # Above the band the S from flat still exists but costs more than the C on the table.
+    assert g.branch[1] == "c_on_table" and g.s_energy[1] > g.energy[1]
+    s = g.at(1).s_shape(200)
+    assert s is not None and s[1].min() >= -1e-12 and np.hypot(s[0][-1] - 0.5, s[1][-1] - 0.4) < 1e-9
+
+
+def test_grid_shape_and_dimensional_scale() -> None:
+    x, z = np.meshgrid(np.linspace(-1, 1, 5), np.linspace(0, 1, 3), indexing="ij")
+    g = solve_grid(x, z)
+    assert g.energy.shape == (5, 3) and g.branch.shape == (5, 3)
+    assert g.branch[4, 0] == "flat" and g.branch[0, 2] == "unreachable"
+    scale = DimensionalScale.from_bending_stiffness(125.0, 0.3, 50.0)
+    assert scale.rigidity_n_mm2 == pytest.approx(15.0)
+    assert scale.energy_n_mm(2.0) == pytest.approx(2.0 * 15.0 / 125.0)
+    assert scale.force_n(EULER_LOAD) == pytest.approx(EULER_LOAD * 15.0 / 125.0**2)
+    gm = scale.solve_grid_mm(np.array([100.0]), np.array([10.0]))
+    assert gm.energy[0] == pytest.approx(solve_point(0.8, 0.08).energy)
+
+
+@settings(max_examples=25, deadline=None)
+@given(r=st.floats(0.05, 0.85), a=st.floats(0.0, np.pi))
+def test_shape_laws(r: float, a: float) -> None:
+    x, z = r * np.cos(a), r * np.sin(a)
+    sol = solve_point(x, z)
+    assert sol.branch in ("s_curve", "c_on_table", "c_free")
+    assert sol.energy >= 0.0 and sol.mu_min >= 0.0 and sol.force > 0.0
+    xs, zs = sol.shape(4001)
+    assert (xs[0], zs[0]) == (pytest.approx(0.0, abs=1e-12), pytest.approx(0.0, abs=1e-12))
+    assert np.hypot(xs[-1] - x, zs[-1] - z) < 1e-9
+    assert np.sum(np.hypot(np.diff(xs), np.diff(zs))) == pytest.approx(1.0, abs=1e-4)
+    assert zs.min() >= -1e-9
+    assert sol.above_table == (sol.branch != "c_on_table")
