@@ -117,13 +117,16 @@ def curvature_from_image(image: np.ndarray, mm_per_px: float) -> float:
     if not contours:
         raise ValueError("no finger found in the image")
     pts = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(float)
-    # Kåsa fit to the whole outline gives the arc's centre; the inner and outer edges then sit at
-    # two radii around it, and the finger's centre line at their mean.
-    a = np.column_stack([2 * pts[:, 0], 2 * pts[:, 1], np.ones(len(pts))])
-    b = (pts**2).sum(axis=1)
-    cx, cy, _ = np.linalg.lstsq(a, b, rcond=None)[0]
+    # Kåsa fits: the whole outline splits into the inner and outer edge around its circle; each
+    # edge is then fitted on its own and the centre line lies at the mean of the two radii.
+    def kasa(q: np.ndarray) -> tuple[float, float, float]:
+        a = np.column_stack([2 * q[:, 0], 2 * q[:, 1], np.ones(len(q))])
+        cx, cy, c = np.linalg.lstsq(a, (q**2).sum(axis=1), rcond=None)[0]
+        return float(cx), float(cy), float(np.sqrt(c + cx * cx + cy * cy))
+
+    cx, cy, r0 = kasa(pts)
     r = np.hypot(pts[:, 0] - cx, pts[:, 1] - cy)
-    inner, outer = np.percentile(r, 5), np.percentile(r, 95)
+    inner, outer = kasa(pts[r < r0])[2], kasa(pts[r >= r0])[2]
     return 1.0 / (0.5 * (inner + outer) * mm_per_px)
 
 

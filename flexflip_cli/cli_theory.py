@@ -1,0 +1,161 @@
+"""`flexflip theory ...` and `flexflip calibrate-finger`: thin commands over flexflip_cli.mechanics.
+
+Exit codes: 0 done; 2 bad input (one line on stderr, nothing written).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+from flexflip_cli.errors import FlexflipError, InputError, ProfileError
+
+theory_app = typer.Typer(help="The paper's mechanics: elastica energy and friction maps, finger tip paths.")
+
+
+def _fail(err: FlexflipError) -> None:
+    typer.echo(f"flexflip: error: {err}", err=True)
+    raise typer.Exit(err.exit_code)
+
+
+def _check_out(path: Path) -> None:
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise InputError(f"{path}: directory does not exist")
+    if not os_access(parent):
+        raise InputError(f"{path}: not writable")
+
+
+def os_access(directory: Path) -> bool:
+    """Whether files can be created in this directory."""
+    import os
+
+    return os.access(directory, os.W_OK)
+
+
+@theory_app.command("point")
+def point(x: float = typer.Option(..., "--x", help="X / L of finger #2"),
+          z: float = typer.Option(..., "--z", help="Z / L of finger #2"),
+          as_json: bool = typer.Option(False, "--json", help="print JSON")) -> None:
+    """Least-energy admissible strip shape ending at (X, Z) (non-dimensional, L = R_f = 1)."""
+    from flexflip_cli.mechanics.elastica import is_reachable, solve_point
+
+    try:
+        if not (math.isfinite(x) and math.isfinite(z)) or not is_reachable(x, z):
+            raise InputError(f"(x, z) = ({x}, {z}) is outside the reachable region z >= 0, x² + z² < 1")
+        sol = solve_point(x, z)
+        if sol.branch == "unresolved":
+            raise InputError(f"(x, z) = ({x}, {z}): no shape resolved (taut strip beyond double precision)")
+    except FlexflipError as err:
+        _fail(err)
+    keys = ("energy", "fx", "fz", "force", "mu_min", "tip_angle_deg", "above_table", "branch")
+    row = {k: getattr(sol, k) for k in keys}
+    if as_json:
+        typer.echo(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}))
+    else:
+        for k, v in row.items():
+            typer.echo(f"{k:>14}  {v:.10g}" if isinstance(v, float) else f"{k:>14}  {v}")
+
+
+@theory_app.command("map")
+def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [-1, 1]"),
+               nz: int = typer.Option(101, "--nz", help="grid points in Z over [0, 1]"),
+               out: Path = typer.Option(..., "--out", help="CSV to write"),
+               plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 3a / 3b")) -> None:
+    """Energy and friction maps over the reachable region (the paper's Fig. 3a and 3b)."""
+    from flexflip_cli.mechanics.maps import compute_map, plot_map, write_map_csv
+
+    try:
+        if nx < 2 or nz < 2:
+            raise InputError("--nx and --nz must be >= 2")
+        _check_out(out)
+        if plot is not None:
+            _check_out(plot)
+    except FlexflipError as err:
+        _fail(err)
+    grid = compute_map(nx, nz)
+    write_map_csv(grid, out)
+    if plot is not None:
+        plot_map(grid, plot)
+    typer.echo(f"wrote {out}" + (f" and {plot}" if plot else ""))
+
+
+@theory_app.command("paths")
+def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand], [mechanics], [strip], [regulators]"),
+          plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 6"),
+          x_mm: float = typer.Option(60.0, "--x-mm", help="hand x on the law (paper: 60)")) -> None:
+    """Finger #2 tip paths for configurations on θ = −0.90 z + 120.5 (Fig. 6)."""
+    from flexflip_cli.mechanics.maps import law_paths, plot_paths
+
+    try:
+        cfg = load_mechanics_config(profile)
+        if plot is not None:
+            _check_out(plot)
+    except FlexflipError as err:
+        _fail(err)
+    result = law_paths(cfg, x_mm)
+    for cfg_row in result:
+        typer.echo(f"x={cfg_row.x_mm:.0f} z={cfg_row.z_mm:.0f} θ={cfg_row.theta_deg:.1f}  "
+                   f"table contact {cfg_row.table_mm:.1f} mm  min z {cfg_row.min_z_nominal_mm:.1f} mm")
+    if plot is not None:
+        plot_paths(cfg, result, plot)
+        typer.echo(f"wrote {plot}")
+
+
+def load_mechanics_config(profile: Path):  # -> MechanicsConfig
+    """MechanicsConfig from a TOML profile; ProfileError (exit 2) on any problem."""
+    from flexflip_cli.mechanics.simulator import MechanicsConfig
+
+    try:
+        data = tomllib.loads(profile.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise ProfileError(f"{profile}: {err}") from None
+    reg = data.get("regulators", {})
+    return MechanicsConfig.from_mapping(data.get("hand", {}), data.get("mechanics", {}), data.get("strip", {}),
+                                        reg.get("p1_mpa", 0.15), reg.get("p2_mpa", 0.3))
+
+
+def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV with p_mpa, curvature_per_mm"),
+                     images: Optional[Path] = typer.Option(None, "--images", help="directory of finger images"),
+                     pressures: Optional[str] = typer.Option(None, "--pressures", help="comma-separated MPa, one per image (sorted by name)"),
+                     mm_per_px: float = typer.Option(1.0, "--mm-per-px", help="image scale"),
+                     out: Optional[Path] = typer.Option(None, "--out", help="write k_per_mpa and r2 as JSON")) -> None:
+    """Fit finger curvature against pressure (Fig. 4): prints k_per_mpa and R²."""
+    from flexflip_cli.mechanics.finger import curvature_from_image, fit_curvature, read_curvature_csv
+
+    try:
+        if (csv is None) == (images is None):
+            raise InputError("give exactly one of --csv or --images")
+        if out is not None:
+            _check_out(out)
+        if csv is not None:
+            try:
+                p, k = read_curvature_csv(csv)
+            except (OSError, ValueError) as err:
+                raise InputError(str(err)) from None
+        else:
+            files = sorted(f for f in images.iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp")) if images.is_dir() else []
+            try:
+                p = np.array([float(v) for v in (pressures or "").split(",") if v.strip()])
+            except ValueError:
+                raise InputError("--pressures: comma-separated numbers") from None
+            if not files or len(files) != p.size:
+                raise InputError(f"--images: {len(files)} image(s) for {p.size} pressure(s)")
+            import cv2
+
+            k = np.array([curvature_from_image(cv2.imread(str(f)), mm_per_px) for f in files])
+        try:
+            fit = fit_curvature(p, k)
+        except ValueError as err:
+            raise InputError(str(err)) from None
+    except FlexflipError as err:
+        _fail(err)
+    typer.echo(f"k_per_mpa = {fit.k_per_mpa:.6g} 1/(mm·MPa)   R² = {fit.r2:.5f}   n = {fit.n}")
+    if out is not None:
+        out.write_text(json.dumps({"k_per_mpa": fit.k_per_mpa, "r2": fit.r2, "n": fit.n}) + "\n")

@@ -1,0 +1,134 @@
+"""theory point / map / paths and calibrate-finger through a typer app, plus finger and simulator laws."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from flexflip_cli.cli_theory import calibrate_finger, theory_app
+from flexflip_cli.errors import ProfileError
+from flexflip_cli.mechanics.elastica import solve_point
+from flexflip_cli.mechanics.finger import FingerGeometry, curvature_from_image, fit_curvature
+from flexflip_cli.mechanics.simulator import MechanicsConfig, MechanicsOutcome
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "flexflip_cli" / "mechanics" / "example_profile_tables.toml"
+
+
+def _app() -> typer.Typer:
+    app = typer.Typer()
+    app.add_typer(theory_app, name="theory")
+    app.command("calibrate-finger")(calibrate_finger)
+    return app
+
+
+def test_point_json_keys_and_values() -> None:
+    r = CliRunner().invoke(_app(), ["theory", "point", "--x", "0.5", "--z", "0.3", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert list(d) == ["energy", "fx", "fz", "force", "mu_min", "tip_angle_deg", "above_table", "branch"]
+    sol = solve_point(0.5, 0.3)
+    assert d["energy"] == pytest.approx(sol.energy) and d["branch"] == "c_on_table" and d["above_table"] is False
+
+
+@pytest.mark.parametrize("args", [["--x", "0.9", "--z", "0.6"], ["--x", "0.5", "--z", "-0.1"], ["--x", "nan", "--z", "0"]])
+def test_point_outside_is_exit_2(args: list[str]) -> None:
+    r = CliRunner().invoke(_app(), ["theory", "point", *args])
+    assert r.exit_code == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith("flexflip: error:")
+
+
+def test_map_writes_csv_and_plot(tmp_path: Path) -> None:
+    out, png = tmp_path / "m.csv", tmp_path / "m.png"
+    r = CliRunner().invoke(_app(), ["theory", "map", "--nx", "21", "--nz", "11", "--out", str(out), "--plot", str(png)])
+    assert r.exit_code == 0, r.output
+    import pandas as pd
+
+    df = pd.read_csv(out)
+    assert len(df) == 21 * 11 and {"energy", "mu_min", "branch"} <= set(df.columns)
+    assert png.stat().st_size > 1000
+
+
+def test_map_bad_input_writes_nothing(tmp_path: Path) -> None:
+    r = CliRunner().invoke(_app(), ["theory", "map", "--nx", "1", "--out", str(tmp_path / "m.csv")])
+    assert r.exit_code == 2 and not (tmp_path / "m.csv").exists()
+    r = CliRunner().invoke(_app(), ["theory", "map", "--out", str(tmp_path / "no" / "m.csv")])
+    assert r.exit_code == 2
+
+
+def test_paths_on_example_profile(tmp_path: Path) -> None:
+    png = tmp_path / "p.png"
+    r = CliRunner().invoke(_app(), ["theory", "paths", "--profile", str(EXAMPLE), "--plot", str(png)])
+    assert r.exit_code == 0, r.output
+    assert r.stdout.count("x=60") == 5 and png.exists()
+
+
+def test_calibrate_finger_csv(tmp_path: Path) -> None:
+    csv = tmp_path / "c.csv"
+    p = np.linspace(0.05, 0.3, 6)
+    csv.write_text("p_mpa,curvature_per_mm\n" + "".join(f"{a},{0.1 * a + 1e-4 * (-1) ** i}\n" for i, a in enumerate(p)))
+    out = tmp_path / "k.json"
+    r = CliRunner().invoke(_app(), ["calibrate-finger", "--csv", str(csv), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    d = json.loads(out.read_text())
+    assert d["k_per_mpa"] == pytest.approx(0.1, rel=1e-2) and d["r2"] > 0.99
+    assert CliRunner().invoke(_app(), ["calibrate-finger"]).exit_code == 2
+
+
+def test_fit_curvature_recovers_slope() -> None:
+    fit = fit_curvature(np.array([0.1, 0.2, 0.3]), np.array([0.012, 0.024, 0.036]))
+    assert fit.k_per_mpa == pytest.approx(0.12) and fit.r2 == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("radius_px", [60.0, 120.0])
+def test_curvature_from_rendered_arc(radius_px: float) -> None:
+    cv2 = pytest.importorskip("cv2")
+    img = np.full((400, 400), 255, np.uint8)
+    cv2.ellipse(img, (200, 300), (int(radius_px), int(radius_px)), 0, 200, 340, 0, thickness=14)
+    k = curvature_from_image(img, mm_per_px=0.5)
+    assert k == pytest.approx(1.0 / (radius_px * 0.5), rel=0.03)
+
+
+def test_finger_tip_curls_towards_palm() -> None:
+    g = FingerGeometry(100.0, 38.0, 41.5, 90.0, 0.117)
+    x0, z0, a0 = g.tip_in_hand(2, 0.0)
+    x1, z1, a1 = g.tip_in_hand(2, 0.3)
+    assert x0 == pytest.approx(-38.0 - 100.0 / np.sqrt(2)) and a1 > a0 and x1 > x0 and z1 > z0
+    xm, zm, _ = g.tip_in_hand(1, 0.0)
+    assert (xm, zm) == (pytest.approx(-x0), pytest.approx(z0))
+
+
+def _config(**mech: float) -> MechanicsConfig:
+    import tomllib
+
+    d = tomllib.loads(EXAMPLE.read_text())
+    d["mechanics"].update(mech)
+    return MechanicsConfig.from_mapping(d["hand"], d["mechanics"], d["strip"], d["regulators"]["p1_mpa"], d["regulators"]["p2_mpa"])
+
+
+def test_config_validation_names_the_key() -> None:
+    with pytest.raises(ProfileError, match="mechanics.compliance_mm: must be > 0"):
+        _config(compliance_mm=0.0)
+    with pytest.raises(ProfileError, match="regulators.p2_mpa"):
+        import tomllib
+
+        d = tomllib.loads(EXAMPLE.read_text())
+        MechanicsConfig.from_mapping(d["hand"], d["mechanics"], d["strip"], 0.15, -1.0)
+
+
+def test_outcomes_cover_the_failure_modes_and_rise_with_stiffness() -> None:
+    model = MechanicsOutcome(_config(position_noise_mm=0.0, angle_noise_deg=0.0, pressure_noise_mpa=0.0))
+    rng = np.random.default_rng(0)
+    assert model.decide(60, 150, 0, rng).failure_mode == "no_contact"
+    assert model.decide(60, 110, 6, rng).failure_mode == "stuck_on_table"
+    assert any(model.decide(90, z, 9, rng).failure_mode == "tip_not_pocketed" for z in range(112, 130))
+    rates = []
+    base = _config()
+    for gsm in (70, 200):
+        m = MechanicsOutcome(base.with_paper(gsm))
+        rng = np.random.default_rng(1)
+        rates.append(np.mean([m.decide(60, 128, 5.3, rng).outcome == "success" for _ in range(65)]))
+    assert rates[1] > rates[0]
