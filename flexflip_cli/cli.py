@@ -153,6 +153,7 @@ def sweep(
     seed: int = SeedOpt,
     dry_run: bool = typer.Option(False, "--dry-run", help="Mock every device but keep the profile's geometry and limits."),
     label: str = typer.Option("", "--label", help="A label stored with the run."),
+    outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Mock rig only: surrogate | mechanics."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Run a sweep (or resume one), journalling every trial."""
@@ -161,12 +162,12 @@ def sweep(
     if resume is not None:
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
                                 ("--repeats", repeats), ("--grid", grid)) if v is not None]  # fmt: skip
-        if given or dry_run:
+        if given or dry_run or outcome_model:
             raise InputError(f"--resume takes the grid, order and profile from the run; drop {', '.join(given) or '--dry-run'}")
         store, prof = sweeps.open_run(resume)
     else:
         spec = _grid(grid, x, z, theta, repeats)
-        prof = sweeps.prepare_profile(profile, dry_run)
+        prof = sweeps.prepare_profile(profile, dry_run, outcome_model)
         out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{prof.name}"
         store = sweeps.create_run(out, prof, spec, order, seed, label=label, command="sweep")
         typer.echo(f"run        {store.path}", err=True)
@@ -200,6 +201,63 @@ def _ask_to_continue(reason: str) -> bool:
     return typer.confirm("Rig is safe. Fix the cause, then continue?", default=False, err=True)
 
 
+@app.command()
+@reports_errors
+def trials(
+    at: str = typer.Option(..., "--at", help="One configuration X,Z,THETA (mm, mm, deg)."),
+    repeats: int = typer.Option(65, "--repeats", help="Trials at that configuration (the paper's Table II: 65)."),
+    label: str = typer.Option(..., "--label", help='What was tested, e.g. "Printing paper (80 gsm)".'),
+    profile: Optional[Path] = ProfileOpt,
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="New run directory."),
+    seed: int = SeedOpt,
+    gsm: Optional[float] = typer.Option(None, "--gsm", help="Mock rig: the paper's grammage (strip.gsm), for the mechanics model."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Mock every device but keep the profile's limits."),
+    outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Mock rig only: surrogate | mechanics."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+) -> None:
+    """Validation trials: one configuration repeated, as a run of its own (the paper's Table II)."""
+    from dataclasses import replace
+
+    from flexflip_cli import sweeps
+    from flexflip_cli.grid import AxisRange, GridSpec
+
+    parts = at.split(",")
+    try:
+        x_mm, z_mm, theta_deg = (float(p) for p in parts)
+    except ValueError:
+        raise InputError(f"--at: expected X,Z,THETA, got {at!r}") from None
+    if repeats < 1:
+        raise InputError(f"--repeats must be >= 1, got {repeats}")
+    prof = sweeps.prepare_profile(profile, dry_run, outcome_model)
+    if gsm is not None:
+        if gsm <= 0:
+            raise InputError(f"--gsm must be > 0, got {gsm:g}")
+        prof = replace(prof, data={**prof.data, "strip": {**prof.section("strip"), "gsm": gsm}})
+    spec = GridSpec(AxisRange.checked(x_mm, x_mm, 1, "x"), AxisRange.checked(z_mm, z_mm, 1, "z"),
+                    AxisRange.checked(theta_deg, theta_deg, 1, "theta"), repeats)  # fmt: skip
+    out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-trials"
+    store = sweeps.create_run(out, prof, spec, "blocked", seed, label=label, command="trials")
+    typer.echo(f"run        {store.path}", err=True)
+    _run(store, prof, progress)
+
+
+@app.command()
+@reports_errors
+def check(
+    profile: Path = typer.Option(..., "--profile", "-p", help="The hardware profile to check."),
+    move: bool = typer.Option(False, "--move", help="Also move to the observe pose and back (nothing moves without it)."),
+) -> None:
+    """Connect each device in turn and report what it found; exit 3 if any failed."""
+    from flexflip_cli.backends.devices_check import check_profile
+    from flexflip_cli.profile import load_profile
+
+    reports = check_profile(load_profile(profile), move=move)
+    for r in reports:
+        typer.echo(r.render(), err=not r.ok)
+    if not all(r.ok for r in reports):
+        raise typer.Exit(EXIT_HARDWARE)
+
+
 # --- export, and the commands of the analysis, vision and hardware modules ---------------
 
 
@@ -220,7 +278,7 @@ def export(
 
 
 def _register() -> None:
-    from flexflip_cli import cli_analysis, cli_vision
+    from flexflip_cli import cli_analysis, cli_theory, cli_vision
 
     app.command("fit")(cli_analysis.fit)
     app.command("report")(cli_analysis.report)
@@ -228,6 +286,8 @@ def _register() -> None:
     app.command("status")(cli_analysis.status)
     app.command("tag")(cli_vision.tag_command)
     app.command("locate")(cli_vision.locate_command)
+    app.add_typer(cli_theory.theory_app, name="theory", help="The paper's mechanics: elastica maps, tip paths.")
+    app.command("calibrate-finger")(cli_theory.calibrate_finger)
 
 
 _register()

@@ -162,14 +162,9 @@ _REGULATORS = {
     "max_mpa": Key("float", required=True, check=positive),
     "range_mpa": Key("vec2", [0.001, 0.5]),
     "readback_tolerance_mpa": Key("float", 0.01, positive),
-    # serial bridge
-    "port": Key("str", ""),
-    "baudrate": Key("int", 115200, positive),
-    "timeout_s": Key("float", 0.5, positive),
-    "templates": Key("table", {}),
-    # UR analog outputs
-    "signal": Key("str", "0-10V", one_of("0-5V", "0-10V", "4-20mA")),
-    "outputs": Key("ints", [0, 1]),
+    # backend settings, validated by backends/hw_config.py
+    "serial": Key("table", {}),
+    "ur_analog": Key("table", {}),
 }
 
 _STRIP = {
@@ -322,7 +317,23 @@ def parse_profile(raw: dict[str, Any], source: str = "<memory>") -> Profile:
     for name in ("camera", "tag", "hand", "mechanics", "judge"):
         data[name] = dict(top[name])
     _check_consistency(data)
-    return Profile(name=data["name"], data=data, source=source)
+    prof = Profile(name=data["name"], data=data, source=source)
+    # Device tables are owned by their modules; validate them now so a bad key fails at load.
+    from flexflip_cli.backends.real import validate_device_tables
+
+    validate_device_tables(prof)
+    if prof.outcome_model == "mechanics" or data["hand"] or data["mechanics"]:
+        mechanics_config(prof)
+    return prof
+
+
+def mechanics_config(prof: Profile):
+    """The mechanics simulator's configuration from [hand], [mechanics], [strip], [regulators]."""
+    from flexflip_cli.mechanics.simulator import MechanicsConfig
+
+    s, r = prof.section("strip"), prof.section("regulators")
+    strip = {k: s[k] for k in ("length_mm", "width_mm", "gsm")}
+    return MechanicsConfig.from_mapping(prof.section("hand"), prof.section("mechanics"), strip, r["p1_mpa"], r["p2_mpa"])
 
 
 def _check_consistency(data: dict[str, Any]) -> None:
@@ -342,11 +353,6 @@ def _check_consistency(data: dict[str, Any]) -> None:
         raise ProfileError(f"regulators.max_mpa: {r['max_mpa']:g} MPa is above the regulator's range ({hi:g} MPa)")
     if data["arm"]["approach_speed_mm_s"] > s["max_speed_mm_s"] or data["arm"]["speed_mm_s"] > s["max_speed_mm_s"]:
         raise ProfileError(f"arm.speed_mm_s: above safety.max_speed_mm_s ({s['max_speed_mm_s']:g})")
-    if len(data["regulators"]["outputs"]) != 2:
-        raise ProfileError("regulators.outputs: must list 2 analog output ids")
-    for kind, backend in data["devices"].items():
-        if kind == "regulators" and backend == "serial" and not r["port"]:
-            raise ProfileError("regulators.port: required for the serial regulator backend")
 
 
 def load_profile(path: str | Path | None = None) -> Profile:

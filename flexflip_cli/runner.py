@@ -466,7 +466,10 @@ def outcome_model(profile: Profile) -> Any:
     from flexflip_cli.backends.surrogate import SurrogateOutcome
 
     if profile.outcome_model == "mechanics":
-        raise HardwareError("the mechanics outcome model is not available in this build")
+        from flexflip_cli.mechanics.simulator import MechanicsOutcome
+        from flexflip_cli.profile import mechanics_config
+
+        return MechanicsOutcome(mechanics_config(profile))
     return SurrogateOutcome.from_mapping(profile.section("surrogate"))
 
 

@@ -13,8 +13,22 @@ from flexflip_cli.runner import Rig, StopControl, Sweep, SweepProgress, SweepRes
 from flexflip_cli.store import RunStore
 
 
-def prepare_profile(path: Path | None, dry_run: bool) -> Profile:
+def prepare_profile(path: Path | None, dry_run: bool, outcome_model: str | None = None) -> Profile:
+    """Load a profile; a dry run mocks every device, and may pick the mock's outcome model."""
+    from dataclasses import replace
+
+    from flexflip_cli.errors import InputError
+    from flexflip_cli.profile import OUTCOME_MODELS, mechanics_config
+
     prof = load_profile(path)
+    if outcome_model is not None:
+        if outcome_model not in OUTCOME_MODELS:
+            raise InputError(f"--outcome-model must be one of {', '.join(OUTCOME_MODELS)}")
+        prof = replace(prof, data={**prof.data, "outcome_model": outcome_model})
+        if outcome_model == "mechanics":
+            mechanics_config(prof)
+        if not (dry_run or prof.is_mock):
+            raise InputError("--outcome-model chooses the mock rig's model; use it with --dry-run or a mock profile")
     return prof.as_dry_run() if dry_run else prof
 
 

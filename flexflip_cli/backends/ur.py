@@ -304,6 +304,11 @@ class UrArm:
         except Exception:  # noqa: BLE001 - already on an error path; the first error wins
             pass
 
+    @property
+    def receive(self) -> Any:
+        """The RTDE receive interface (for judges that read the UR's inputs)."""
+        return self._receive
+
     def close(self) -> None:
         """Disconnect both interfaces; idempotent."""
         control, receive = self._control, self._receive

@@ -1,0 +1,69 @@
+"""`flexflip check`: connect each device of a profile in turn and say what was found."""
+
+from __future__ import annotations
+
+from flexflip_cli.backends.check import CheckReport, check_arm, check_regulators
+from flexflip_cli.errors import FlexflipError
+from flexflip_cli.profile import Profile
+
+
+def check_profile(prof: Profile, *, move: bool = False) -> list[CheckReport]:
+    """One report per device; nothing moves unless `move` is given."""
+    from flexflip_cli.backends.real import arm_config, regulator_config, safety_config, vision_configs
+
+    devices = prof.devices
+    reports: list[CheckReport] = []
+    if devices["arm"] == "mock":
+        reports.append(CheckReport("arm", True, ("mock backend: nothing to connect",)))
+    else:
+        report = check_arm(arm_config(prof), safety_config(prof))
+        if report.ok and move:
+            report = _move_check(prof, report)
+        reports.append(report)
+    timeout_s = prof.section("arm")["connect_timeout_s"]
+    reports.append(check_regulators(regulator_config(prof), connect_timeout_s=timeout_s))
+    if devices["camera"] == "mock":
+        reports.append(CheckReport("camera", True, ("mock backend: nothing to connect",)))
+        return reports
+    frame = None
+    try:
+        from flexflip_cli.vision.camera import OpenCvCamera
+
+        camera_cfg, tag_cfg = vision_configs(prof)
+        cam = OpenCvCamera(camera_cfg)
+        try:
+            frame = cam.grab()
+        finally:
+            cam.close()
+        reports.append(CheckReport("camera", True, (f"frame {frame.shape[1]}×{frame.shape[0]}",)))
+    except FlexflipError as exc:
+        reports.append(CheckReport("camera", False, (str(exc),)))
+        return reports
+    try:
+        from flexflip_cli.vision.localize import detect_tag_pose, to_gray
+
+        pose = detect_tag_pose(to_gray(frame), tag_cfg, camera_cfg)
+        reports.append(CheckReport("tag", True, (f"tag {pose.tag_id} seen at {pose.distance_mm:.0f} mm",)))
+    except FlexflipError as exc:
+        reports.append(CheckReport("tag", False, (str(exc),)))
+    return reports
+
+
+def _move_check(prof: Profile, report: CheckReport) -> CheckReport:
+    """Move to the observe pose and back to where the arm was, with every limit checked."""
+    from flexflip_cli.backends.real import arm_config, safety_config
+    from flexflip_cli.backends.ur import UrArm
+
+    a = prof.section("arm")
+    try:
+        arm = UrArm(arm_config(prof), safety_config(prof))
+        try:
+            start = arm.read_pose()
+            arm.move_to(prof.observe_pose(), speed_mm_s=a["approach_speed_mm_s"], accel_mm_s2=a["accel_mm_s2"])
+            arm.move_to(start, speed_mm_s=a["approach_speed_mm_s"], accel_mm_s2=a["accel_mm_s2"])
+        finally:
+            arm.stop()
+            arm.close()
+    except FlexflipError as exc:
+        return CheckReport("arm", False, (*report.lines, f"move check failed: {exc}"))
+    return CheckReport("arm", True, (*report.lines, "moved to the observe pose and back"))
