@@ -1,0 +1,107 @@
+"""The wired-up commands: check against fake devices, validation trials, mechanics dry run."""
+
+import json
+import re
+import time
+
+import pytest
+
+from fakes.listeners import tcp_listener, unused_loopback_host
+from fakes.serial_fakes import PtyBridge, pty_bridge
+from helpers import PAPER_PROFILE, flexflip, invoke
+
+SMALL = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:4", "--repeats", "2"]
+
+
+def rig_profile(tmp_path, host: str, port: str, timeout_s: float = 1.0):
+    text = PAPER_PROFILE.read_text()
+    text = text.replace('host = "192.168.1.10"         # estimated: your UR10\'s address', f'host = "{host}"')
+    text = text.replace("connect_timeout_s = 3.0", f"connect_timeout_s = {timeout_s}")
+    text = text.replace('port = "/dev/ttyUSB0"         # estimated: your bridge\'s port', f'port = "{port}"')
+    for kind in ("camera", "localizer", "judge"):
+        text = re.sub(rf'^{kind} = ".*"$', f'{kind} = "mock"', text, count=1, flags=re.M)
+    path = tmp_path / "rig.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("listener", ["nothing", "silent"])
+def test_check_reports_an_unreachable_arm_within_the_timeout(tmp_path, listener):
+    with pty_bridge(PtyBridge()) as port:
+        if listener == "nothing":
+            host = unused_loopback_host()
+            t0 = time.monotonic()
+            r = flexflip("check", "--profile", rig_profile(tmp_path, host, port))
+        else:
+            with tcp_listener("silent") as host:
+                t0 = time.monotonic()
+                r = flexflip("check", "--profile", rig_profile(tmp_path, host, port))
+        elapsed = time.monotonic() - t0
+    assert r.returncode == 3, r.stderr
+    assert "arm: FAILED" in r.stderr and host in r.stderr
+    assert elapsed < 1.0 + 1.0 + 1.5  # timeout + 1 s, plus interpreter start-up
+    assert "regulators: ok" in r.stdout and "itvbridge" in r.stdout
+
+
+@pytest.mark.parametrize("mode, expect", [("err", "ERR"), ("silent", "timeout")])
+def test_check_reports_a_bad_regulator_bridge(tmp_path, mode, expect):
+    with pty_bridge(PtyBridge(mode=mode)) as port, tcp_listener("silent") as host:
+        r = flexflip("check", "--profile", rig_profile(tmp_path, host, port, timeout_s=0.5))
+    assert r.returncode == 3
+    assert "regulators: FAILED" in r.stderr and expect in r.stderr
+
+
+def test_check_on_the_mock_rig_moves_nothing_and_passes():
+    r = invoke("check", "--profile", "hardware_profiles/mock.toml")
+    assert r.exit_code == 0 and "arm: ok" in r.output
+
+
+def test_validation_trials_then_table(tmp_path):
+    runs = []
+    for gsm, label in ((80, "Printing paper (80 gsm)"), (200, "Color Cardboard (200 gsm)")):
+        run = tmp_path / f"g{gsm}"
+        r = invoke("trials", "--at", "60,127,6.2", "--repeats", 65, "--label", label, "--out", run, "--no-progress", "--seed", gsm)
+        assert r.exit_code == 0, r.output
+        runs.append(run)
+    m = json.loads((runs[0] / "manifest.json").read_text())
+    assert m["command"] == "trials" and m["n_trials"] == 65 and m["label"] == "Printing paper (80 gsm)"
+    r = invoke("table", *runs)
+    assert r.exit_code == 0, r.output
+    assert "Printing paper (80 gsm)" in r.output and re.search(r"\d+/65", r.output) and "%" in r.output
+    r = invoke("table", *runs, "--json")
+    records = json.loads(r.output)
+    assert [rec["trials"] for rec in records] == [65, 65]
+
+
+def test_trials_bad_input(tmp_path):
+    r = flexflip("trials", "--at", "60,127", "--label", "x", "--out", tmp_path / "t")
+    assert r.returncode == 2 and "--at" in r.stderr and not (tmp_path / "t").exists()
+
+
+def test_mechanics_dry_run_on_the_papers_rig(tmp_path):
+    run = tmp_path / "mech"
+    r = flexflip("sweep", "--profile", PAPER_PROFILE, "--dry-run", "--outcome-model", "mechanics",
+                 "--out", run, "--no-progress", *SMALL)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    m = json.loads((run / "manifest.json").read_text())
+    assert m["dry_run"] and m["profile"]["outcome_model"] == "mechanics"
+    r = flexflip("export", run, "--csv", tmp_path / "m.csv")
+    import pandas as pd
+
+    df = pd.read_csv(tmp_path / "m.csv")
+    assert set(df.outcome) <= {"success", "failure"} and len(df) == 96
+    assert set(df.failure_mode.dropna()) <= {"no_contact", "stuck_on_table", "tip_not_pocketed", "lost_contact"}
+
+
+def test_report_and_status_of_a_mock_run(tmp_path):
+    run = tmp_path / "run"
+    assert invoke("sweep", "--out", run, "--no-progress", *SMALL).exit_code == 0
+    r = invoke("status", run)
+    assert r.exit_code == 0 and "96" in r.output
+    r = invoke("report", run, "--out", tmp_path / "rep", "--n-boot", 50)
+    assert r.exit_code == 0, r.output
+    html = (tmp_path / "rep" / "report.html").read_text()
+    assert "data:image/png;base64" in html
+    r = invoke("fit", run, "--method", "band", "--json", "--n-boot", 50)
+    assert r.exit_code == 0, r.output
+    assert {"slope_ci95", "intercept_ci95"} <= set(json.loads(r.output)["law"])
