@@ -284,29 +284,26 @@ def read_manifest(path: Path) -> dict[str, Any]:
     return manifest
 
 
-def connect_readonly(path: Path) -> sqlite3.Connection:
-    """A read-only connection that never blocks or disturbs a sweep writing the journal."""
-    uri = f"file:{Path(path) / JOURNAL}?mode=ro"
-    return sqlite3.connect(uri, uri=True, timeout=5.0)
+def _read_table(path: Path, query: str) -> pd.DataFrame:
+    """One query of a run's journal, read-only, so a sweep writing it is never disturbed."""
+    from flexflip_cli.analysis.load import connect_readonly
+
+    read_manifest(path)
+    conn = connect_readonly(Path(path) / JOURNAL)
+    try:
+        return pd.read_sql_query(query, conn)
+    finally:
+        conn.close()
 
 
 def read_trials(path: Path) -> pd.DataFrame:
     """The final trial rows of a run, in run order."""
-    read_manifest(path)
-    conn = connect_readonly(path)
-    try:
-        return pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", conn)
-    finally:
-        conn.close()
+    return _read_table(path, "SELECT * FROM trials ORDER BY trial_index")
 
 
 def read_attempts(path: Path) -> pd.DataFrame:
-    read_manifest(path)
-    conn = connect_readonly(path)
-    try:
-        return pd.read_sql_query("SELECT * FROM attempts ORDER BY id", conn)
-    finally:
-        conn.close()
+    """Every attempt that did not give a trial's final row (faults, aborted), in order."""
+    return _read_table(path, "SELECT * FROM attempts ORDER BY id")
 
 
 def export_run(path: Path, csv: Path | None = None, parquet: Path | None = None) -> list[Path]:
