@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 from scipy.spatial import cKDTree
-from scipy.special import ellipe, ellipeinc, ellipj, ellipk, expit
+from scipy.special import ellipe, ellipj, ellipk, elliprd, elliprf, expit
 
 BRANCHES: tuple[str, ...] = ("unreachable", "flat", "s_curve", "c_on_table", "c_free", "unresolved")
 _UNREACHABLE, _FLAT, _S, _CT, _CF, _UNRESOLVED = range(6)
@@ -60,6 +60,23 @@ class _Unit:
     fx: np.ndarray
     fz: np.ndarray
     tip_angle: np.ndarray
+
+
+def ellipeinc(phi: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """E(φ | m), the incomplete elliptic integral of the second kind, from Carlson's forms.
+
+    scipy.special.ellipeinc returns wrong values at isolated arguments (e.g. φ = 1.2463919815389,
+    m = 0.8261147659850 gives 1.087 instead of 1.015), which broke shapes at single points; the
+    Carlson symmetric forms R_F, R_D are exact there. E is extended beyond |φ| ≤ π/2 by its
+    quasi-periodicity E(φ + jπ) = E(φ) + 2j E(m).
+    """
+    phi, m = np.broadcast_arrays(np.asarray(phi, dtype=float), np.asarray(m, dtype=float))
+    j = np.round(phi / np.pi)
+    r = phi - j * np.pi
+    sn, cn = np.sin(r), np.cos(r)
+    x, y = cn * cn, 1.0 - m * sn * sn
+    local = sn * elliprf(x, y, 1.0) - m * sn**3 * elliprd(x, y, 1.0) / 3.0
+    return local + 2.0 * j * ellipe(m)
 
 
 def _modulus(nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
