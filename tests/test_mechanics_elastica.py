@@ -6,14 +6,19 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.integrate import solve_ivp
+from scipy.integrate import solve_bvp, solve_ivp
 from scipy.optimize import brentq, root
+from scipy.special import ellipj, ellipkm1, expit
+from scipy.special import ellipeinc as scipy_ellipeinc
 
 from flexflip_cli.mechanics.elastica import (
+    BRANCHES,
     EULER_LOAD,
     DimensionalScale,
     ElasticaSolution,
+    ellipeinc,
     is_reachable,
+    jacobi,
     solve_grid,
     solve_point,
 )
@@ -150,8 +155,8 @@ def test_grid_shape_and_dimensional_scale() -> None:
     assert gm.energy[0] == pytest.approx(solve_point(0.8, 0.08).energy)
 
 
-@settings(max_examples=25, deadline=None)
-@given(r=st.floats(0.05, 0.85), a=st.floats(0.0, np.pi))
+@settings(max_examples=40, deadline=None)
+@given(r=st.floats(0.05, 0.99), a=st.floats(0.0, np.pi))
 def test_shape_laws(r: float, a: float) -> None:
     x, z = r * np.cos(a), r * np.sin(a)
     sol = solve_point(x, z)
@@ -163,3 +168,85 @@ def test_shape_laws(r: float, a: float) -> None:
     assert np.sum(np.hypot(np.diff(xs), np.diff(zs))) == pytest.approx(1.0, abs=1e-4)
     assert zs.min() >= -1e-9
     assert sol.above_table == (sol.branch != "c_on_table")
+
+
+def _collocation(sol: ElasticaSolution, n: int = 2001) -> tuple[float, float, float, float]:
+    """Energy, fx, fz, tip angle from scipy's solve_bvp (collocation), started from the shape.
+
+    Shooting cannot follow a taut strip (its sensitivity grows like e^√P); collocation can.
+    """
+    s = np.linspace(0.0, 1.0, n)
+    x, z = sol.shape(n)
+    phi = np.unwrap(np.arctan2(np.gradient(z, s), np.gradient(x, s)))
+
+    def rhs(_t: np.ndarray, y: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return np.vstack([np.cos(y[2]), np.sin(y[2]), y[3], p[0] * np.sin(y[2]) - p[1] * np.cos(y[2]), 0.5 * y[3] ** 2])
+
+    def bc(ya: np.ndarray, yb: np.ndarray, _p: np.ndarray) -> np.ndarray:
+        return np.array([ya[0], ya[1], ya[2], yb[3], yb[0] - sol.x, yb[1] - sol.z, ya[4]])
+
+    y0 = np.vstack([x, z, phi, np.gradient(phi, s), np.zeros(n)])
+    res = solve_bvp(rhs, bc, s, y0, p=[sol.fx * 1.001, sol.fz * 0.999], tol=1e-10, bc_tol=1e-12, max_nodes=100000)
+    assert np.max(np.abs(bc(res.y[:, 0], res.y[:, -1], res.p))) < 1e-9
+    return float(res.y[4, -1]), float(res.p[0]), float(res.p[1]), float(np.degrees(res.y[2, -1]))
+
+
+@pytest.mark.parametrize(("x", "z"), [(-0.11, 0.97), (0.6, 0.79), (0.99, 0.14), (0.83, 0.51),
+                                      pytest.param(-0.9, 0.4, marks=pytest.mark.slow),
+                                      pytest.param(0.86, 0.51, marks=pytest.mark.slow)])
+def test_taut_strips_match_collocation(x: float, z: float) -> None:
+    """Near the circle 1 − m falls below double precision (ν from 27 to 475 here)."""
+    sol = solve_point(x, z)
+    assert sol.branch == "c_free"
+    energy, fx, fz, tip = _collocation(sol)
+    assert sol.energy == pytest.approx(energy, rel=1e-9)
+    assert sol.force == pytest.approx(np.hypot(fx, fz), rel=1e-9)
+    assert sol.tip_angle_deg == pytest.approx(tip, abs=1e-7)
+    phi = np.radians(sol.tip_angle_deg)
+    tangential, normal = fx * np.cos(phi) + fz * np.sin(phi), -fx * np.sin(phi) + fz * np.cos(phi)
+    # μ_min ~ e^ν is set by an angle far below the tip angle's precision: compare 1 / μ_min.
+    assert 1.0 / sol.mu_min == pytest.approx(abs(normal) / abs(tangential), abs=1e-9)
+
+
+def test_every_point_of_the_map_resolves() -> None:
+    x, z = np.meshgrid(np.linspace(-1.0, 1.0, 201), np.linspace(0.0, 1.0, 101), indexing="ij")
+    g = solve_grid(x, z)
+    reachable = (np.hypot(x, z) < 1.0) | ((x == 1.0) & (z == 0.0))
+    assert not np.any(g.branch_code == BRANCHES.index("unresolved"))
+    assert np.array_equal(g.branch != "unreachable", reachable)
+    assert np.all(np.isfinite(g.energy[reachable])) and np.all(g.energy[reachable] >= 0.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(u=st.floats(-30.0, 30.0), log_m1=st.floats(-300.0, -0.5))
+def test_jacobi_functions_keep_their_laws_as_m_tends_to_one(u: float, log_m1: float) -> None:
+    m1 = 10.0**log_m1
+    m = 1.0 - m1
+    big_k = float(ellipkm1(m1))
+    sn, cn, dn, am = (float(v) for v in jacobi(u, m, m1))
+    assert sn * sn + cn * cn == pytest.approx(1.0, abs=1e-14)
+    assert sn == pytest.approx(np.sin(am), abs=1e-15)
+    # d am / du = dn, by a central difference.
+    h = 1e-6
+    dam = (float(jacobi(u + h, m, m1)[3]) - float(jacobi(u - h, m, m1)[3])) / (2 * h)
+    assert dam == pytest.approx(dn, abs=1e-8)
+    # sn(K − u) = cd(u) wherever cd is well conditioned (u well away from ±K).
+    if abs(u) < big_k - 20.0:
+        assert float(jacobi(big_k - u, m, m1)[0]) == pytest.approx(cn / dn, abs=1e-12)
+    if m1 > 1e-3:
+        ref = ellipj(u, m)
+        assert (sn, cn, dn) == (pytest.approx(ref[0], abs=1e-14), pytest.approx(ref[1], abs=1e-14),
+                                pytest.approx(ref[2], abs=1e-14))
+
+
+def test_incomplete_e_matches_scipy_and_its_derivative_near_m_one() -> None:
+    rng = np.random.default_rng(7)
+    phi, m = rng.uniform(-4.0, 4.0, 20000), rng.uniform(0.0, 0.999, 20000)
+    assert np.max(np.abs(ellipeinc(phi, m) - scipy_ellipeinc(phi, m))) < 1e-13
+    # dE/dφ = √(1 − m sin²φ) = √(m1 + m cos²φ), with 1 − m far below double precision.
+    nu = np.array([20.0, 60.0, 200.0])
+    m, m1 = expit(2 * nu), expit(-2 * nu)
+    for p in (0.3, 1.2, 1.5707, 2.0):
+        h = 1e-6
+        d = (ellipeinc(p + h, m, m1) - ellipeinc(p - h, m, m1)) / (2 * h)
+        assert d == pytest.approx(np.sqrt(m1 + m * np.cos(p) ** 2), abs=1e-8)

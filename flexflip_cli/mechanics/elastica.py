@@ -19,17 +19,26 @@ Branches (least-energy *admissible* shape, z(s) ≥ 0):
 - ``c_free``: a C free of the table (curvature at the clamp > 0, no inflection inside);
 - ``flat``: the point (1, 0) itself; ``unreachable``: x² + z² ≥ 1 (other than (1, 0)) or z < 0.
 The downward S (the mirror image) has less energy for small Z > 0 but passes through the table,
-so it is never returned.
+so it is never returned. ``unresolved`` names a point where no candidate converged; none of the
+201 × 101 map's points is.
+
+Taut strips. Near the circle x² + z² = 1 the strip is pulled nearly straight: the curvature
+gathers in a boundary layer of width ~1/√P at the clamp and 1 − m = 1 − k² falls far below
+double precision (to 1e-500 and beyond). Two things keep these exact: `jacobi` evaluates the
+Jacobi functions from the exact 1 − m (scipy's ellipj sees only m), and beyond 1 − m ~ 1e-17
+the C shape is solved in the m → 1 limit (`_solve_taut`), where ν can be any size. Both agree
+with a collocation solution (scipy's solve_bvp) to ~1e-13 in energy and force.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.optimize import brentq
 from scipy.spatial import cKDTree
-from scipy.special import ellipe, ellipj, ellipk, elliprd, elliprf, expit
+from scipy.special import ellipe, ellipj, ellipkm1, elliprd, elliprf, expit
 
 BRANCHES: tuple[str, ...] = ("unreachable", "flat", "s_curve", "c_on_table", "c_free", "unresolved")
 _UNREACHABLE, _FLAT, _S, _CT, _CF, _UNRESOLVED = range(6)
@@ -37,9 +46,13 @@ _UNREACHABLE, _FLAT, _S, _CT, _CF, _UNRESOLVED = range(6)
 # Clamped–pinned Euler load (tan β = β, β = 4.4934...): the force at the flat limit.
 EULER_LOAD: float = float(brentq(lambda b: np.tan(b) - b, 4.4, 4.6)) ** 2
 
-# ν = log tan(θ0/2) range: θ0 from ~1e-5 rad (nearly flat) to 1 − m ≈ 1e-15 (taut strip, K ≈ 19).
-_NU_MIN, _NU_MAX = -10.0, 17.0
+# ν = log tan(θ0/2) range sampled for starts: θ0 from ~1e-5 rad (nearly flat) to 1 − m ≈ 1e-26
+# (K ≈ 31). Tauter strips are solved in the m → 1 limit (`_solve_taut`), where ν may be any size.
+_NU_MIN, _NU_MID, _NU_MAX = -10.0, 17.0, 30.0
+_NU_CLUSTER = 0.0
 _STARTS = 3
+# Where no shape is found, the nearest samples are tried too, this many.
+_RETRY_STARTS = 12
 _NEIGHBOURS = 32
 _START_RADIUS = 0.05
 # S shapes beyond θ0 ≈ 176° are self-crossing loops; their samples would crowd the starts.
@@ -47,6 +60,15 @@ _NU_MAX_S = 4.0
 # Finite-difference steps in ν and q: large enough to see 1 − X ∝ k² at the smallest k.
 _H_NU, _H_Q = 1e-6, 1e-7
 _TOL = 1e-13
+# Below this 1 − m, scipy's ellipj (which takes m alone) gives way to `jacobi`'s exact-m1 AGM.
+_M1_SCIPY = 1e-6
+# Below this 1 − m the functions are their m = 1 limits (tanh, sech, gd), exact to double
+# precision wherever u stays 20 or more from ±K, as it does on every taut shape returned.
+_M1_LIMIT = 1e-30
+_LN4 = float(np.log(4.0))
+# Taut shapes from the m → 1 limit keep u0 at least this far from ±K (so K ≥ 20, 1 − m < 1e-16):
+# the limit's error is O(e^(−2 × margin)), below double precision.
+_TAUT_MARGIN = 20.0
 _ACCEPT = 1e-10
 
 
@@ -62,20 +84,61 @@ class _Unit:
     tip_angle: np.ndarray
 
 
-def ellipeinc(phi: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """E(φ | m), the incomplete elliptic integral of the second kind, from Carlson's forms.
+def jacobi(u: np.ndarray, m: np.ndarray, m1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """sn, cn, dn and am(u | m), with the complementary parameter m1 = 1 − m given exactly.
+
+    scipy.special.ellipj takes m alone, so for a taut strip (1 − m below ~1e-6) it sees a rounded
+    1 − m, and below 1.1e-16 it sees m = 1; taut shapes reach 1 − m ~ 1e-290. Where 1 − m is small
+    this runs the same descending-Landen (AGM) recurrence as ellipj but starts it from √m1, and
+    takes dn = √(m1 + m cn²) so that every value is consistent with one amplitude φ.
+    """
+    u, m, m1 = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (u, m, m1)))
+    shape = u.shape
+    sn, cn, dn, ph = (np.array(v, dtype=float, ndmin=1) for v in ellipj(u.ravel(), m.ravel()))
+    u, m, m1 = u.ravel(), m.ravel(), m1.ravel()
+    limit = m1 < _M1_LIMIT
+    ul = np.abs(u[limit])
+    sn[limit], ph[limit] = np.tanh(u[limit]), 2.0 * np.arctan(np.tanh(u[limit] / 2.0))
+    cn[limit] = 2.0 * np.exp(-ul) / (1.0 + np.exp(-2.0 * ul))
+    near = (m1 < _M1_SCIPY) & ~limit
+    if np.any(near):
+        un, mn, b = u[near], m[near], np.sqrt(m1[near])
+        a, c = [np.ones_like(un)], [np.sqrt(mn)]
+        # Quadratic once a ≈ b; ~log2(log(1/m1)) linear steps before. Rounding can leave
+        # |c| / a at a few ulp, so the tolerance sits above it and the count is capped.
+        while np.any(np.abs(c[-1]) > 4e-16 * a[-1]) and len(a) < 24:
+            ai = a[-1]
+            c.append((ai - b) / 2.0)
+            a.append((ai + b) / 2.0)
+            b = np.sqrt(ai * b)
+        phi = 2.0 ** (len(a) - 1) * a[-1] * un
+        for ai, ci in zip(a[:0:-1], c[:0:-1]):
+            phi = (np.arcsin(ci * np.sin(phi) / ai) + phi) / 2.0
+        sn[near], cn[near], ph[near] = np.sin(phi), np.cos(phi), phi
+    dn = np.sqrt(m1 + m * cn * cn)
+    return sn.reshape(shape), cn.reshape(shape), dn.reshape(shape), ph.reshape(shape)
+
+
+def ellipeinc(phi: np.ndarray, m: np.ndarray, m1: np.ndarray | None = None) -> np.ndarray:
+    """E(φ | m), the incomplete elliptic integral of the second kind, stable for m → 1.
 
     scipy.special.ellipeinc returns wrong values at isolated arguments (e.g. φ = 1.2463919815389,
-    m = 0.8261147659850 gives 1.087 instead of 1.015), which broke shapes at single points; the
-    Carlson symmetric forms R_F, R_D are exact there. E is extended beyond |φ| ≤ π/2 by its
-    quasi-periodicity E(φ + jπ) = E(φ) + 2j E(m).
+    m = 0.8261147659850 gives 1.087 instead of 1.015), and the usual Carlson form
+    sin φ R_F − (m/3) sin³φ R_D cancels two infinities as m → 1 and φ → π/2. This uses the form
+    of DLMF 19.25.9 in which every term is positive,
+    E = m1 sin φ R_F(cos²φ, Δ², 1) + (m m1 / 3) sin³φ R_D(cos²φ, 1, Δ²) + m sin φ cos φ / Δ,
+    Δ² = m1 + m cos²φ, extended beyond |φ| ≤ π/2 by E(φ + jπ) = E(φ) + 2j E(m).
     """
     phi, m = np.broadcast_arrays(np.asarray(phi, dtype=float), np.asarray(m, dtype=float))
+    m1 = 1.0 - m if m1 is None else np.broadcast_to(np.asarray(m1, dtype=float), phi.shape)
     j = np.round(phi / np.pi)
     r = phi - j * np.pi
     sn, cn = np.sin(r), np.cos(r)
-    x, y = cn * cn, 1.0 - m * sn * sn
-    local = sn * elliprf(x, y, 1.0) - m * sn**3 * elliprd(x, y, 1.0) / 3.0
+    x, y = cn * cn, m1 + m * cn * cn
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tail = np.where(y > 0.0, m * sn * cn / np.sqrt(y), 0.0)
+        rest = np.where(m1 > 0.0, m1 * sn * elliprf(x, y, 1.0) + m * m1 * sn**3 * elliprd(x, 1.0, y) / 3.0, 0.0)
+    local = rest + tail
     return local + 2.0 * j * ellipe(m)
 
 
@@ -84,21 +147,28 @@ def _modulus(nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return expit(2.0 * nu), expit(-2.0 * nu)
 
 
+def _quarter_period(nu: np.ndarray, m1: np.ndarray) -> np.ndarray:
+    """K(m) from the exact 1 − m; K = ln(4 / k') = ν + ln 4 once 1 − m is below `_M1_LIMIT`."""
+    with np.errstate(over="ignore"):
+        return np.where(m1 < _M1_LIMIT, np.asarray(nu, dtype=float) + _LN4, ellipkm1(m1))
+
+
 def _theta0(nu: np.ndarray) -> np.ndarray:
-    """θ0 (rad) from ν."""
-    return 2.0 * np.arctan(np.exp(nu))
+    """θ0 (rad) from ν, = 2 arctan e^ν, written so that no exponential overflows."""
+    nu = np.asarray(nu, dtype=float)
+    return np.where(nu < 0.0, 2.0 * np.arctan(np.exp(np.minimum(nu, 0.0))), np.pi - 2.0 * np.arctan(np.exp(-np.maximum(nu, 0.0))))
 
 
 def _unit(nu: np.ndarray, q: np.ndarray) -> _Unit:
     """Closed form of the unit shape clamped flat at the origin with its tip an inflection."""
     m, m1 = _modulus(nu)
     k = np.sqrt(m)
-    big_k = ellipk(m)
+    big_k = _quarter_period(nu, m1)
     u0 = q * big_k
     lam = (1.0 - q) * big_k
-    sn0, cn0, _, ph0 = ellipj(u0, m)
-    de = ellipe(m) - ellipeinc(ph0, m)
-    psi = -2.0 * np.arcsin(k * sn0)
+    sn0, cn0, dn0, ph0 = jacobi(u0, m, m1)
+    de = ellipe(m) - ellipeinc(ph0, m, m1)
+    psi = -2.0 * np.arctan2(k * sn0, dn0)
     along = (2.0 * de - lam) / lam
     across = 2.0 * k * cn0 / lam
     c, s = np.cos(psi), np.sin(psi)
@@ -115,16 +185,16 @@ def _unit(nu: np.ndarray, q: np.ndarray) -> _Unit:
 
 def _unit_curve(nu: float, q: float, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Points of the unit shape (ν, q) at arc-length fractions s ∈ [0, 1] (s may be 2-D)."""
-    m, _ = _modulus(np.asarray(nu, dtype=float))
+    m, m1 = _modulus(np.asarray(nu, dtype=float))
     k = np.sqrt(m)
-    big_k = ellipk(m)
+    big_k = _quarter_period(nu, m1)
     u0 = q * big_k
     lam = (1.0 - q) * big_k
-    sn0, cn0, _, ph0 = ellipj(u0, m)
-    sn, cn, _, ph = ellipj(u0 + lam * s, m)
-    along = (2.0 * (ellipeinc(ph, m) - ellipeinc(ph0, m)) - lam * s) / lam
+    sn0, cn0, dn0, ph0 = jacobi(u0, m, m1)
+    _, cn, _, ph = jacobi(u0 + lam * s, m, m1)
+    along = (2.0 * (ellipeinc(ph, m, m1) - ellipeinc(ph0, m, m1)) - lam * s) / lam
     across = 2.0 * k * (cn0 - cn) / lam
-    psi = -2.0 * np.arcsin(k * sn0)
+    psi = -2.0 * np.arctan2(k * sn0, dn0)
     c, si = np.cos(psi), np.sin(psi)
     return along * c - across * si, along * si + across * c
 
@@ -141,21 +211,39 @@ class _Family:
     trees: tuple[tuple[cKDTree, np.ndarray], ...]
 
 
+@lru_cache(maxsize=None)
 def _sample_family(q_lo: float, q_hi: float, nu_max: float = _NU_MAX) -> _Family:
-    """Sample (ν, q) densely; split by the sign of the Jacobian of (ν, q) → (X, Z)."""
-    nu = np.linspace(_NU_MIN, nu_max, 241)
-    q = np.linspace(q_lo, q_hi, 202)[1:-1]
-    nn, qq = np.meshgrid(nu, q, indexing="ij")
-    u = _unit(nn, qq)
-    dx_n, dx_q = np.gradient(u.x, nu, q)
-    dz_n, dz_q = np.gradient(u.z, nu, q)
-    det = dx_n * dz_q - dx_q * dz_n
-    pts = np.column_stack([u.x.ravel(), u.z.ravel()])
+    """Sample (ν, q) densely; split by the sign of the Jacobian of (ν, q) → (X, Z).
+
+    An even mesh up to `_NU_MID`. A taut shape's clamp sits at u0 = qK = O(1) while K grows with
+    ν, so from `_NU_CLUSTER` on q is also sampled geometrically towards the middle of its range,
+    and ν geometrically beyond `_NU_MID`. The clusters stay out of gentle shapes (small ν), where
+    they would crowd the near samples with one kind of start.
+    """
+    q_even = np.linspace(q_lo, q_hi, 202)[1:-1]
+    nu_even = np.linspace(_NU_MIN, min(nu_max, _NU_MID), 241)
+    meshes = [(nu_even, q_even)]
+    if nu_max > _NU_MID:
+        mid, half = (q_lo + q_hi) / 2.0, (q_hi - q_lo) / 2.0
+        near = np.geomspace(1e-4, 0.3, 60) * half
+        q_all = np.unique(np.concatenate([q_even, mid - near, mid + near]))
+        nu_taut = np.concatenate([nu_even[nu_even >= _NU_CLUSTER], np.geomspace(_NU_MID, nu_max, 41)[1:]])
+        meshes = [(nu_even[nu_even < _NU_CLUSTER], q_even), (nu_taut, q_all)]
+    nus, qs, xs, zs, es, dets = [], [], [], [], [], []
+    for nu, q in meshes:
+        nn, qq = np.meshgrid(nu, q, indexing="ij")
+        u = _unit(nn, qq)
+        dx_n, dx_q = np.gradient(u.x, nu, q)
+        dz_n, dz_q = np.gradient(u.z, nu, q)
+        for acc, v in zip((nus, qs, xs, zs, es, dets), (nn, qq, u.x, u.z, u.energy, dx_n * dz_q - dx_q * dz_n)):
+            acc.append(v.ravel())
+    det = np.concatenate(dets)
+    pts = np.column_stack([np.concatenate(xs), np.concatenate(zs)])
     trees = []
     for sign in (1.0, -1.0):
-        idx = np.flatnonzero(np.sign(det.ravel()) == sign)
+        idx = np.flatnonzero(np.sign(det) == sign)
         trees.append((cKDTree(pts[idx]), idx))
-    return _Family(q_lo, q_hi, nn.ravel(), qq.ravel(), u.energy.ravel(), tuple(trees))
+    return _Family(q_lo, q_hi, np.concatenate(nus), np.concatenate(qs), np.concatenate(es), tuple(trees))
 
 
 def _jacobian_det(nu: np.ndarray, q: np.ndarray, u: _Unit) -> np.ndarray:
@@ -165,9 +253,13 @@ def _jacobian_det(nu: np.ndarray, q: np.ndarray, u: _Unit) -> np.ndarray:
 
 
 def _newton(
-    fam: _Family, nu: np.ndarray, q: np.ndarray, xt: np.ndarray, zt: np.ndarray
+    fam: _Family, nu: np.ndarray, q: np.ndarray, xt: np.ndarray, zt: np.ndarray, patience: int = 6
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Vectorised Newton on (ν, q) for tip(ν, q) = (xt, zt); returns ν, q, converged."""
+    """Vectorised Newton on (ν, q) for tip(ν, q) = (xt, zt); returns ν, q, converged.
+
+    An iterate still 1e-6 or more off after `patience` steps is given up (most targets have no
+    solution on a given sheet, and a converging one is well inside 1e-6 by then).
+    """
     nu, q = nu.copy(), q.copy()
     q_lo, q_hi = fam.q_lo + 1e-12, fam.q_hi - 1e-12
     active = np.arange(nu.size)
@@ -177,7 +269,7 @@ def _newton(
         rx, rz = u.x - xt[active], u.z - zt[active]
         res = np.hypot(rx, rz)
         # Converged, or (after a dozen steps) not converging from this start: stop iterating it.
-        keep = (res >= _TOL) & ((it < 12) | (res < 1e-6))
+        keep = (res >= _TOL) & ((it < patience) | (res < 1e-6))
         active, n_a, q_a, rx, rz = active[keep], n_a[keep], q_a[keep], rx[keep], rz[keep]
         if active.size == 0:
             break
@@ -200,12 +292,14 @@ def _newton(
     return nu, q, res < _ACCEPT
 
 
-def _solve_family(fam: _Family, xt: np.ndarray, zt: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _solve_family(fam: _Family, xt: np.ndarray, zt: np.ndarray, nearest: bool = False,
+                  starts: int = _STARTS) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Newton from nearby samples of each orientation sheet, lowest energy first; (ν, q, ok) per sheet.
 
     Samples are uneven in (X, Z) (self-crossing loops of large θ0 pass everywhere), so the
     nearest sample is a poor start; the least-energy samples among the near ones lead to the
-    least-energy equilibrium of the sheet, which is the one that matters.
+    least-energy equilibrium of the sheet, which is the one that matters. Near a fold of the
+    sheet the least-energy samples can all lead off it; `nearest` then orders by distance.
     """
     pts = np.column_stack([xt, zt])
     out = []
@@ -213,17 +307,82 @@ def _solve_family(fam: _Family, xt: np.ndarray, zt: np.ndarray) -> list[tuple[np
         dist, j = tree.query(pts, k=_NEIGHBOURS, distance_upper_bound=_START_RADIUS)
         j = np.minimum(j, idx.size - 1)
         e = np.where(np.isfinite(dist), fam.energy[idx[j]], np.inf)
-        order = np.argsort(e, axis=1)
+        order = np.argsort(dist if nearest else e, axis=1)
         j = np.take_along_axis(j, order, axis=1)
         nu, q = np.full(xt.size, np.nan), np.full(xt.size, np.nan)
         ok = np.zeros(xt.size, dtype=bool)
-        for attempt in range(_STARTS):
-            # No sample near the target (taut states with 1 − m below double precision): skip.
+        for attempt in range(starts):
+            # No sample near the target (a taut state, left to `_solve_taut`): skip.
             todo = np.flatnonzero(~ok & np.isfinite(e[np.arange(xt.size), order[:, attempt]]))
             if todo.size == 0:
                 break
             start = idx[j[todo, attempt]]
-            nu[todo], q[todo], ok[todo] = _newton(fam, fam.nu[start], fam.q[start], xt[todo], zt[todo])
+            nu[todo], q[todo], ok[todo] = _newton(fam, fam.nu[start], fam.q[start], xt[todo], zt[todo],
+                                                  16 if nearest else 6)
+        out.append((nu, q, ok))
+    return out
+
+
+def _solve_taut(xt: np.ndarray, zt: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """C shapes pulled taut (u0 ≥ `_TAUT_MARGIN` from ±K), in the m → 1 limit; (ν, q, ok) per root, up to 3.
+
+    There sn = tanh, cn = dn = sech, and with t = gd(u0) the tip is (X, Z) = −(cos ψ, sin ψ) +
+    R(ψ)(2 de, 2 cos t) / λ, ψ = −2t, de = 1 − sin t. Rotating back, v = R(2t)(X, Z) + (1, 0)
+    must point at π/4 + t/2 (its components are in the ratio de : cos t), a scalar equation in t
+    solved by bisection on a bracketing scan; then λ = 2 cos t / v_z, K = λ + u0 and ν = K − ln 4.
+    """
+    ts = np.linspace(-np.pi / 2, np.pi / 2, 361)[1:-1]
+    # |tip − unit circle| ≤ 2 √(2 − 2 sin t) / λ ≤ 4 / λ: with λ ≥ 20 only r ≥ 0.8 can be taut.
+    near = np.flatnonzero(np.hypot(xt, zt) >= 1.0 - 4.0 / _TAUT_MARGIN - 1e-9)
+    full = [(np.full(xt.size, np.nan), np.full(xt.size, np.nan), np.zeros(xt.size, dtype=bool)) for _ in range(3)]
+    for (nu, q, ok), (nu_f, q_f, ok_f) in zip(_taut_roots(xt[near], zt[near], ts), full):
+        nu_f[near], q_f[near], ok_f[near] = nu, q, ok
+    return full
+
+
+def _taut_roots(xt: np.ndarray, zt: np.ndarray, ts: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The roots of `_solve_taut` at the targets given, from a scan over ts."""
+    n = xt.size
+
+    def v(t: np.ndarray, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c, s = np.cos(2.0 * t), np.sin(2.0 * t)
+        return c * x - s * z + 1.0, s * x + c * z
+
+    def mismatch(t: np.ndarray, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """v × (cos β, sin β), β = π/4 + t/2: zero where v points along β or against it."""
+        vx, vz = v(t, x, z)
+        beta = np.pi / 4 + t / 2
+        return vx * np.sin(beta) - vz * np.cos(beta)
+
+    d = mismatch(ts[None, :], xt[:, None], zt[:, None])
+    vx, vz = v(ts[None, :-1], xt[:, None], zt[:, None])
+    # λ ≥ 20 needs |v| = 2 √(de² + cos² t) / λ ≤ 0.2, and v must point along β, not against it.
+    cross = (np.sign(d[:, :-1]) != np.sign(d[:, 1:])) & (vx > 0.0) & (vz > 0.0) & (np.hypot(vx, vz) < 0.3)
+    out = []
+    for _ in range(3):
+        has = cross.any(axis=1)
+        first = np.argmax(cross, axis=1)
+        cross[np.arange(n), first] = False
+        lo, hi = ts[first], ts[first + 1]
+        d_lo = mismatch(lo, xt, zt)
+        for _ in range(48):
+            mid = (lo + hi) / 2.0
+            d_mid = mismatch(mid, xt, zt)
+            left = np.sign(d_mid) == np.sign(d_lo)
+            lo, d_lo = np.where(left, mid, lo), np.where(left, d_mid, d_lo)
+            hi = np.where(left, hi, mid)
+        t = (lo + hi) / 2.0
+        _, vz_t = v(t, xt, zt)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = 2.0 * np.cos(t) / vz_t
+        u0 = np.arcsinh(np.tan(t))
+        big_k = lam + u0
+        ok = has & (lam >= _TAUT_MARGIN) & (u0 + big_k >= _TAUT_MARGIN)
+        nu = np.where(ok, big_k - _LN4, np.nan)
+        q = np.where(ok, u0 / np.where(ok, big_k, 1.0), np.nan)
+        if ok.any():
+            u = _unit(np.where(ok, nu, 0.0), np.where(ok, q, 0.0))
+            ok &= np.hypot(u.x - xt, u.z - zt) < _ACCEPT
         out.append((nu, q, ok))
     return out
 
@@ -238,8 +397,8 @@ def _chord_angle(nu: np.ndarray) -> np.ndarray:
 def _loop_nu() -> float:
     """ν at which the half-wave's chord vanishes (2E/K = 1): the C on the table closes a loop."""
     def chord(nu: float) -> float:
-        m = float(expit(2.0 * nu))
-        return 2.0 * ellipe(m) / ellipk(m) - 1.0
+        m, m1 = float(expit(2.0 * nu)), float(expit(-2.0 * nu))
+        return 2.0 * ellipe(m) / ellipkm1(m1) - 1.0
 
     return float(brentq(chord, 0.0, 3.0, xtol=1e-15))
 
@@ -398,10 +557,11 @@ class ElasticaSolution:
 
 
 def _mu(nu: np.ndarray) -> np.ndarray:
-    """|tangential| / |normal| of the tip force, |cot θ0|: the force line makes θ0 with the tangent."""
-    m, m1 = _modulus(nu)
-    with np.errstate(divide="ignore"):
-        return np.abs(m1 - m) / (2.0 * np.sqrt(m * m1))
+    """|tangential| / |normal| of the tip force, |cot θ0| = |sinh ν|: the force line makes θ0 with
+    the tangent. A taut strip is pulled nearly along itself, so μ_min grows like e^ν / 2 (∞
+    beyond ν ≈ 710, where no finite friction coefficient is representable)."""
+    with np.errstate(over="ignore"):
+        return np.abs(np.sinh(nu))
 
 
 @dataclass(frozen=True)
@@ -414,13 +574,45 @@ class _Pick:
     q: np.ndarray
     ell: np.ndarray
 
-    def offer(self, energy: np.ndarray, code: int, nu: np.ndarray, q: np.ndarray | float, ell: np.ndarray | float) -> None:
-        better = energy < self.energy
-        self.energy[better] = energy[better]
-        self.code[better] = code
-        self.nu[better] = nu[better]
-        self.q[better] = np.broadcast_to(q, nu.shape)[better]
-        self.ell[better] = np.broadcast_to(ell, nu.shape)[better]
+    def offer(self, energy: np.ndarray, code: int, nu: np.ndarray, q: np.ndarray | float,
+              ell: np.ndarray | float, at: np.ndarray | None = None) -> None:
+        """Keep each candidate that beats the running one; `at` maps candidates to targets."""
+        at = np.arange(self.energy.size) if at is None else at
+        better = energy < self.energy[at]
+        where = at[better]
+        self.energy[where] = energy[better]
+        self.code[where] = code
+        self.nu[where] = nu[better]
+        self.q[where] = np.broadcast_to(q, nu.shape)[better]
+        self.ell[where] = np.broadcast_to(ell, nu.shape)[better]
+
+
+def _energy(nu: np.ndarray, q: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Energy of the converged candidates, ∞ elsewhere."""
+    return np.where(ok, _unit(np.where(ok, nu, 0.0), np.where(ok, q, 0.0)).energy, np.inf)
+
+
+def _search_families(pick: _Pick, s_flat: _Pick, xt: np.ndarray, zt: np.ndarray, at: np.ndarray,
+                     nearest: bool, starts: int) -> None:
+    """Offer the free C and the upward S at targets `at`; keep the S followed from flat in s_flat."""
+    x, z = xt[at], zt[at]
+    for nu_c, q_c, ok_c in _solve_family(_sample_family(-1.0, 1.0), x, z, nearest, starts):
+        pick.offer(_energy(nu_c, q_c, ok_c), _CF, nu_c, q_c, 1.0, at)
+
+    # Upward S: the downward-starting S family at the mirrored target. The sheet that holds the
+    # flat state is the orientation of that family near k → 0 between the fold and Z = 0.
+    probe_nu, probe_q = np.array([-7.0]), np.array([-2.3])
+    flat_sign = np.sign(_jacobian_det(probe_nu, probe_q, _unit(probe_nu, probe_q)))[0]
+    for nu_s, q_s, ok_s in _solve_family(_sample_family(-3.0, -1.0, _NU_MAX_S), x, -z, nearest, starts):
+        u = _unit(np.where(ok_s, nu_s, 0.0), np.where(ok_s, q_s, -2.0))
+        e = np.where(ok_s, u.energy, np.inf)
+        # Only candidates that could win or that lie on the branch from flat need the z ≥ 0 check.
+        on_flat = ok_s & (np.sign(_jacobian_det(nu_s, q_s, u)) == flat_sign)
+        need = np.flatnonzero(np.isfinite(e) & ((e < pick.energy[at]) | on_flat))
+        adm = np.zeros(at.size, dtype=bool)
+        adm[need] = _admissible_s(nu_s[need], q_s[need])
+        pick.offer(np.where(adm, e, np.inf), _S, nu_s, q_s, 1.0, at)
+        s_flat.offer(np.where(on_flat & adm, e, np.inf), _S, nu_s, q_s, 1.0, at)
 
 
 def solve_grid(x: np.ndarray | float, z: np.ndarray | float) -> ElasticaGrid:
@@ -438,26 +630,14 @@ def solve_grid(x: np.ndarray | float, z: np.ndarray | float) -> ElasticaGrid:
 
     nu_t, ell_t, ok_t = _solve_on_table(xt, zt)
     pick.offer(np.where(ok_t, _unit(nu_t, np.full(m, -1.0)).energy / ell_t, np.inf), _CT, nu_t, -1.0, ell_t)
-    for nu_c, q_c, ok_c in _solve_family(_sample_family(-1.0, 1.0), xt, zt):
-        pick.offer(np.where(ok_c, _unit(nu_c, q_c).energy, np.inf), _CF, nu_c, q_c, 1.0)
-
-    # Upward S: the downward-starting S family at the mirrored target. The sheet that holds the
-    # flat state is the orientation of that family near k → 0 between the fold and Z = 0.
-    probe_nu, probe_q = np.array([-7.0]), np.array([-2.3])
-    flat_sign = np.sign(_jacobian_det(probe_nu, probe_q, _unit(probe_nu, probe_q)))[0]
-    s_e = np.full(m, np.inf)
-    s_nu, s_q = np.full(m, np.nan), np.full(m, np.nan)
-    for nu_s, q_s, ok_s in _solve_family(_sample_family(-3.0, -1.0, _NU_MAX_S), xt, -zt):
-        u = _unit(nu_s, q_s)
-        e = np.where(ok_s, u.energy, np.inf)
-        # Only candidates that could win or that lie on the branch from flat need the z ≥ 0 check.
-        on_flat = ok_s & (np.sign(_jacobian_det(nu_s, q_s, u)) == flat_sign)
-        need = np.flatnonzero(np.isfinite(e) & ((e < pick.energy) | on_flat))
-        adm = np.zeros(m, dtype=bool)
-        adm[need] = _admissible_s(nu_s[need], q_s[need])
-        pick.offer(np.where(adm, e, np.inf), _S, nu_s, q_s, 1.0)
-        take = on_flat & adm & (e < s_e)
-        s_e[take], s_nu[take], s_q[take] = e[take], nu_s[take], q_s[take]
+    for nu_c, q_c, ok_c in _solve_taut(xt, zt):
+        pick.offer(_energy(nu_c, q_c, ok_c), _CF, nu_c, q_c, 1.0)
+    s_flat = _Pick(np.full(m, np.inf), np.full(m, _S, dtype=np.int8), np.full(m, np.nan), np.full(m, np.nan), np.ones(m))
+    _search_families(pick, s_flat, xt, zt, np.arange(m), nearest=False, starts=_STARTS)
+    again = np.flatnonzero(pick.code == _UNRESOLVED)
+    if again.size:
+        _search_families(pick, s_flat, xt, zt, again, nearest=True, starts=_RETRY_STARTS)
+    s_nu, s_q = s_flat.nu, s_flat.q
 
     found = pick.code != _UNRESOLVED
     u = _unit(np.where(found, pick.nu, 0.0), np.where(found, pick.q, 0.0))
