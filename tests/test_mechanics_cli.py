@@ -125,10 +125,13 @@ def test_outcomes_cover_the_failure_modes_and_rise_with_stiffness() -> None:
     assert model.decide(60, 150, 0, rng).failure_mode == "no_contact"
     assert model.decide(60, 110, 6, rng).failure_mode == "stuck_on_table"
     assert any(model.decide(90, z, 9, rng).failure_mode == "tip_not_pocketed" for z in range(112, 130))
+    # Table II: validation trials on the paper's law (60, 127, 6.2) succeed more often on stiffer
+    # paper; 400 trials per type separate 70 from 200 gsm by several standard errors.
     rates = []
     base = _config()
-    for gsm in (70, 200):
+    for gsm in (70, 100, 200):
         m = MechanicsOutcome(base.with_paper(gsm))
         rng = np.random.default_rng(1)
-        rates.append(np.mean([m.decide(60, 128, 5.3, rng).outcome == "success" for _ in range(65)]))
-    assert rates[1] > rates[0]
+        rates.append(np.mean([m.decide(60, 127, 6.2, rng).outcome == "success" for _ in range(400)]))
+    assert rates[0] < rates[1] + 0.02 and rates[0] + 0.05 < rates[2]
+    assert 0.7 < rates[0] and rates[2] < 0.99  # near the paper's 78.5 % and 93.8 %, not saturated
