@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
+import threading
+import time
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from flexflip_cli.backends.hw_config import ArmConfig, SafetyConfig
+from flexflip_cli.backends import ur as ur_module
 from flexflip_cli.backends.ur import UrArm, check_pose_limits
-from flexflip_cli.errors import HardwareError, SafetyStop
+from flexflip_cli.errors import HardwareError, Interrupted, SafetyStop
 from flexflip_cli.geometry import Pose
+from flexflip_cli.runner import StopControl
 from tests.fakes.fake_rtde import FakeUr
 
 SAFETY = SafetyConfig((-900.0, -900.0, -50.0), (900.0, 200.0, 600.0), -20.0, 100.0)
@@ -46,7 +52,8 @@ def test_move_converts_to_metres_only_at_the_boundary() -> None:
     arm.move_to(GOOD, speed_mm_s=50.0, accel_mm_s2=250.0)
     (pose, speed, accel, asynchronous), = moves(ur)
     assert pose == pytest.approx([0.3, -0.4, 0.2, math.pi, 0.0, 0.0])
-    assert (speed, accel, asynchronous) == (pytest.approx(0.05), pytest.approx(0.25), False)
+    # Asynchronous, so that Python watches the move and can stop it (see below).
+    assert (speed, accel, asynchronous) == (pytest.approx(0.05), pytest.approx(0.25), True)
     assert arm.read_pose().distance_mm(GOOD) < 1e-9
     # The robot's own limits were asked about exactly this target before the move.
     names = ur.names()
@@ -150,3 +157,55 @@ def test_check_pose_limits_is_empty_exactly_inside_the_allowed_box(x: float, y: 
                                                                    z: float) -> None:
     inside = (-900 <= x <= 900 and -900 <= y <= 200 and z <= 600 and z - (-20.0) >= 100)
     assert (check_pose_limits(Pose((x, y, z), DOWN), SAFETY) == []) == inside
+
+
+def _after_moveL(ur: FakeUr) -> list[str]:
+    names = ur.names()
+    return names[names.index("moveL") + 1:]
+
+
+def test_second_ctrl_c_stops_the_arm_in_the_middle_of_a_move() -> None:
+    """The move is watched from Python, so the signal is acted on at once, not on arrival."""
+    ur = FakeUr(move_time_s=5.0)  # 100 mm down, taking 5 s
+    arm = connect(ur)
+    control = StopControl(notify=lambda _msg: None)
+
+    def press_ctrl_c_twice() -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    timer = threading.Timer(0.3, press_ctrl_c_twice)
+    with control.installed():
+        t0 = time.monotonic()
+        timer.start()
+        with pytest.raises(Interrupted):
+            arm.move_to(GOOD, speed_mm_s=20.0, accel_mm_s2=250.0)
+        elapsed = time.monotonic() - t0
+    timer.join()
+    assert elapsed < 2.0
+    assert "stopL" in _after_moveL(ur)
+    z = arm.read_pose().t_mm[2]
+    assert 200.0 + 1.0 < z < 300.0 - 1.0  # stopped part-way, not at either end
+    assert ur.motion is None
+
+
+def test_a_stalled_move_times_out_and_stops_the_arm(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(ur_module, "_MOVE_SLACK_S", 0.2)
+    ur = FakeUr(move_time_s=0.1, stall_moves=True)
+    arm = connect(ur)
+    near = Pose((300.0, -400.0, 299.0), DOWN)  # 1 mm: budget 2 × (1/50 + 50/250) + 0.2 s
+    t0 = time.monotonic()
+    with pytest.raises(HardwareError, match="did not complete"):
+        arm.move_to(near, speed_mm_s=50.0, accel_mm_s2=250.0)
+    assert time.monotonic() - t0 < 2.0
+    assert "stopL" in _after_moveL(ur)
+
+
+def test_a_move_waits_for_arrival() -> None:
+    ur = FakeUr(move_time_s=0.3)
+    arm = connect(ur)
+    t0 = time.monotonic()
+    arm.move_to(GOOD, speed_mm_s=50.0, accel_mm_s2=250.0)
+    assert time.monotonic() - t0 >= 0.3
+    assert arm.read_pose().distance_mm(GOOD) < 1e-9 and "stopL" not in _after_moveL(ur)

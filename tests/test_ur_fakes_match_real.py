@@ -8,7 +8,7 @@ import re
 
 import pytest
 
-from tests.fakes.fake_rtde import FakeRtdeControl, FakeRtdeIO, FakeRtdeReceive
+from tests.fakes.fake_rtde import FakeAsyncStatus, FakeRtdeControl, FakeRtdeIO, FakeRtdeReceive
 
 rtde_control = pytest.importorskip("rtde_control")
 rtde_receive = pytest.importorskip("rtde_receive")
@@ -18,6 +18,7 @@ PAIRS = [
     (FakeRtdeControl, rtde_control.RTDEControlInterface),
     (FakeRtdeReceive, rtde_receive.RTDEReceiveInterface),
     (FakeRtdeIO, rtde_io.RTDEIOInterface),
+    (FakeAsyncStatus, rtde_control.AsyncOperationStatus),
 ]
 
 

@@ -102,6 +102,45 @@ def test_drop_frames_skips_stale_frames(tmp_path):
     cam.close()
 
 
+class _HangingCapture:
+    """A driver whose read never returns (a camera pulled out mid-stream)."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.release_called = False
+        self._never = threading.Event()
+
+    def grab(self) -> bool:
+        return True
+
+    def read(self) -> tuple[bool, None]:
+        self._never.wait()
+        return False, None
+
+    def release(self) -> None:
+        self.release_called = True
+
+
+def test_a_hanging_driver_fails_the_grab_instead_of_freezing_the_sweep(tmp_path):
+    import time
+
+    frames = [np.full((H, W), 10 * i, np.uint8) for i in range(3)]
+    cam = OpenCvCamera(camera(device=write_sequence(tmp_path, frames), drop_frames=0, timeout_s=0.2))
+    cam._cap.release()
+    cam._cap = hanging = _HangingCapture()
+    t0 = time.monotonic()
+    with pytest.raises(HardwareError, match="did not return within 1.2 s") as info:
+        cam.grab()
+    assert 1.1 < time.monotonic() - t0 < 3.0 and info.value.recoverable
+    # Once hung, it stays refused at once (until reopened), and closing does not block on it.
+    t0 = time.monotonic()
+    with pytest.raises(HardwareError, match="hung on an earlier read"):
+        cam.grab()
+    cam.close()
+    assert time.monotonic() - t0 < 0.5 and not hanging.release_called
+
+
 def test_mock_camera_replays_frames_and_drops_the_ones_it_is_told_to():
     frames = [np.full((2, 2), i, np.uint8) for i in range(3)]
     cam = MockCamera(frames, drop_at={1})

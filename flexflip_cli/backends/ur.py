@@ -27,6 +27,14 @@ _RTDE_REQUEST_PROTOCOL_VERSION = 86
 _RTDE_PROTOCOL_VERSION = 2
 # stopL's deceleration (m/s²): ur_rtde's own default, hard enough to stop within millimetres.
 _STOP_DECEL_M_S2 = 10.0
+# A move runs asynchronously and is watched from Python every _POLL_S, so that a signal (Ctrl-C,
+# SIGTERM) or a safety stop is acted on at once: a blocking moveL would hold Python until the
+# arm arrived. It has arrived when the controller's async operation has ended and the TCP is
+# within these of the target; it is stopped and reported if it takes longer than twice the
+# trapezoidal-profile time plus _MOVE_SLACK_S.
+_POLL_S = 0.01
+_ARRIVE_MM, _ARRIVE_DEG = 1.0, 0.5
+_MOVE_SLACK_S = 2.0
 
 SAFETY_MODES = {
     1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
@@ -275,23 +283,52 @@ class UrArm:
         if not self.is_pose_safe(pose):
             raise SafetyStop(f"refusing move to {_fmt(pose)}: outside the robot's safety limits")
         target = pose.to_ur()
+        start = self.read_pose()
+        control = self._control_()
         try:
-            arrived = self._control_().moveL(target, speed_mm_s / 1000.0, accel_mm_s2 / 1000.0,
-                                             asynchronous=False)
+            accepted = control.moveL(target, speed_mm_s / 1000.0, accel_mm_s2 / 1000.0, asynchronous=True)
         except RuntimeError as e:
             self._stop_quietly()
             raise HardwareError(f"UR arm: moveL failed: {e}") from e
+        if not accepted:
+            self._stop_quietly()
+            reason = self._stop_reason_quietly()
+            if reason is not None:
+                raise SafetyStop(f"UR arm: {reason} at the start of a move to {_fmt(pose)}")
+            raise HardwareError(f"UR arm: moveL to {_fmt(pose)} was refused")
+        distance = start.distance_mm(pose)
+        budget = 2.0 * (distance / speed_mm_s + speed_mm_s / accel_mm_s2) + _MOVE_SLACK_S
         try:
-            reason = self._stop_reason()
-        except RuntimeError as e:
+            self._watch_move(pose, time.monotonic() + budget)
+        except BaseException:
+            # A fault, a safety stop, Ctrl-C or SIGTERM: the arm is told to stop before anything else.
             self._stop_quietly()
-            raise HardwareError(f"UR arm: lost after moveL: {e}") from e
-        if reason is not None:
-            self._stop_quietly()
-            raise SafetyStop(f"UR arm: {reason} during move to {_fmt(pose)}")
-        if not arrived:
-            self._stop_quietly()
-            raise HardwareError(f"UR arm: moveL to {_fmt(pose)} did not complete")
+            raise
+
+    def _watch_move(self, pose: Pose, deadline: float) -> None:
+        """Poll an asynchronous move until it arrives; raise on a stop, a lost link or a timeout."""
+        control, receive = self._control_(), self._receive_()
+        while True:
+            try:
+                reason = self._stop_reason()
+                running = bool(control.getAsyncOperationProgressEx().isAsyncOperationRunning())
+                here = Pose.from_ur(receive.getActualTCPPose())
+            except RuntimeError as e:
+                raise HardwareError(f"UR arm: lost during the move to {_fmt(pose)}: {e}") from e
+            if reason is not None:
+                raise SafetyStop(f"UR arm: {reason} during move to {_fmt(pose)}")
+            if not running and here.distance_mm(pose) <= _ARRIVE_MM and here.angle_to_deg(pose) <= _ARRIVE_DEG:
+                return
+            if time.monotonic() > deadline:
+                raise HardwareError(f"UR arm: moveL to {_fmt(pose)} did not complete "
+                                    f"(stopped {here.distance_mm(pose):.1f} mm short)")
+            time.sleep(_POLL_S)
+
+    def _stop_reason_quietly(self) -> str | None:
+        try:
+            return self._stop_reason()
+        except (RuntimeError, HardwareError):
+            return None
 
     def stop(self) -> None:
         """Decelerate the TCP to rest now."""

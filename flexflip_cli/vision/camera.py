@@ -6,6 +6,7 @@ H×W×3 BGR) or raises a recoverable `HardwareError`, so a dropped frame becomes
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Collection, Sequence
 from typing import Any
@@ -14,6 +15,9 @@ import numpy as np
 
 from flexflip_cli.errors import HardwareError
 from flexflip_cli.vision.config import CameraConfig
+
+# OpenCV's own read timeout is honoured by some backends only; the watchdog allows this beyond it.
+_WATCHDOG_SLACK_S = 1.0
 
 
 class Undistorter:
@@ -63,6 +67,7 @@ class OpenCvCamera:
         self.config = config
         self._undistort = Undistorter(config)
         self._name = f"camera {config.device!r}"
+        self._hung: str | None = None
         timeout_ms = int(config.timeout_s * 1000)
         params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, timeout_ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, timeout_ms]
         # OpenCV logs its own warnings when a device is missing; the HardwareError says it once.
@@ -89,9 +94,35 @@ class OpenCvCamera:
             self.close()
             raise HardwareError(f"{self._name}: {problem}")
 
+    def _guarded(self, call: Callable[[], Any], what: str) -> Any:
+        """Run one driver call under a watchdog: a driver that hangs (a USB camera pulled out,
+        a stalled network stream) fails the grab after timeout_s + 1 s instead of freezing the
+        sweep; the camera is then unusable until it is opened again."""
+        if self._hung:
+            raise HardwareError(f"{self._name}: hung on an earlier {self._hung}; reconnect it and resume")
+        box: list[Any] = []
+
+        def run() -> None:
+            try:
+                box.append((True, call()))
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+                box.append((False, exc))
+
+        worker = threading.Thread(target=run, name=f"camera {what}", daemon=True)
+        worker.start()
+        worker.join(self.config.timeout_s + _WATCHDOG_SLACK_S)
+        if not box:
+            self._hung = what
+            raise HardwareError(f"{self._name}: {what} did not return within "
+                                f"{self.config.timeout_s + _WATCHDOG_SLACK_S:g} s (driver hung)")
+        ok, value = box[0]
+        if not ok:
+            raise HardwareError(f"{self._name}: {what} failed: {value}") from value
+        return value
+
     def _read(self) -> np.ndarray:
         t0 = time.monotonic()
-        ok, frame = self._cap.read()
+        ok, frame = self._guarded(self._cap.read, "read")
         if not ok or frame is None:
             raise HardwareError(f"{self._name}: dropped a frame (none within {self.config.timeout_s:g} s)")
         if time.monotonic() - t0 > self.config.timeout_s:
@@ -101,7 +132,7 @@ class OpenCvCamera:
     def grab(self) -> np.ndarray:
         """A fresh undistorted frame (uint8 BGR): the queued stale ones are discarded first."""
         for _ in range(self.config.drop_frames):
-            self._cap.grab()
+            self._guarded(self._cap.grab, "grab")
         frame = self._read()
         try:
             return self._undistort(frame)
@@ -109,7 +140,9 @@ class OpenCvCamera:
             raise HardwareError(f"{self._name}: {exc}") from None
 
     def close(self) -> None:
-        self._cap.release()
+        # A hung driver would block release as well; the daemon worker is abandoned with it.
+        if not self._hung:
+            self._cap.release()
 
 
 class MockCamera:

@@ -8,6 +8,7 @@ State and fault switches live on `FakeUr`, shared by the three interfaces.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,6 +37,22 @@ class FakeUr:
     protective_stop_on_move: bool = False  # the next moveL ends in a protective stop
     move_raises: bool = False  # the RTDE link drops during moveL
     io_returns: bool = True
+    # An asynchronous moveL takes this long (s) on the wall clock; 0 arrives at once.
+    move_time_s: float = 0.0
+    stall_moves: bool = False  # an asynchronous move starts, then never progresses
+    motion: tuple[list[float], list[float], float, float] | None = None  # start, target, t0, duration
+
+    def pose_now(self) -> list[float]:
+        """The TCP pose, interpolated along a running asynchronous move (ends the move on arrival)."""
+        if self.motion is None:
+            return list(self.tcp_pose)
+        start, target, t0, duration = self.motion
+        f = 0.0 if self.stall_moves else min(1.0, (time.monotonic() - t0) / duration) if duration > 0 else 1.0
+        pose = [a + f * (b - a) for a, b in zip(start, target)]
+        if f >= 1.0:
+            self.motion = None
+        self.tcp_pose = pose
+        return list(pose)
 
     def control(self, hostname: str, frequency: float = -1.0) -> FakeRtdeControl:
         self.calls.append(("RTDEControlInterface", (hostname, frequency)))
@@ -64,17 +81,30 @@ class FakeRtdeControl:
     def moveL(self, pose: list[float], speed: float = 0.25, acceleration: float = 1.2,
               asynchronous: bool = False) -> bool:
         self._log("moveL", list(pose), speed, acceleration, asynchronous)
-        if self._ur.move_raises:
+        ur = self._ur
+        if ur.move_raises:
             self._connected = False
             raise RuntimeError("RTDEControlInterface: failed to send command")
-        if self._ur.protective_stop_on_move or self._ur.protective_stopped:
-            self._ur.protective_stopped = True
+        if ur.protective_stopped:
             return False
-        self._ur.tcp_pose = list(pose)
+        if ur.protective_stop_on_move:
+            # Accepted, then the arm hits something at once.
+            ur.protective_stopped = True
+            return True
+        if asynchronous:
+            ur.motion = (ur.pose_now(), list(pose), time.monotonic(), ur.move_time_s)
+            return True
+        ur.tcp_pose = list(pose)
         return True
 
     def stopL(self, a: float = 10.0, asynchronous: bool = False) -> None:
         self._log("stopL", a, asynchronous)
+        self._ur.pose_now()
+        self._ur.motion = None
+
+    def getAsyncOperationProgressEx(self) -> FakeAsyncStatus:
+        self._ur.pose_now()
+        return FakeAsyncStatus(self._ur.motion is not None)
 
     def setTcp(self, arg0: list[float]) -> bool:
         self._log("setTcp", list(arg0))
@@ -93,13 +123,23 @@ class FakeRtdeControl:
         self._connected = False
 
 
+class FakeAsyncStatus:
+    """What getAsyncOperationProgressEx returns (rtde_control.AsyncOperationStatus)."""
+
+    def __init__(self, running: bool) -> None:
+        self._running = running
+
+    def isAsyncOperationRunning(self) -> bool:
+        return self._running
+
+
 class FakeRtdeReceive:
     def __init__(self, ur: FakeUr) -> None:
         self._ur = ur
         self._connected = True
 
     def getActualTCPPose(self) -> list[float]:
-        return list(self._ur.tcp_pose)
+        return self._ur.pose_now()
 
     def isProtectiveStopped(self) -> bool:
         return self._ur.protective_stopped
