@@ -1,7 +1,8 @@
 """Connecting to a UR that is not there, or that accepts TCP and never speaks RTDE.
 
 These use the real ur_rtde constructors behind UrArm's probe: the constructors hang forever,
-holding the GIL, against a silent listener, so the probe must refuse before they are called.
+holding the GIL, against a silent listener, so the probe must refuse before they are called; and
+against a host that answers the handshake and then stalls, only a child process can try them.
 """
 
 from __future__ import annotations
@@ -78,3 +79,15 @@ def test_no_thread_outlives_a_failed_connect() -> None:
             UrArm(ArmConfig(host=host, connect_timeout_s=0.3), SAFETY)
     time.sleep(0.05)
     assert set(threading.enumerate()) <= before
+
+
+def test_a_host_that_answers_the_handshake_then_stalls_is_refused_in_time() -> None:
+    import multiprocessing
+
+    with tcp_listener("rtde") as host:
+        t0 = time.monotonic()
+        with pytest.raises(HardwareError, match=r"answers RTDE but the connection did not complete within 1 s"):
+            UrArm(ArmConfig(host=host, connect_timeout_s=1.0), SAFETY)
+        elapsed = time.monotonic() - t0
+    assert elapsed < 1.0 + 4.0 + 2.0
+    assert not [c for c in multiprocessing.active_children() if c.name.startswith("flexflip-rtde")]

@@ -160,6 +160,54 @@ def _real_receive(host: str, frequency: float) -> Any:
     return rtde_receive.RTDEReceiveInterface(host, frequency)
 
 
+# A spawned child needs this on top of the connect timeout to start Python and import ur_rtde.
+_REHEARSAL_STARTUP_S = 4.0
+
+
+def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -> None:
+    """Build the ur_rtde `kind` interface ("receive" or "control") once in a child process.
+
+    ur_rtde's constructors hold the GIL while they wait, so a controller that answers the RTDE
+    handshake and then stalls would freeze this process for good, watchdog thread and signal
+    handlers included. A child can be killed: only if it connects (and disconnects) in time is
+    the real interface built here. HardwareError if it stalls or fails.
+    """
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    receiver, sender = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=_rehearsal, args=(kind, host, frequency, sender),
+                        name=f"flexflip-rtde-{kind}", daemon=True)
+    child.start()
+    sender.close()
+    where = f"RTDE {kind} at {host}:{RTDE_PORT}"
+    try:
+        # The child sends "" on success or the error's text as soon as it knows.
+        if not receiver.poll(timeout_s + _REHEARSAL_STARTUP_S):
+            raise HardwareError(f"{where}: the controller answers RTDE but the connection did not "
+                                f"complete within {timeout_s:g} s")
+        try:
+            message = receiver.recv()
+        except EOFError:
+            message = f"the connecting process died (exit code {child.exitcode})"
+        if message:
+            raise HardwareError(f"{where}: {message}")
+    finally:
+        if child.is_alive():
+            child.kill()
+        child.join(2.0)
+        receiver.close()
+
+
+def _rehearsal(kind: str, host: str, frequency: float, conn: Any) -> None:
+    try:
+        iface = (_real_control if kind == "control" else _real_receive)(host, frequency)
+        disconnect_quietly(iface)
+        conn.send("")
+    except BaseException as e:  # noqa: BLE001 - reported to the parent as text
+        conn.send(str(e) or type(e).__name__)
+
+
 def disconnect_quietly(iface: Any) -> None:
     try:
         iface.disconnect()
@@ -190,6 +238,9 @@ class UrArm:
         frequency = config.rtde_frequency_hz if config.rtde_frequency_hz is not None else -1.0
         if probe is not None:
             probe(host, timeout_s)
+        if real:
+            rehearse_connect("receive", host, frequency, timeout_s)
+            rehearse_connect("control", host, frequency, timeout_s)
         where = f"{host}:{RTDE_PORT}"
         self._receive: Any = None
         self._control: Any = None
