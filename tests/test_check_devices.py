@@ -129,3 +129,45 @@ def test_regulators_ur_analog_silent_controller() -> None:
         report = check_regulators(cfg, connect_timeout_s=0.5)
         assert time.monotonic() - t0 < 1.5
     assert report.lines == (f"no RTDE answer from {host}:30004 within 0.5 s",)
+
+
+def _paper_profile():
+    from pathlib import Path
+
+    from flexflip_cli.profile import load_profile
+
+    return load_profile(Path(__file__).resolve().parents[1] / "hardware_profiles" / "paper_ur10.toml")
+
+
+def test_move_check_goes_to_the_observe_pose_and_back_then_stops() -> None:
+    from flexflip_cli.backends.devices_check import move_check
+    from flexflip_cli.backends.ur import UrArm
+
+    ur = FakeUr(tcp_pose=[0.6, 0.05, 0.4, 3.14159, 0.0, 0.0])
+    prof = _paper_profile()
+
+    def connect(cfg, safety):
+        return UrArm(cfg, safety, control_factory=ur.control, receive_factory=ur.receive)
+
+    report = move_check(prof, CheckReport("arm", True, ("connected",)), connect)
+    assert report == CheckReport("arm", True, ("connected", "moved to the observe pose and back"))
+    targets = [args[0] for name, args in ur.calls if name == "moveL"]
+    assert targets == [pytest.approx([0.66, 0.0, 0.35, 3.14159, 0.0, 0.0], abs=1e-5),
+                       pytest.approx([0.6, 0.05, 0.4, 3.14159, 0.0, 0.0], abs=1e-5)]
+    # Every target was checked by the robot first; the arm is stopped and released at the end.
+    names = ur.names()
+    assert names.count("isPoseWithinSafetyLimits") == 2
+    assert names[-3:] == ["stopL", "control.disconnect", "receive.disconnect"]
+
+
+def test_move_check_refuses_a_start_outside_the_profile_and_says_why() -> None:
+    from flexflip_cli.backends.devices_check import move_check
+    from flexflip_cli.backends.ur import UrArm
+
+    ur = FakeUr(tcp_pose=[0.6, 0.05, 0.08, 3.14159, 0.0, 0.0])  # 80 mm over the table: too low
+    report = move_check(_paper_profile(), CheckReport("arm", True, ("connected",)),
+                        lambda cfg, safety: UrArm(cfg, safety, control_factory=ur.control, receive_factory=ur.receive))
+    assert not report.ok
+    assert report.lines[-1].startswith("move check failed: refusing move to (600.0, 50.0, 80.0) mm")
+    # It went to the observe pose, then refused the way back down: one move only.
+    assert [name for name, _ in ur.calls].count("moveL") == 1

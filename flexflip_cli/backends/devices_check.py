@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 from flexflip_cli.backends.check import CheckReport, check_arm, check_regulators
 from flexflip_cli.errors import FlexflipError
 from flexflip_cli.profile import Profile
 
+# Builds the UR arm from its config and the safety limits (tests pass one over a fake controller).
+ArmConnector = Callable[[Any, Any], Any]
 
-def check_profile(prof: Profile, *, move: bool = False) -> list[CheckReport]:
-    """One report per device; nothing moves unless `move` is given."""
+
+def check_profile(prof: Profile, *, move: bool = False, connect_arm: ArmConnector | None = None) -> list[CheckReport]:
+    """One report per device; nothing moves unless `move` is given (`connect_arm` builds the arm)."""
     from flexflip_cli.backends.real import arm_config, regulator_config, safety_config, vision_configs
 
     devices = prof.devices
@@ -18,7 +24,7 @@ def check_profile(prof: Profile, *, move: bool = False) -> list[CheckReport]:
     else:
         report = check_arm(arm_config(prof), safety_config(prof))
         if report.ok and move:
-            report = _move_check(prof, report)
+            report = move_check(prof, report, connect_arm)
         reports.append(report)
     timeout_s = prof.section("arm")["connect_timeout_s"]
     reports.append(check_regulators(regulator_config(prof), connect_timeout_s=timeout_s))
@@ -49,14 +55,14 @@ def check_profile(prof: Profile, *, move: bool = False) -> list[CheckReport]:
     return reports
 
 
-def _move_check(prof: Profile, report: CheckReport) -> CheckReport:
+def move_check(prof: Profile, report: CheckReport, connect_arm: ArmConnector | None = None) -> CheckReport:
     """Move to the observe pose and back to where the arm was, with every limit checked."""
     from flexflip_cli.backends.real import arm_config, safety_config
     from flexflip_cli.backends.ur import UrArm
 
     a = prof.section("arm")
     try:
-        arm = UrArm(arm_config(prof), safety_config(prof))
+        arm = (connect_arm or UrArm)(arm_config(prof), safety_config(prof))
         try:
             start = arm.read_pose()
             arm.move_to(prof.observe_pose(), speed_mm_s=a["approach_speed_mm_s"], accel_mm_s2=a["accel_mm_s2"])
