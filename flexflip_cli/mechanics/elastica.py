@@ -331,7 +331,7 @@ def _solve_taut(xt: np.ndarray, zt: np.ndarray) -> list[tuple[np.ndarray, np.nda
     must point at π/4 + t/2 (its components are in the ratio de : cos t), a scalar equation in t
     solved by bisection on a bracketing scan; then λ = 2 cos t / v_z, K = λ + u0 and ν = K − ln 4.
     """
-    ts = np.linspace(-np.pi / 2, np.pi / 2, 361)[1:-1]
+    ts = np.linspace(-np.pi / 2, np.pi / 2, 241)[1:-1]
     # |tip − unit circle| ≤ 2 √(2 − 2 sin t) / λ ≤ 4 / λ: with λ ≥ 20 only r ≥ 0.8 can be taut.
     near = np.flatnonzero(np.hypot(xt, zt) >= 1.0 - 4.0 / _TAUT_MARGIN - 1e-9)
     full = [(np.full(xt.size, np.nan), np.full(xt.size, np.nan), np.zeros(xt.size, dtype=bool)) for _ in range(3)]
@@ -361,11 +361,14 @@ def _taut_roots(xt: np.ndarray, zt: np.ndarray, ts: np.ndarray) -> list[tuple[np
     out = []
     for _ in range(3):
         has = cross.any(axis=1)
+        if not has.any():
+            break
         first = np.argmax(cross, axis=1)
         cross[np.arange(n), first] = False
         lo, hi = ts[first], ts[first + 1]
         d_lo = mismatch(lo, xt, zt)
-        for _ in range(48):
+        # A bracket of π/240 halved 44 times is below 1e-15 rad.
+        for _ in range(44):
             mid = (lo + hi) / 2.0
             d_mid = mismatch(mid, xt, zt)
             left = np.sign(d_mid) == np.sign(d_lo)
