@@ -44,9 +44,12 @@ def plot_map(grid: ElasticaGrid, path: Path, shapes_at: tuple[tuple[float, float
     mu = np.where(np.isfinite(grid.s_mu_min), grid.s_mu_min, grid.mu_min)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     extent = (grid.x.min(), grid.x.max(), grid.z.min(), grid.z.max())
-    for ax, data, label, vmax in ((axes[0], energy, "Flexural energy (R_f / L)", None), (axes[1], mu, "Minimum friction coefficient", 2.0)):
-        im = ax.imshow(data.T, origin="lower", extent=extent, cmap="viridis", vmax=vmax, aspect="equal")
-        fig.colorbar(im, ax=ax, label=label)
+    # A strip pulled taut near the rim stores energy without bound; the 95th percentile keeps the
+    # colours for the region where the strip is flexed (the rim saturates, as in the paper's figure).
+    e_max = float(np.nanpercentile(energy, 95)) if np.isfinite(energy).any() else None
+    for ax, data, label, vmax in ((axes[0], energy, "Flexural energy (R_f / L)", e_max), (axes[1], mu, "Minimum friction coefficient", 2.0)):
+        im = ax.imshow(data.T, origin="lower", extent=extent, cmap="viridis", vmin=0.0, vmax=vmax, aspect="equal")
+        fig.colorbar(im, ax=ax, label=label, extend="max")
         t = np.linspace(0, np.pi, 200)
         ax.plot(np.cos(t), np.sin(t), color="0.5", lw=0.8)
         for x, z in shapes_at:
