@@ -250,3 +250,21 @@ def test_incomplete_e_matches_scipy_and_its_derivative_near_m_one() -> None:
         h = 1e-6
         d = (ellipeinc(p + h, m, m1) - ellipeinc(p - h, m, m1)) / (2 * h)
         assert d == pytest.approx(np.sqrt(m1 + m * np.cos(p) ** 2), abs=1e-8)
+
+
+def test_the_fast_table_check_of_an_s_agrees_with_sampling_the_shape() -> None:
+    """Where the tangent swings within ±π the S's lowest point is an end; elsewhere it is sampled.
+
+    Candidates end on or above the table (they are solved for targets with Z ≥ 0), so only such
+    shapes are drawn. A check on the wrong angle once let 1.3 % of them through the table.
+    """
+    from flexflip_cli.mechanics.elastica import _admissible_s, _unit_curve
+
+    rng = np.random.default_rng(11)
+    nu, q = rng.uniform(-6.0, 4.0, 4000), rng.uniform(-2.999, -1.001, 4000)
+    _, zd = _unit_curve(nu[:, None], q[:, None], np.linspace(0.0, 1.0, 801)[None, :])
+    above = -zd[:, -1] >= 0.0
+    nu, q, z_up = nu[above], q[above], -zd[above]
+    sampled = np.min(z_up, axis=1) >= -1e-9
+    assert 0.05 < 1.0 - sampled.mean() < 0.5
+    assert np.array_equal(_admissible_s(nu, q), sampled)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from flexflip_cli.errors import HardwareError
-from flexflip_cli.vision.camera import MockCamera, OpenCvCamera, Undistorter, undistort
+from flexflip_cli.vision.camera import OpenCvCamera, Undistorter, undistort
+from tests.fakes.replay_camera import ReplayCamera
 from flexflip_cli.vision.config import CameraConfig, TagConfig
 from flexflip_cli.geometry import Pose
 from flexflip_cli.vision.localize import detect_tag_pose, make_detector
@@ -143,7 +144,7 @@ def test_a_hanging_driver_fails_the_grab_instead_of_freezing_the_sweep(tmp_path)
 
 def test_mock_camera_replays_frames_and_drops_the_ones_it_is_told_to():
     frames = [np.full((2, 2), i, np.uint8) for i in range(3)]
-    cam = MockCamera(frames, drop_at={1})
+    cam = ReplayCamera(frames, drop_at={1})
     assert cam.grab()[0, 0] == 0
     with pytest.raises(HardwareError, match="dropped frame 1") as info:
         cam.grab()
@@ -162,7 +163,7 @@ def test_mock_camera_drop_rate_is_seeded_and_renderer_is_called_per_grab():
         return np.full((1, 1), next(counter) % 256, np.uint8)
 
     def run(seed):
-        cam = MockCamera(renderer=renderer, seed=seed, drop_rate=0.25)
+        cam = ReplayCamera(renderer=renderer, seed=seed, drop_rate=0.25)
         out = []
         for _ in range(400):
             try:
@@ -179,8 +180,8 @@ def test_mock_camera_drop_rate_is_seeded_and_renderer_is_called_per_grab():
 
 def test_mock_camera_rejects_contradictory_setups():
     with pytest.raises(ValueError):
-        MockCamera()
+        ReplayCamera()
     with pytest.raises(ValueError):
-        MockCamera([np.zeros((1, 1), np.uint8)], renderer=lambda: np.zeros((1, 1), np.uint8))
+        ReplayCamera([np.zeros((1, 1), np.uint8)], renderer=lambda: np.zeros((1, 1), np.uint8))
     with pytest.raises(ValueError):
-        MockCamera([np.zeros((1, 1), np.uint8)], drop_rate=1.5)
+        ReplayCamera([np.zeros((1, 1), np.uint8)], drop_rate=1.5)

@@ -10,7 +10,7 @@ import pytest
 from flexflip_cli.backends.base import ArmStatus, StripFix, TrialContext
 from flexflip_cli.errors import HardwareError, LocalizationError
 from flexflip_cli.geometry import Pose, hand_in_strip
-from flexflip_cli.vision.camera import MockCamera
+from tests.fakes.replay_camera import ReplayCamera
 from flexflip_cli.vision.config import CameraConfig, TagConfig
 from flexflip_cli.vision.judge import VisionJudge
 from flexflip_cli.vision.localize import AprilTagLocalizer
@@ -74,7 +74,7 @@ def setup(grasped: bool, localizer, **kwargs):
     target = STRIP @ hand_in_strip(60.0, 125.0, 3.0)
     arm = FakeArm(target, stuck=kwargs.pop("stuck", False))
     scene = Scene(arm, grasped, kwargs.pop("lose_after_lift", False))
-    camera = MockCamera(renderer=scene.render, drop_at=kwargs.pop("drop_at", ()))
+    camera = ReplayCamera(renderer=scene.render, drop_at=kwargs.pop("drop_at", ()))
     ctx = TrialContext(0, 60.0, 125.0, 3.0, target, StripFix(STRIP))
     return VisionJudge(arm, camera, localizer, **kwargs), arm, camera, ctx
 
@@ -133,4 +133,4 @@ def test_an_arm_that_did_not_lift_is_a_fault_not_a_failure(localizer):
                                     {"min_rise_mm": 0.0}, {"speed_mm_s": 0.0}])
 def test_impossible_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
-        VisionJudge(FakeArm(Pose()), MockCamera([np.zeros((1, 1), np.uint8)]), None, **kwargs)  # type: ignore[arg-type]
+        VisionJudge(FakeArm(Pose()), ReplayCamera([np.zeros((1, 1), np.uint8)]), None, **kwargs)  # type: ignore[arg-type]

@@ -13,7 +13,6 @@ from flexflip_cli.geometry import Pose
 from flexflip_cli.vision.config import CameraConfig, TagConfig
 from flexflip_cli.vision.localize import (
     AprilTagLocalizer,
-    MockLocalizer,
     detect_tag_pose,
     make_detector,
     tilt_deg,
@@ -222,36 +221,3 @@ def test_many_detectors_can_be_made_and_dropped():
         d = make_detector("tag36h11")
         assert [t.tag_id for t in d.detect(img)] == [7]
         del d
-
-
-# --- the mock ----------------------------------------------------------------------------
-
-
-def test_mock_localizer_loses_the_tag_when_told_and_records_calls():
-    strip = strip_at(450.0, 140.0)
-    loc = MockLocalizer(strip, lose_at={1})
-    frame = np.zeros((4, 4), np.uint8)
-    assert loc.locate(frame, BASE_TCP).base_strip == strip
-    with pytest.raises(LocalizationError, match="tag lost") as info:
-        loc.locate(frame, BASE_TCP)
-    assert info.value.recoverable
-    assert loc.locate(frame, BASE_TCP).base_strip == strip
-    assert [c[0] for c in loc.calls] == ["locate"] * 3 and loc.calls[0][1] == BASE_TCP
-
-
-def test_mock_localizer_faults_are_seeded():
-    def outcomes(seed):
-        loc = MockLocalizer(strip_at(0, 0), seed=seed, lose_rate=0.3, noise_mm=0.5)
-        out = []
-        for _ in range(200):
-            try:
-                out.append(loc.locate(np.zeros((1, 1), np.uint8), BASE_TCP).base_strip.t_mm)
-            except LocalizationError:
-                out.append(None)
-        return out
-
-    a, b = outcomes(4), outcomes(4)
-    assert a == b and a != outcomes(5)
-    lost = sum(o is None for o in a)
-    assert 40 <= lost <= 80
-    assert max(abs(v) for o in a if o is not None for v in o) < 3.0

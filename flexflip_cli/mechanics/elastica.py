@@ -427,10 +427,10 @@ def _solve_on_table(xt: np.ndarray, zt: np.ndarray) -> tuple[np.ndarray, np.ndar
 def _admissible_s(nu: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Whether the upward S (mirror of (ν, q)) keeps z ≥ 0; sampled where the angle bound fails."""
     theta0 = _theta0(nu)
-    psi = _unit(nu, q).tip_angle - nu
+    psi = _unit(nu, q).tip_angle - theta0
     # Upward S: φ rises from 0 to θ0 − ψ, then falls to −(θ0 + ψ); within ±π z has its
     # minimum at an end, so only larger swings need the sampled check.
-    ok = (nu - psi <= np.pi) & (nu + psi <= np.pi)
+    ok = (theta0 - psi <= np.pi) & (theta0 + psi <= np.pi)
     bad = np.flatnonzero(~ok)
     if bad.size:
         s = np.linspace(0.0, 1.0, 257)[None, :]

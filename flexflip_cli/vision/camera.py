@@ -1,14 +1,16 @@
-"""Cameras: the palm webcam through OpenCV, and a mock that replays or renders frames.
+"""The palm webcam through OpenCV.
 
-Both implement `backends.base.Camera`: `grab()` returns one undistorted frame (uint8, H×W or
+It implements `backends.base.Camera`: `grab()` returns one undistorted frame (uint8, H×W or
 H×W×3 BGR) or raises a recoverable `HardwareError`, so a dropped frame becomes a trial fault.
+The mock rig's camera is `backends.mock.MockCamera`; tests replay rendered frames through
+`tests/fakes/replay_camera.py`.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -143,52 +145,3 @@ class OpenCvCamera:
         # A hung driver would block release as well; the daemon worker is abandoned with it.
         if not self._hung:
             self._cap.release()
-
-
-class MockCamera:
-    """Replays `frames` in turn (cycling) or calls `renderer()` per grab; records every call.
-
-    Faults: each grab is dropped with probability `drop_rate` (seeded), and the grabs whose
-    0-based index is in `drop_at` are always dropped; a dropped frame is a recoverable
-    `HardwareError`, as on the real camera.
-    """
-
-    def __init__(self, frames: Sequence[np.ndarray] | None = None,
-                 renderer: Callable[[], np.ndarray] | None = None, *, seed: int = 0,
-                 drop_rate: float = 0.0, drop_at: Collection[int] = ()) -> None:
-        if (frames is None) == (renderer is None):
-            raise ValueError("give either frames or a renderer")
-        if frames is not None and len(frames) == 0:
-            raise ValueError("frames is empty")
-        if not 0.0 <= drop_rate <= 1.0:
-            raise ValueError(f"drop_rate must be within 0..1, got {drop_rate}")
-        self._frames = list(frames) if frames is not None else None
-        self._renderer = renderer
-        self._rng = np.random.default_rng(seed)
-        self.drop_rate = drop_rate
-        self.drop_at = frozenset(drop_at)
-        self.calls: list[str] = []
-        self.n_grabs = 0
-        self.n_dropped = 0
-        self.closed = False
-
-    def grab(self) -> np.ndarray:
-        """The next frame, or a recoverable HardwareError for a dropped one."""
-        self.calls.append("grab")
-        if self.closed:
-            raise HardwareError("mock camera: grab after close")
-        index = self.n_grabs
-        self.n_grabs += 1
-        # Draw every time so that the fault sequence does not depend on drop_at.
-        dropped = self._rng.random() < self.drop_rate or index in self.drop_at
-        if dropped:
-            self.n_dropped += 1
-            raise HardwareError(f"mock camera: dropped frame {index}")
-        if self._frames is not None:
-            return self._frames[index % len(self._frames)]
-        assert self._renderer is not None
-        return self._renderer()
-
-    def close(self) -> None:
-        self.calls.append("close")
-        self.closed = True

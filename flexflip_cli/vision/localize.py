@@ -16,7 +16,6 @@ the intersections of the fitted edge lines, and T_cam_tag comes from OpenCV's pl
 from __future__ import annotations
 
 import math
-from collections.abc import Collection
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -306,33 +305,3 @@ class AprilTagLocalizer:
             if offset > tag.max_offset_mm:
                 out.append(f"strip tip {offset:.1f} mm from where it is expected (limit {tag.max_offset_mm:g} mm)")
         return out
-
-
-class MockLocalizer:
-    """Reports the strip at `base_strip` (plus seeded noise); records calls; can lose the tag.
-
-    Each call loses the tag with probability `lose_rate`, and the calls whose 0-based index is
-    in `lose_at` always do: a recoverable `LocalizationError`, as when the real tag is not seen.
-    """
-
-    def __init__(self, base_strip: Pose, *, seed: int = 0, noise_mm: float = 0.0,
-                 lose_rate: float = 0.0, lose_at: Collection[int] = ()) -> None:
-        if not 0.0 <= lose_rate <= 1.0:
-            raise ValueError(f"lose_rate must be within 0..1, got {lose_rate}")
-        self.base_strip = base_strip
-        self.noise_mm = noise_mm
-        self.lose_rate = lose_rate
-        self.lose_at = frozenset(lose_at)
-        self._rng = np.random.default_rng(seed)
-        self.calls: list[tuple[str, Pose]] = []
-
-    def locate(self, frame: np.ndarray, base_tcp: Pose) -> StripFix:
-        """The configured strip pose, or a LocalizationError for a lost tag."""
-        index = len(self.calls)
-        self.calls.append(("locate", base_tcp))
-        lost = self._rng.random() < self.lose_rate or index in self.lose_at
-        noise = self._rng.normal(0.0, self.noise_mm, 3) if self.noise_mm > 0 else np.zeros(3)
-        if lost:
-            raise LocalizationError(f"mock localizer: tag lost (call {index})")
-        fix = self.base_strip.offset(*(float(v) for v in noise))
-        return StripFix(fix, {"mock": True, "noise_mm": [round(float(v), 4) for v in noise]})
