@@ -56,11 +56,25 @@ def point(x: float = typer.Option(..., "--x", help="X / L of finger #2"),
         _fail(err)
     keys = ("energy", "fx", "fz", "force", "mu_min", "tip_angle_deg", "above_table", "branch")
     row = {k: getattr(sol, k) for k in keys}
+    # The other view (DESIGN, Mechanics): the upward S followed from the flat state, where it
+    # reaches, whichever shape has the least energy; the paper's Fig. 3a draws this one.
+    s_keys = ("energy", "fx", "fz", "force", "mu_min", "tip_angle_deg")
+    s_row = None if sol.s_branch is None else {k: getattr(sol.s_branch, k) for k in s_keys}
+
+    def finite(d: dict) -> dict:
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
     if as_json:
-        typer.echo(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}))
+        typer.echo(json.dumps({**finite(row), "s_from_flat": None if s_row is None else finite(s_row)}))
     else:
         for k, v in row.items():
             typer.echo(f"{k:>14}  {v:.10g}" if isinstance(v, float) else f"{k:>14}  {v}")
+        if s_row is None:
+            typer.echo("the S followed from flat does not reach this point")
+        else:
+            typer.echo("the S followed from flat:")
+            for k, v in s_row.items():
+                typer.echo(f"{k:>14}  {v:.10g}")
 
 
 @theory_app.command("map")

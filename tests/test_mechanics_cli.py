@@ -30,9 +30,21 @@ def test_point_json_keys_and_values() -> None:
     r = CliRunner().invoke(_app(), ["theory", "point", "--x", "0.5", "--z", "0.3", "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
-    assert list(d) == ["energy", "fx", "fz", "force", "mu_min", "tip_angle_deg", "above_table", "branch"]
+    assert list(d) == ["energy", "fx", "fz", "force", "mu_min", "tip_angle_deg", "above_table", "branch", "s_from_flat"]
     sol = solve_point(0.5, 0.3)
     assert d["energy"] == pytest.approx(sol.energy) and d["branch"] == "c_on_table" and d["above_table"] is False
+    # Above the S band the S from flat still reaches here, at more energy than the C on the table.
+    s = d["s_from_flat"]
+    assert list(s) == ["energy", "fx", "fz", "force", "mu_min", "tip_angle_deg"] and s["energy"] > d["energy"]
+
+
+def test_point_json_of_the_s_band_and_of_a_taut_strip() -> None:
+    d = json.loads(CliRunner().invoke(_app(), ["theory", "point", "--x", "0.8", "--z", "0.05", "--json"]).stdout)
+    assert d["branch"] == "s_curve" and d["s_from_flat"]["energy"] == pytest.approx(d["energy"])
+    # Folded back and pulled taut: a C free of the table whose μ_min is beyond a double.
+    d = json.loads(CliRunner().invoke(_app(), ["theory", "point", "--x", "-0.99", "--z", "0.13", "--json"]).stdout)
+    assert d["branch"] == "c_free" and d["mu_min"] is None and d["s_from_flat"] is None
+    assert d["energy"] == pytest.approx(solve_point(-0.99, 0.13).energy, rel=1e-12)
 
 
 @pytest.mark.parametrize("args", [["--x", "0.9", "--z", "0.6"], ["--x", "0.5", "--z", "-0.1"], ["--x", "nan", "--z", "0"]])
