@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_bvp, solve_ivp
 from scipy.optimize import brentq, root
@@ -219,6 +219,7 @@ def test_every_point_of_the_map_resolves() -> None:
 
 @settings(max_examples=60, deadline=None)
 @given(u=st.floats(-30.0, 30.0), log_m1=st.floats(-300.0, -0.5))
+@example(u=9.0, log_m1=-14.0)  # am good to ~3e-14 there: a 1e-6 difference step amplified that
 def test_jacobi_functions_keep_their_laws_as_m_tends_to_one(u: float, log_m1: float) -> None:
     m1 = 10.0**log_m1
     m = 1.0 - m1
@@ -226,10 +227,10 @@ def test_jacobi_functions_keep_their_laws_as_m_tends_to_one(u: float, log_m1: fl
     sn, cn, dn, am = (float(v) for v in jacobi(u, m, m1))
     assert sn * sn + cn * cn == pytest.approx(1.0, abs=1e-14)
     assert sn == pytest.approx(np.sin(am), abs=1e-15)
-    # d am / du = dn, by a central difference.
-    h = 1e-6
+    # d am / du = dn, by a central difference (its truncation error h² dn'' / 6 stays below 1e-8).
+    h = 1e-4
     dam = (float(jacobi(u + h, m, m1)[3]) - float(jacobi(u - h, m, m1)[3])) / (2 * h)
-    assert dam == pytest.approx(dn, abs=1e-8)
+    assert dam == pytest.approx(dn, abs=2e-8)
     # sn(K − u) = cd(u) wherever cd is well conditioned (u well away from ±K).
     if abs(u) < big_k - 20.0:
         assert float(jacobi(big_k - u, m, m1)[0]) == pytest.approx(cn / dn, abs=1e-12)

@@ -88,19 +88,40 @@ def jacobi(u: np.ndarray, m: np.ndarray, m1: np.ndarray) -> tuple[np.ndarray, np
     """sn, cn, dn and am(u | m), with the complementary parameter m1 = 1 − m given exactly.
 
     scipy.special.ellipj takes m alone, so for a taut strip (1 − m below ~1e-6) it sees a rounded
-    1 − m, and below 1.1e-16 it sees m = 1; taut shapes reach 1 − m ~ 1e-290. Where 1 − m is small
-    this runs the same descending-Landen (AGM) recurrence as ellipj but starts it from √m1, and
-    takes dn = √(m1 + m cn²) so that every value is consistent with one amplitude φ.
+    1 − m, and below 1.1e-16 it sees m = 1; taut shapes go far beyond. Where 1 − m is small this
+    uses the expansion to first order in m1 about m = 1 where it is exact to double precision,
+    the m = 1 limit where m1 itself is negligible, and elsewhere the same descending-Landen (AGM)
+    recurrence as ellipj started from √m1 (good to ~1e-12 near ±K, where Landen loses digits).
+    dn = √(m1 + m cn²) keeps every value consistent with one amplitude φ. Checked against mpmath:
+    am and cn within 4e-13 for 1 − m from 1e-6 to 1e-300.
     """
     u, m, m1 = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (u, m, m1)))
     shape = u.shape
     sn, cn, dn, ph = (np.array(v, dtype=float, ndmin=1) for v in ellipj(u.ravel(), m.ravel()))
     u, m, m1 = u.ravel(), m.ravel(), m1.ravel()
-    limit = m1 < _M1_LIMIT
-    ul = np.abs(u[limit])
-    sn[limit], ph[limit] = np.tanh(u[limit]), 2.0 * np.arctan(np.tanh(u[limit] / 2.0))
-    cn[limit] = 2.0 * np.exp(-ul) / (1.0 + np.exp(-2.0 * ul))
-    near = (m1 < _M1_SCIPY) & ~limit
+    with np.errstate(divide="ignore"):
+        # First order in m1 about m = 1 (A&S 16.15) is exact to double precision while
+        # m1 e^(2|u|) < 1e-8 (its error is O(m1² e^(4|u|))); below _M1_LIMIT the m = 1 limit is
+        # good to e^(−K) everywhere. The AGM covers the rest, where it keeps ~1e-12.
+        series = (m1 < _M1_SCIPY) & (np.log(m1) + 2.0 * np.abs(u) < np.log(1e-8))
+    limit = (m1 < _M1_LIMIT) & ~series
+    for mask, first_order in ((series, True), (limit, False)):
+        if not mask.any():
+            continue
+        uu, ul = u[mask], np.abs(u[mask])
+        th, sech = np.tanh(uu), 2.0 * np.exp(-ul) / (1.0 + np.exp(-2.0 * ul))
+        gd = 2.0 * np.arctan(np.tanh(uu / 2.0))
+        if first_order:
+            # w = ¼ m1 (sinh u cosh u − u), with m1 sinh u cosh u = ±(m1 e^(2|u|) − m1 e^(−2|u|)) / 4
+            # written so that neither overflows (m1 may have underflowed to 0).
+            mk = m1[mask]
+            with np.errstate(divide="ignore"):
+                grow = np.exp(np.log(mk) + 2.0 * ul)
+            w = 0.25 * (np.sign(uu) * (grow - mk * np.exp(-2.0 * ul)) / 4.0 - mk * uu)
+            sn[mask], cn[mask], ph[mask] = th + w * sech * sech, sech - w * th * sech, gd + w * sech
+        else:
+            sn[mask], cn[mask], ph[mask] = th, sech, gd
+    near = (m1 < _M1_SCIPY) & ~series & ~limit
     if np.any(near):
         un, mn, b = u[near], m[near], np.sqrt(m1[near])
         a, c = [np.ones_like(un)], [np.sqrt(mn)]
