@@ -269,3 +269,18 @@ def test_the_fast_table_check_of_an_s_agrees_with_sampling_the_shape() -> None:
     sampled = np.min(z_up, axis=1) >= -1e-9
     assert 0.05 < 1.0 - sampled.mean() < 0.5
     assert np.array_equal(_admissible_s(nu, q), sampled)
+
+
+@pytest.mark.parametrize("log_m1", [-6.5, -10.0, -14.0, -18.0, -24.0, -29.9, -40.0, -120.0])
+def test_jacobi_functions_match_arbitrary_precision_near_m_one(log_m1: float) -> None:
+    mpmath = pytest.importorskip("mpmath")
+    mpmath.mp.dps = 40
+    m1 = 10.0**log_m1
+    big_k = float(ellipkm1(m1))
+    exact_m = 1 - mpmath.mpf(m1)
+    for u in np.linspace(-big_k + 0.01, big_k - 0.01, 17):
+        sn, cn, dn, am = (float(v) for v in jacobi(u, 1.0 - m1, m1))
+        sn_ref = mpmath.ellipfun("sn", u, m=exact_m)
+        assert abs(am - float(mpmath.asin(sn_ref))) < 1e-12
+        assert abs(cn - float(mpmath.ellipfun("cn", u, m=exact_m))) < 1e-12
+        assert abs(dn - float(mpmath.ellipfun("dn", u, m=exact_m))) < 1e-12
