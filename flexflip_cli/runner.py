@@ -34,16 +34,21 @@ class Rig:
     clock: Clock
 
     def make_safe(self) -> list[str]:
-        """Stop the arm, then vent both regulators; each step runs even if the other fails."""
+        """Stop the arm, then vent both regulators; each step runs even if the other fails.
+
+        An immediate stop (second Ctrl-C, SIGTERM) is held while it runs and acted on when it
+        is done, so a signal can never cut a stop or a vent short.
+        """
         problems = []
-        try:
-            self.arm.stop()
-        except Exception as exc:  # noqa: BLE001 - safing must go on whatever the arm says
-            problems.append(f"arm stop failed: {exc}")
-        try:
-            self.regulators.vent()
-        except Exception as exc:  # noqa: BLE001
-            problems.append(f"venting failed: {exc}")
+        with signals_held():
+            try:
+                self.arm.stop()
+            except Exception as exc:  # noqa: BLE001 - safing must go on whatever the arm says
+                problems.append(f"arm stop failed: {exc}")
+            try:
+                self.regulators.vent()
+            except Exception as exc:  # noqa: BLE001
+                problems.append(f"venting failed: {exc}")
         return problems
 
     def close(self) -> None:
@@ -53,6 +58,25 @@ class Rig:
                 device.close()
             except Exception:  # noqa: BLE001 - closing is best effort once the rig is safe
                 pass
+
+
+# The StopControl whose handlers are installed, if any: `signals_held` defers its immediate stop.
+_ACTIVE_CONTROL: StopControl | None = None
+
+
+@contextmanager
+def signals_held() -> Iterator[None]:
+    """Hold an immediate stop (second Ctrl-C, SIGTERM) until the block is done.
+
+    Python runs signal handlers in the main thread whichever thread the signal reached, so
+    blocking the signal in one thread is not enough; the installed StopControl defers instead.
+    """
+    control = _ACTIVE_CONTROL
+    if control is None:
+        yield
+        return
+    with control.critical():
+        yield
 
 
 class StopControl:
@@ -66,15 +90,21 @@ class StopControl:
         self.stop_requested = False
         self.abort_requested = False
         self._critical = 0
+        self._pending = False  # an immediate stop held back by a critical section
         self._notify = notify or (lambda msg: print(msg, file=sys.stderr))
 
     def request_stop(self) -> None:
         self.stop_requested = True
 
     def request_abort(self) -> None:
+        if self.abort_requested:
+            # Already stopping now: a further signal must not cut short the safing that follows.
+            self._notify("flexflip: already stopping; making the rig safe and recording the run")
+            return
         self.abort_requested = True
         if self._critical == 0:
             raise Interrupted("interrupted: rig made safe, trial recorded as aborted; resume with --resume")
+        self._pending = True
 
     def _on_sigint(self, signum: int, frame: Any) -> None:
         if not self.stop_requested:
@@ -95,11 +125,14 @@ class StopControl:
         if threading.current_thread() is not threading.main_thread():
             yield self
             return
+        global _ACTIVE_CONTROL
         old_int = signal.signal(signal.SIGINT, self._on_sigint)
         old_term = signal.signal(signal.SIGTERM, self._on_sigterm)
+        previous, _ACTIVE_CONTROL = _ACTIVE_CONTROL, self
         try:
             yield self
         finally:
+            _ACTIVE_CONTROL = previous
             signal.signal(signal.SIGINT, old_int)
             signal.signal(signal.SIGTERM, old_term)
 
@@ -110,7 +143,8 @@ class StopControl:
             yield
         finally:
             self._critical -= 1
-        if self._critical == 0 and self.abort_requested:
+        if self._critical == 0 and self._pending:
+            self._pending = False
             raise Interrupted("interrupted: rig made safe; resume with --resume")
 
 

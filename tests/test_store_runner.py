@@ -189,3 +189,44 @@ def test_surrogate_band_matches_the_paper():
     modes = Counter(m.decide(80, 127, m.slope_deg_per_mm * 127 + m.intercept_deg, rng).failure_mode for _ in range(400))
     del modes[None]
     assert modes.most_common(1)[0][0] == "tip_not_pocketed"
+
+
+def test_a_signal_during_make_safe_waits_until_the_rig_is_safe():
+    """Ctrl-C pressed while the arm is being stopped cannot cut the stop or the vent short."""
+    import os
+    import signal
+    import time
+
+    rig = build_mock_rig(load_profile(None), seed=0)
+    control = StopControl(notify=lambda m: None)
+    control.stop_requested = True  # the first Ctrl-C came earlier: the next one stops now
+    events = []
+    real_stop, real_vent = rig.arm.stop, rig.regulators.vent
+
+    def stop_pressed_mid_way():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # the handler would run here if the signal were not held
+        real_stop()
+        events.append("arm stopped")
+
+    def vent():
+        real_vent()
+        events.append("vented")
+
+    rig.arm.stop, rig.regulators.vent = stop_pressed_mid_way, vent
+    with control.installed():
+        with pytest.raises(Interrupted):
+            rig.make_safe()
+            events.append("after make_safe")  # the held signal is delivered before this line
+    assert events == ["arm stopped", "vented"]
+    assert control.abort_requested
+
+
+def test_a_further_signal_while_already_stopping_is_only_noted():
+    notes = []
+    control = StopControl(notify=notes.append)
+    control.stop_requested = True
+    with pytest.raises(Interrupted):
+        control.request_abort()
+    control.request_abort()  # does not raise again: the safing after the first must finish
+    assert notes and "already stopping" in notes[-1]
