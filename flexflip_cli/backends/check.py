@@ -20,6 +20,7 @@ from flexflip_cli.backends.ur import (
     construct_with_watchdog,
     disconnect_quietly,
     probe_rtde,
+    rehearse_connect,
 )
 from flexflip_cli.backends.ur_analog import UrAnalogRegulators
 from flexflip_cli.errors import FlexflipError
@@ -61,6 +62,8 @@ def check_arm(
     try:
         if probe is not None:
             probe(host, timeout_s)
+        if receive_factory is None:
+            rehearse_connect("receive", host, frequency, timeout_s)
         rx = construct_with_watchdog(lambda: make(host, frequency), timeout_s,
                                      f"RTDE receive at {host}:{RTDE_PORT}", disconnect_quietly)
     except FlexflipError as e:

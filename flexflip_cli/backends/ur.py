@@ -165,7 +165,7 @@ _REHEARSAL_STARTUP_S = 4.0
 
 
 def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -> None:
-    """Build the ur_rtde `kind` interface ("receive" or "control") once in a child process.
+    """Build the ur_rtde `kind` interface ("receive", "control" or "io") once in a child process.
 
     ur_rtde's constructors hold the GIL while they wait, so a controller that answers the RTDE
     handshake and then stalls would freeze this process for good, watchdog thread and signal
@@ -199,9 +199,17 @@ def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -
         receiver.close()
 
 
+def _real_io(host: str) -> Any:
+    import rtde_io
+
+    return rtde_io.RTDEIOInterface(host)
+
+
 def _rehearsal(kind: str, host: str, frequency: float, conn: Any) -> None:
     try:
-        iface = (_real_control if kind == "control" else _real_receive)(host, frequency)
+        builders = {"control": lambda: _real_control(host, frequency),
+                    "receive": lambda: _real_receive(host, frequency), "io": lambda: _real_io(host)}
+        iface = builders[kind]()
         disconnect_quietly(iface)
         conn.send("")
     except BaseException as e:  # noqa: BLE001 - reported to the parent as text

@@ -23,9 +23,11 @@ from flexflip_cli.backends.hw_config import RegulatorConfig, UrAnalogSettings
 from flexflip_cli.backends.serial_regulators import check_pressure
 from flexflip_cli.backends.ur import (
     RTDE_PORT,
-    disconnect_quietly,
+    _real_io,
     construct_with_watchdog,
+    disconnect_quietly,
     probe_rtde,
+    rehearse_connect,
 )
 from flexflip_cli.errors import HardwareError
 
@@ -55,12 +57,6 @@ def monitor_pressure(reading: float, signal: str, range_max_mpa: float) -> float
     return (reading - lo) / (hi - lo) * range_max_mpa
 
 
-def _real_io(host: str) -> Any:
-    import rtde_io
-
-    return rtde_io.RTDEIOInterface(host)
-
-
 def _real_receive(host: str) -> Any:
     import rtde_receive
 
@@ -86,6 +82,9 @@ class UrAnalogRegulators:
         where = f"{host}:{RTDE_PORT}"
         if io_factory is None:
             probe_rtde(host, connect_timeout_s)
+            rehearse_connect("io", host, -1.0, connect_timeout_s)
+        if receive_factory is None and self.settings.monitor_inputs is not None:
+            rehearse_connect("receive", host, -1.0, connect_timeout_s)
         make_io = io_factory or _real_io
         self._receive: Any = None
         self._io: Any = construct_with_watchdog(
