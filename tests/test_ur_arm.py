@@ -209,3 +209,15 @@ def test_a_move_waits_for_arrival() -> None:
     arm.move_to(GOOD, speed_mm_s=50.0, accel_mm_s2=250.0)
     assert time.monotonic() - t0 >= 0.3
     assert arm.read_pose().distance_mm(GOOD) < 1e-9 and "stopL" not in _after_moveL(ur)
+
+
+def test_a_slow_pure_rotation_is_given_the_time_its_angle_needs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """moveL runs a rotation at v rad/s: 10° at 20 mm/s takes ~9 s, not the 0 s its distance says."""
+    monkeypatch.setattr(ur_module, "_MOVE_SLACK_S", 0.0)
+    ur = FakeUr(move_time_s=0.5)
+    arm = connect(ur)
+    start = arm.read_pose()
+    turned = start @ Pose((0.0, 0.0, 0.0), (0.0, 0.0, math.radians(10.0)))  # 10° about the tool axis
+    assert start.distance_mm(turned) == 0.0 and start.angle_to_deg(turned) > 9.0
+    arm.move_to(turned, speed_mm_s=20.0, accel_mm_s2=250.0)
+    assert arm.read_pose().angle_to_deg(turned) < 1e-4 and "stopL" not in _after_moveL(ur)

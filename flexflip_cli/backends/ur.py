@@ -9,6 +9,7 @@ is handed to the constructors, which then run under a watchdog thread as a secon
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 import threading
@@ -355,8 +356,10 @@ class UrArm:
             if reason is not None:
                 raise SafetyStop(f"UR arm: {reason} at the start of a move to {_fmt(pose)}")
             raise HardwareError(f"UR arm: moveL to {_fmt(pose)} was refused")
-        distance = start.distance_mm(pose)
-        budget = 2.0 * (distance / speed_mm_s + speed_mm_s / accel_mm_s2) + _MOVE_SLACK_S
+        # moveL plans the tool's translation and rotation under the same v and a (m/s or rad/s).
+        v, a = speed_mm_s / 1000.0, accel_mm_s2 / 1000.0
+        path = max(start.distance_mm(pose) / 1000.0, math.radians(start.angle_to_deg(pose)))
+        budget = 2.0 * (path / v + v / a) + _MOVE_SLACK_S
         try:
             self._watch_move(pose, time.monotonic() + budget)
         except BaseException:
@@ -376,11 +379,17 @@ class UrArm:
                 raise HardwareError(f"UR arm: lost during the move to {_fmt(pose)}: {e}") from e
             if reason is not None:
                 raise SafetyStop(f"UR arm: {reason} during move to {_fmt(pose)}")
-            if not running and here.distance_mm(pose) <= _ARRIVE_MM and here.angle_to_deg(pose) <= _ARRIVE_DEG:
-                return
+            if here.distance_mm(pose) <= _ARRIVE_MM and here.angle_to_deg(pose) <= _ARRIVE_DEG:
+                # Not every controller reports moveL as an async operation; at rest is as good.
+                try:
+                    if not running or control.isSteady():
+                        return
+                except RuntimeError as e:
+                    raise HardwareError(f"UR arm: lost during the move to {_fmt(pose)}: {e}") from e
             if time.monotonic() > deadline:
                 raise HardwareError(f"UR arm: moveL to {_fmt(pose)} did not complete "
-                                    f"(stopped {here.distance_mm(pose):.1f} mm short)")
+                                    f"(stopped {here.distance_mm(pose):.1f} mm and "
+                                    f"{here.angle_to_deg(pose):.1f}° short)")
             time.sleep(_POLL_S)
 
     def _stop_reason_quietly(self) -> str | None:

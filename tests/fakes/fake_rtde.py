@@ -102,6 +102,10 @@ class FakeRtdeControl:
         self._ur.pose_now()
         self._ur.motion = None
 
+    def isSteady(self) -> bool:
+        self._ur.pose_now()
+        return self._ur.motion is None
+
     def getAsyncOperationProgressEx(self) -> FakeAsyncStatus:
         self._ur.pose_now()
         return FakeAsyncStatus(self._ur.motion is not None)
