@@ -81,13 +81,29 @@ def test_no_thread_outlives_a_failed_connect() -> None:
     assert set(threading.enumerate()) <= before
 
 
-def test_a_host_that_answers_the_handshake_then_stalls_is_refused_in_time() -> None:
-    import multiprocessing
+def _rehearsal_children() -> list[str]:
+    """Child processes of this one that run the connection check (Linux /proc)."""
+    import os
+    from pathlib import Path
 
+    pids = []
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        pids += (task / "children").read_text().split()
+    found = []
+    for pid in pids:
+        try:
+            if b"flexflip-rehearsal" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                found.append(pid)
+        except FileNotFoundError:
+            pass
+    return found
+
+
+def test_a_host_that_answers_the_handshake_then_stalls_is_refused_in_time() -> None:
     with tcp_listener("rtde") as host:
         t0 = time.monotonic()
         with pytest.raises(HardwareError, match=r"answers RTDE but the connection did not complete within 1 s"):
             UrArm(ArmConfig(host=host, connect_timeout_s=1.0), SAFETY)
         elapsed = time.monotonic() - t0
-    assert elapsed < 1.0 + 4.0 + 2.0
-    assert not [c for c in multiprocessing.active_children() if c.name.startswith("flexflip-rtde")]
+    assert elapsed < 1.0 + 1.5  # the timeout runs once ur_rtde is imported in the child
+    assert _rehearsal_children() == []

@@ -161,8 +161,9 @@ def _real_receive(host: str, frequency: float) -> Any:
     return rtde_receive.RTDEReceiveInterface(host, frequency)
 
 
-# A spawned child needs this on top of the connect timeout to start Python and import ur_rtde.
-_REHEARSAL_STARTUP_S = 4.0
+# A spawned child may take this long to start Python and import ur_rtde (not counted in the
+# connect timeout, which runs from then).
+_REHEARSAL_STARTUP_S = 10.0
 
 
 def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -> None:
@@ -171,50 +172,99 @@ def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -
     ur_rtde's constructors hold the GIL while they wait, so a controller that answers the RTDE
     handshake and then stalls would freeze this process for good, watchdog thread and signal
     handlers included. A child can be killed: only if it connects (and disconnects) in time is
-    the real interface built here. HardwareError if it stalls or fails.
+    the real interface built here. HardwareError if it stalls or fails. The child is a fresh
+    interpreter running only `_REHEARSAL` (never the caller's main module).
     """
-    import multiprocessing
+    import subprocess
+    import sys
 
-    ctx = multiprocessing.get_context("spawn")
-    receiver, sender = ctx.Pipe(duplex=False)
-    child = ctx.Process(target=_rehearsal, args=(kind, host, frequency, sender),
-                        name=f"flexflip-rtde-{kind}", daemon=True)
-    child.start()
-    sender.close()
     where = f"RTDE {kind} at {host}:{RTDE_PORT}"
     try:
-        # The child sends "" on success or the error's text as soon as it knows.
-        if not receiver.poll(timeout_s + _REHEARSAL_STARTUP_S):
+        child = subprocess.Popen(
+            [sys.executable, "-c", _REHEARSAL, kind, host, repr(float(frequency))],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    except OSError as e:
+        raise HardwareError(f"{where}: cannot start the connection check: {e}") from e
+    try:
+        # "ready" once ur_rtde is imported; the connect timeout runs from there.
+        lines = _ChildLines(child)
+        message = lines.next(_REHEARSAL_STARTUP_S)
+        if message == "ready":
+            message = lines.next(timeout_s)
+        if message is None:
             raise HardwareError(f"{where}: the controller answers RTDE but the connection did not "
                                 f"complete within {timeout_s:g} s")
-        try:
-            message = receiver.recv()
-        except EOFError:
-            message = f"the connecting process died (exit code {child.exitcode})"
-        if message:
-            raise HardwareError(f"{where}: {message}")
+        if message != "ok":
+            raise HardwareError(f"{where}: {message.removeprefix('error ')}")
     finally:
-        if child.is_alive():
+        if child.poll() is None:
             child.kill()
-        child.join(2.0)
-        receiver.close()
+        child.wait()
+        if child.stdout is not None:
+            child.stdout.close()
+
+
+_TAG = "flexflip-rehearsal: "
+_REHEARSAL = f"""
+import sys
+kind, host, frequency = sys.argv[1], sys.argv[2], float(sys.argv[3])
+def say(text):
+    sys.stdout.write({_TAG!r} + text.replace("\\n", " ") + "\\n")
+    sys.stdout.flush()
+try:
+    import rtde_control, rtde_io, rtde_receive
+    say("ready")
+    if kind == "control":
+        iface = rtde_control.RTDEControlInterface(host, frequency)
+    elif kind == "receive":
+        iface = rtde_receive.RTDEReceiveInterface(host, frequency)
+    else:
+        iface = rtde_io.RTDEIOInterface(host)
+    try:
+        iface.disconnect()
+    except Exception:
+        pass
+    say("ok")
+except BaseException as e:
+    say("error " + (str(e) or type(e).__name__))
+"""
+
+
+class _ChildLines:
+    """Reads the child's tagged lines with a timeout; ur_rtde's own output is skipped."""
+
+    def __init__(self, child: Any) -> None:
+        self.child = child
+        self.buffer = b""
+
+    def next(self, timeout_s: float) -> str | None:
+        """The next tagged line within timeout_s, None if none came; an ended child says so."""
+        import os
+        import selectors
+
+        deadline = time.monotonic() + timeout_s
+        fd = self.child.stdout.fileno()
+        with selectors.DefaultSelector() as sel:
+            sel.register(fd, selectors.EVENT_READ)
+            while True:
+                while b"\n" in self.buffer:
+                    line, self.buffer = self.buffer.split(b"\n", 1)
+                    text = line.decode("utf-8", "replace")
+                    if text.startswith(_TAG):
+                        return text[len(_TAG):]
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not sel.select(remaining):
+                    return None
+                chunk = os.read(fd, 4096)
+                if not chunk:
+                    return f"error the connection check ended without an answer (exit code {self.child.wait()})"
+                self.buffer += chunk
 
 
 def _real_io(host: str) -> Any:
     import rtde_io
 
     return rtde_io.RTDEIOInterface(host)
-
-
-def _rehearsal(kind: str, host: str, frequency: float, conn: Any) -> None:
-    try:
-        builders = {"control": lambda: _real_control(host, frequency),
-                    "receive": lambda: _real_receive(host, frequency), "io": lambda: _real_io(host)}
-        iface = builders[kind]()
-        disconnect_quietly(iface)
-        conn.send("")
-    except BaseException as e:  # noqa: BLE001 - reported to the parent as text
-        conn.send(str(e) or type(e).__name__)
 
 
 def disconnect_quietly(iface: Any) -> None:
