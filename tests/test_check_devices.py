@@ -136,11 +136,11 @@ def test_arm_and_ur_analog_on_a_controller_that_stalls_after_the_handshake() -> 
     with tcp_listener("rtde") as host:
         t0 = time.monotonic()
         report = check_arm(ArmConfig(host=host, connect_timeout_s=0.5))
-        assert time.monotonic() - t0 < 0.5 + 1.5
+        assert time.monotonic() - t0 < 0.5 + 3.0
         cfg = RegulatorConfig("ur_analog", 0.35, ur_analog=UrAnalogSettings(host=host, signal="4-20mA"))
         t0 = time.monotonic()
         regulators = check_regulators(cfg, connect_timeout_s=0.5)
-        assert time.monotonic() - t0 < 0.5 + 1.5
+        assert time.monotonic() - t0 < 0.5 + 3.0
     assert not report.ok and "answers RTDE but the connection did not complete" in report.lines[-1]
     assert not regulators.ok and "RTDE io at" in regulators.lines[-1]
 

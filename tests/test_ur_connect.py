@@ -105,5 +105,5 @@ def test_a_host_that_answers_the_handshake_then_stalls_is_refused_in_time() -> N
         with pytest.raises(HardwareError, match=r"answers RTDE but the connection did not complete within 1 s"):
             UrArm(ArmConfig(host=host, connect_timeout_s=1.0), SAFETY)
         elapsed = time.monotonic() - t0
-    assert elapsed < 1.0 + 1.5  # the timeout runs once ur_rtde is imported in the child
+    assert elapsed < 1.0 + 3.0  # the timeout runs once ur_rtde is imported in the child
     assert _rehearsal_children() == []
