@@ -105,3 +105,18 @@ def test_report_and_status_of_a_mock_run(tmp_path):
     r = invoke("fit", run, "--method", "band", "--json", "--n-boot", 50)
     assert r.exit_code == 0, r.output
     assert {"slope_ci95", "intercept_ci95"} <= set(json.loads(r.output)["law"])
+
+
+@pytest.mark.slow
+def test_the_mechanics_dry_run_of_the_papers_grid_lands_near_the_papers_law(tmp_path):
+    """The README's figures for the calibrated paper rig: the band from geometry alone."""
+    run = tmp_path / "mech"
+    r = flexflip("sweep", "--profile", PAPER_PROFILE, "--dry-run", "--outcome-model", "mechanics",
+                 "--out", run, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    r = flexflip("fit", run, "--json", "--n-boot", "200")
+    assert r.returncode == 0, r.stderr
+    law = json.loads(r.stdout)["law"]
+    assert abs(law["slope_deg_per_mm"] - (-0.90)) < 0.06
+    assert abs(law["slope_deg_per_mm"] * 127 + law["intercept_deg"] - (-0.90 * 127 + 120.5)) < 1.0
+    assert json.loads(r.stdout)["x_interval_mm"] == [50.0, 70.0]
