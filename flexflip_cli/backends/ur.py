@@ -3,8 +3,11 @@
 ur_rtde has no connect timeout, and against a host that accepts TCP but never speaks RTDE its
 constructors block forever *holding the GIL* (checked with ur_rtde 1.6.5: no other Python thread
 runs meanwhile), so a watchdog thread alone cannot rescue the process. Hence `probe_rtde` first
-does the RTDE protocol-version handshake itself with socket timeouts; only a host that answers it
-is handed to the constructors, which then run under a watchdog thread as a second line of defence.
+does the RTDE protocol-version handshake itself with socket timeouts. A host that answers it may
+still stall later in the constructor, so `rehearse_connect` then builds each interface once in a
+child interpreter that can be killed; only then are the constructors run here, under a watchdog
+thread as a last line of defence. Moves are sent asynchronously and watched (`UrArm.move_to`), so
+a signal or a safety stop halts the arm mid-move.
 """
 
 from __future__ import annotations
@@ -30,9 +33,9 @@ _RTDE_PROTOCOL_VERSION = 2
 _STOP_DECEL_M_S2 = 10.0
 # A move runs asynchronously and is watched from Python every _POLL_S, so that a signal (Ctrl-C,
 # SIGTERM) or a safety stop is acted on at once: a blocking moveL would hold Python until the
-# arm arrived. It has arrived when the controller's async operation has ended and the TCP is
-# within these of the target; it is stopped and reported if it takes longer than twice the
-# trapezoidal-profile time plus _MOVE_SLACK_S.
+# arm arrived. It has arrived when the TCP is within these of the target and the controller's
+# async operation has ended (or the arm is steady); it is stopped and reported if it takes longer
+# than twice the trapezoidal-profile time plus _MOVE_SLACK_S.
 _POLL_S = 0.01
 _ARRIVE_MM, _ARRIVE_DEG = 1.0, 0.5
 _MOVE_SLACK_S = 2.0
@@ -161,7 +164,7 @@ def _real_receive(host: str, frequency: float) -> Any:
     return rtde_receive.RTDEReceiveInterface(host, frequency)
 
 
-# A spawned child may take this long to start Python and import ur_rtde (not counted in the
+# The checking child may take this long to start Python and import ur_rtde (not counted in the
 # connect timeout, which runs from then).
 _REHEARSAL_STARTUP_S = 10.0
 
