@@ -48,6 +48,8 @@ EULER_LOAD: float = float(brentq(lambda b: np.tan(b) - b, 4.4, 4.6)) ** 2
 
 # ν = log tan(θ0/2) range sampled for starts: θ0 from ~1e-5 rad (nearly flat) to 1 − m ≈ 1e-26
 # (K ≈ 31). Tauter strips are solved in the m → 1 limit (`_solve_taut`), where ν may be any size.
+# Even steps up to _NU_MID, geometric beyond; q is also clustered about the middle of its range
+# from _NU_CLUSTER on (see `_sample_family`).
 _NU_MIN, _NU_MID, _NU_MAX = -10.0, 17.0, 30.0
 _NU_CLUSTER = 0.0
 _STARTS = 3
@@ -60,10 +62,10 @@ _NU_MAX_S = 4.0
 # Finite-difference steps in ν and q: large enough to see 1 − X ∝ k² at the smallest k.
 _H_NU, _H_Q = 1e-6, 1e-7
 _TOL = 1e-13
-# Below this 1 − m, scipy's ellipj (which takes m alone) gives way to `jacobi`'s exact-m1 AGM.
+# Below this 1 − m, scipy's ellipj (which takes m alone) gives way to `jacobi`'s exact-m1 forms.
 _M1_SCIPY = 1e-6
-# Below this 1 − m the functions are their m = 1 limits (tanh, sech, gd), exact to double
-# precision wherever u stays 20 or more from ±K, as it does on every taut shape returned.
+# Below this 1 − m (and outside the first-order series' range) the functions are their m = 1
+# limits (tanh, sech, gd): their absolute error, at most ~e^(−K), is below double precision.
 _M1_LIMIT = 1e-30
 _LN4 = float(np.log(4.0))
 # Taut shapes from the m → 1 limit keep u0 at least this far from ±K (so K ≥ 20, 1 − m < 1e-16):
