@@ -51,7 +51,8 @@ def point(x: float = typer.Option(..., "--x", help="X / L of finger #2"),
             raise InputError(f"(x, z) = ({x}, {z}) is outside the reachable region z >= 0, x² + z² < 1")
         sol = solve_point(x, z)
         if sol.branch == "unresolved":
-            raise InputError(f"(x, z) = ({x}, {z}): no shape resolved (taut strip beyond double precision)")
+            # Not seen on any map or random sample; said plainly if a start set ever misses one.
+            raise InputError(f"(x, z) = ({x}, {z}): the solver found no equilibrium here (a solver failure, not your input)")
     except FlexflipError as err:
         _fail(err)
     keys = ("energy", "fx", "fz", "force", "mu_min", "tip_angle_deg", "above_table", "branch")
