@@ -9,14 +9,11 @@ from typing import Annotated, Optional
 
 import typer
 
-from flexflip_cli.analysis.figures import write_figures
-from flexflip_cli.analysis.intervals import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
-from flexflip_cli.analysis.load import load_trials, read_manifest
-from flexflip_cli.analysis.methods import fit_law, format_fit
-from flexflip_cli.analysis.report import write_report
-from flexflip_cli.analysis.status import format_status, read_status
-from flexflip_cli.analysis.table import format_table, table_records, table_rows
+from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.errors import FlexflipError, InputError
+
+# pandas, scipy.stats and matplotlib are imported by each command when it runs: importing them
+# here cost every flexflip command (check, sweep, ...) about 1.5 s of start-up.
 
 
 def _fail(exc: FlexflipError) -> typer.Exit:
@@ -39,6 +36,10 @@ def fit(
     as_json: Annotated[bool, typer.Option("--json", help="Print the fit as JSON.")] = False,
 ) -> None:
     """Fit the z–θ law and the x interval. Exit 2 on bad input."""
+    from flexflip_cli.analysis.figures import write_figures
+    from flexflip_cli.analysis.load import load_trials
+    from flexflip_cli.analysis.methods import fit_law, format_fit
+
     try:
         df = load_trials(run)
         law = fit_law(df, method, threshold, x_fraction, n_boot=n_boot, seed=seed)
@@ -57,6 +58,8 @@ def report(
     seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
 ) -> None:
     """Write one self-contained HTML report of a run. Exit 2 on bad input."""
+    from flexflip_cli.analysis.report import write_report
+
     try:
         if not run.is_dir():
             raise InputError(f"{run} is not a run directory")
@@ -71,6 +74,9 @@ def table(
     as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
 ) -> None:
     """Print the paper's Table II (successes/trials, rate, Wilson 95 % CI) for the runs given."""
+    from flexflip_cli.analysis.load import load_trials, read_manifest
+    from flexflip_cli.analysis.table import format_table, table_records, table_rows
+
     try:
         labelled = []
         for run in runs:
@@ -91,6 +97,8 @@ def status(
     max_updates: Annotated[int, typer.Option(hidden=True)] = 0,
 ) -> None:
     """Show a run's progress, successes, faults, ETA and current configuration."""
+    from flexflip_cli.analysis.status import format_status, read_status
+
     updates = 0
     while True:
         try:

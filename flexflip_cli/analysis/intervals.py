@@ -8,13 +8,12 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION  # noqa: F401 - re-exported
 from flexflip_cli.analysis.law import (
     NAN_PAIR, ConfigCounts, LawFit, count_configs, r2_about_line, x_interval_from_counts,
 )
 from flexflip_cli.errors import InputError
 
-DEFAULT_THRESHOLD = 0.6   # the paper's 3 of 5
-DEFAULT_X_FRACTION = 0.7  # an x stays in the interval while its feasible count ≥ 70 % of the best
 DEFAULT_N_BOOT = 1000
 
 
