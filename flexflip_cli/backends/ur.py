@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 import socket
 import struct
-import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -24,6 +23,7 @@ from flexflip_cli.backends.base import ArmStatus
 from flexflip_cli.backends.hw_config import ArmConfig, SafetyConfig
 from flexflip_cli.errors import HardwareError, SafetyStop
 from flexflip_cli.geometry import Pose
+from flexflip_cli.watchdog import call_with_timeout
 
 RTDE_PORT = 30004
 # RTDE package types (UR's RTDE guide): request protocol version 'V', controller version 'v'.
@@ -120,36 +120,13 @@ def construct_with_watchdog(build: Callable[[], Any], timeout_s: float, what: st
     A build that finishes after we gave up is handed to `discard`, so no connection outlives
     the caller's decision.
     """
-    lock = threading.Lock()
-    box: dict[str, Any] = {}
-
-    def run() -> None:
-        try:
-            value = build()
-        except BaseException as e:  # noqa: BLE001 - handed to the waiting thread
-            with lock:
-                box["error"] = e
-            return
-        with lock:
-            if box.get("abandoned"):
-                late = True
-            else:
-                box["value"] = value
-                late = False
-        if late:
-            discard(value)
-
-    thread = threading.Thread(target=run, name=f"flexflip-connect-{what}", daemon=True)
-    thread.start()
-    thread.join(timeout_s)
-    with lock:
-        if "value" in box:
-            return box["value"]
-        if "error" in box:
-            e = box["error"]
-            raise HardwareError(f"{what}: {e}") from e
-        box["abandoned"] = True
-    raise HardwareError(f"{what}: no answer within {timeout_s:g} s")
+    outcome = call_with_timeout(build, timeout_s, f"flexflip-connect-{what}", on_late=discard)
+    if outcome is None:
+        raise HardwareError(f"{what}: no answer within {timeout_s:g} s")
+    ok, value = outcome
+    if not ok:
+        raise HardwareError(f"{what}: {value}") from value
+    return value
 
 
 def _real_control(host: str, frequency: float) -> Any:

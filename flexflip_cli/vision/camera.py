@@ -8,7 +8,6 @@ The mock rig's camera is `backends.mock.MockCamera`; tests replay rendered frame
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -17,6 +16,7 @@ import numpy as np
 
 from flexflip_cli.errors import HardwareError
 from flexflip_cli.vision.config import CameraConfig
+from flexflip_cli.watchdog import call_with_timeout
 
 # OpenCV's own read timeout is honoured by some backends only; the watchdog allows this beyond it.
 _WATCHDOG_SLACK_S = 1.0
@@ -102,22 +102,12 @@ class OpenCvCamera:
         sweep; the camera is then unusable until it is opened again."""
         if self._hung:
             raise HardwareError(f"{self._name}: hung on an earlier {self._hung}; reconnect it and resume")
-        box: list[Any] = []
-
-        def run() -> None:
-            try:
-                box.append((True, call()))
-            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
-                box.append((False, exc))
-
-        worker = threading.Thread(target=run, name=f"camera {what}", daemon=True)
-        worker.start()
-        worker.join(self.config.timeout_s + _WATCHDOG_SLACK_S)
-        if not box:
+        limit = self.config.timeout_s + _WATCHDOG_SLACK_S
+        outcome = call_with_timeout(call, limit, f"camera {what}")
+        if outcome is None:
             self._hung = what
-            raise HardwareError(f"{self._name}: {what} did not return within "
-                                f"{self.config.timeout_s + _WATCHDOG_SLACK_S:g} s (driver hung)")
-        ok, value = box[0]
+            raise HardwareError(f"{self._name}: {what} did not return within {limit:g} s (driver hung)")
+        ok, value = outcome
         if not ok:
             raise HardwareError(f"{self._name}: {what} failed: {value}") from value
         return value
