@@ -153,16 +153,23 @@ def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -
     handshake and then stalls would freeze this process for good, watchdog thread and signal
     handlers included. A child can be killed: only if it connects (and disconnects) in time is
     the real interface built here. HardwareError if it stalls or fails. The child is a fresh
-    interpreter running only `_REHEARSAL` (never the caller's main module).
+    interpreter running only `rehearsal_main` (never the caller's main module).
     """
+    import os
     import subprocess
     import sys
+    from pathlib import Path
 
     where = f"RTDE {kind} at {host}:{RTDE_PORT}"
+    # The child imports this module, from where this process found it.
+    package_root = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
+    code = "from flexflip_cli.backends.ur import rehearsal_main; rehearsal_main()"
+    # The last argument only names the process in `ps`.
     try:
         child = subprocess.Popen(
-            [sys.executable, "-c", _REHEARSAL, kind, host, repr(float(frequency))],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+            [sys.executable, "-c", code, kind, host, repr(float(frequency)), "flexflip-rehearsal"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
     except OSError as e:
         raise HardwareError(f"{where}: cannot start the connection check: {e}") from e
     try:
@@ -185,29 +192,30 @@ def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -
 
 
 _TAG = "flexflip-rehearsal: "
-_REHEARSAL = f"""
-import sys
-kind, host, frequency = sys.argv[1], sys.argv[2], float(sys.argv[3])
-def say(text):
-    sys.stdout.write({_TAG!r} + text.replace("\\n", " ") + "\\n")
-    sys.stdout.flush()
-try:
-    import rtde_control, rtde_io, rtde_receive
-    say("ready")
-    if kind == "control":
-        iface = rtde_control.RTDEControlInterface(host, frequency)
-    elif kind == "receive":
-        iface = rtde_receive.RTDEReceiveInterface(host, frequency)
-    else:
-        iface = rtde_io.RTDEIOInterface(host)
+
+
+def rehearsal_main() -> None:
+    """The checking child (`python -c` ... `rehearsal_main()` kind host frequency): say "ready"
+    once ur_rtde is imported, then "ok" or "error <text>" after one connect and disconnect."""
+    import sys
+
+    def say(text: str) -> None:
+        sys.stdout.write(_TAG + text.replace("\n", " ") + "\n")
+        sys.stdout.flush()
+
+    kind, host, frequency = sys.argv[1], sys.argv[2], float(sys.argv[3])
     try:
-        iface.disconnect()
-    except Exception:
-        pass
-    say("ok")
-except BaseException as e:
-    say("error " + (str(e) or type(e).__name__))
-"""
+        import rtde_control  # noqa: F401 - imported before "ready", so start-up is not timed
+        import rtde_io  # noqa: F401
+        import rtde_receive  # noqa: F401
+
+        say("ready")
+        builders = {"control": lambda: _real_control(host, frequency),
+                    "receive": lambda: _real_receive(host, frequency), "io": lambda: _real_io(host)}
+        disconnect_quietly(builders[kind]())
+        say("ok")
+    except BaseException as e:  # noqa: BLE001 - reported to the parent as text
+        say("error " + (str(e) or type(e).__name__))
 
 
 class _ChildLines:

@@ -24,6 +24,7 @@ from flexflip_cli.backends.serial_regulators import check_pressure
 from flexflip_cli.backends.ur import (
     RTDE_PORT,
     _real_io,
+    _real_receive,
     construct_with_watchdog,
     disconnect_quietly,
     probe_rtde,
@@ -57,12 +58,6 @@ def monitor_pressure(reading: float, signal: str, range_max_mpa: float) -> float
     return (reading - lo) / (hi - lo) * range_max_mpa
 
 
-def _real_receive(host: str) -> Any:
-    import rtde_receive
-
-    return rtde_receive.RTDEReceiveInterface(host)
-
-
 class UrAnalogRegulators:
     """Regulators on the UR's analog outputs; vents on open, on close and on every error."""
 
@@ -91,7 +86,7 @@ class UrAnalogRegulators:
             lambda: make_io(host), connect_timeout_s, f"RTDE io at {where}", disconnect_quietly)
         try:
             if self.settings.monitor_inputs is not None:
-                make_receive = receive_factory or _real_receive
+                make_receive = receive_factory or (lambda h: _real_receive(h, -1.0))
                 self._receive = construct_with_watchdog(
                     lambda: make_receive(host), connect_timeout_s, f"RTDE receive at {where}",
                     disconnect_quietly)
