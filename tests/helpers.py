@@ -5,6 +5,10 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from typer.testing import CliRunner
@@ -33,3 +37,52 @@ def flexflip(*args: str, **kw) -> subprocess.CompletedProcess:
 
 def tree(path: Path) -> list[str]:
     return sorted(str(p.relative_to(path)) for p in path.rglob("*")) if path.exists() else []
+
+
+# Timing assertions. No test holds the code to a fixed number of seconds: a loaded machine can
+# make anything slow. A test that checks a timeout is honoured (the call ends instead of hanging)
+# compares the time it took with the waits it is meant to make plus a baseline measured in the
+# same test, around the timed call, on the same machine at the same load.
+
+
+def interpreter_start(*modules: str) -> Callable[[], float]:
+    """A baseline: the wall time, when called, of a fresh interpreter importing `modules` (none:
+    just starting). A child process that does this work is timed against it; in-process waits
+    are timed against a bare start, a measure of how slow the machine is right now."""
+    code = "; ".join(f"import {m}" for m in modules) or "pass"
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+    def measure() -> float:
+        t0 = time.monotonic()
+        subprocess.run([sys.executable, "-c", code], check=True, env=env,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return time.monotonic() - t0
+
+    return measure
+
+
+@dataclass
+class Timing:
+    """What `timed` measured: the block's wall time and the larger of the two baselines."""
+
+    elapsed_s: float = 0.0
+    baseline_s: float = 0.0
+
+    def within(self, waits_s: float, baselines: float = 4.0) -> bool:
+        """True if the block took at most the waits it is meant to make, plus `baselines` times
+        the baseline, plus 0.5 s for a thread or a pty to be scheduled."""
+        return self.elapsed_s <= waits_s + baselines * self.baseline_s + 0.5
+
+
+@contextmanager
+def timed(baseline: Callable[[], float] | None = None) -> Iterator[Timing]:
+    """Time the block; measure `baseline` (default: a bare interpreter start) before and after."""
+    baseline = baseline or interpreter_start()
+    timing = Timing()
+    before = baseline()
+    t0 = time.monotonic()
+    try:
+        yield timing
+    finally:
+        timing.elapsed_s = time.monotonic() - t0
+        timing.baseline_s = max(before, baseline())

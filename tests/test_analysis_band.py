@@ -8,6 +8,7 @@ from tests.synthetic import PlantedBand, make_band_trials
 N_SEEDS = 40
 
 
+@pytest.mark.slow
 def test_band_model_covers_the_planted_law_and_beats_thresholding() -> None:
     truth = PlantedBand()
     zs = np.asarray(truth.z_mm)

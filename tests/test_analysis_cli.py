@@ -19,6 +19,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_run(tmp_path_factory.mktemp("cli") / "run", make_band_trials(2))
 
 
+@pytest.mark.slow
 def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
     docs = {}
     for method in ("threshold", "band"):

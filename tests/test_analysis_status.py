@@ -7,6 +7,7 @@ import pytest
 
 from flexflip_cli.analysis.status import format_duration, format_status, read_status
 from flexflip_cli.errors import InputError
+from tests.helpers import Timing, interpreter_start
 from tests.synthetic import live_writer, make_band_trials, write_run
 
 
@@ -53,6 +54,8 @@ def test_status_follows_a_live_writer_without_disturbing_it(tmp_path: Path) -> N
         while not db.exists() or committed.value == 0:
             assert time.monotonic() < deadline, "writer did not start"
             time.sleep(0.01)
+        pace = interpreter_start()
+        pace_before_s = pace()
         polls, last_done, slowest_s = 0, 0, 0.0
         while writer.is_alive() or polls == 0:
             before = committed.value
@@ -76,7 +79,10 @@ def test_status_follows_a_live_writer_without_disturbing_it(tmp_path: Path) -> N
         if writer.is_alive():
             writer.kill()
     assert writer.exitcode == 0                          # the writer never hit "database is locked"
-    assert polls > 10 and slowest_s < 1.0
+    # No poll waited on the writer's lock: the slowest took no longer than the machine's pace
+    # (a bare interpreter start, measured before and after) allows for one quick read.
+    poll = Timing(slowest_s, max(pace_before_s, pace()))
+    assert polls > 10 and poll.within(0.0), poll
     final = read_status(tmp_path)
     assert (final.done, final.planned, final.status) == (n_trials, n_trials, "finished")
     assert final.current_trial is None and final.eta_s == 0.0

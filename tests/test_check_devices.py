@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import pytest
 
@@ -18,15 +17,19 @@ from flexflip_cli.backends.hw_config import (
 from tests.fakes.fake_rtde import FakeUr
 from tests.fakes.listeners import tcp_listener, unused_loopback_host
 from tests.fakes.serial_fakes import PtyBridge, pty_bridge
+from tests.helpers import interpreter_start, timed
+
+# What the connection-check child imports before its connect timeout starts.
+REHEARSAL_IMPORTS = ("flexflip_cli.backends.ur", "rtde_control", "rtde_io", "rtde_receive")
 
 SAFETY = SafetyConfig((-900.0, -900.0, -50.0), (900.0, 200.0, 600.0), -20.0, 100.0)
 
 
 def test_arm_nothing_listening() -> None:
     host = unused_loopback_host()
-    t0 = time.monotonic()
-    report = check_arm(ArmConfig(host=host, connect_timeout_s=1.0))
-    assert time.monotonic() - t0 < 2.0
+    with timed() as t:
+        report = check_arm(ArmConfig(host=host, connect_timeout_s=1.0))
+    assert t.within(0.0), t  # refused at once: no wait for the timeout
     assert report == CheckReport("arm", False,
                                  (f"nothing listening at {host}:30004 (connection refused)",))
     assert report.render() == (f"arm: FAILED: nothing listening at {host}:30004 "
@@ -35,9 +38,9 @@ def test_arm_nothing_listening() -> None:
 
 def test_arm_silent_listener_within_timeout_plus_one_second() -> None:
     with tcp_listener("silent") as host:
-        t0 = time.monotonic()
-        report = check_arm(ArmConfig(host=host, connect_timeout_s=0.8))
-        assert time.monotonic() - t0 < 0.8 + 1.0
+        with timed() as t:
+            report = check_arm(ArmConfig(host=host, connect_timeout_s=0.8))
+    assert 0.8 * 0.95 <= t.elapsed_s and t.within(0.8), t
     assert not report.ok
     assert report.lines == (f"no RTDE answer from {host}:30004 within 0.8 s",)
 
@@ -87,9 +90,9 @@ def test_regulators_on_a_bridge_that_speaks_the_protocol() -> None:
 )
 def test_regulators_that_fail_are_reported_as_such(mode: str, line: str) -> None:
     with pty_bridge(PtyBridge(mode=mode)) as name:
-        t0 = time.monotonic()
-        report = check_regulators(serial_config(name))
-        assert time.monotonic() - t0 < 2.0
+        with timed() as t:
+            report = check_regulators(serial_config(name))
+    assert t.within(2 * 0.3), t  # at most the first command and the vent on the way out time out
     assert not report.ok
     assert report.lines[-1].startswith(line)
 
@@ -125,22 +128,25 @@ def test_regulators_ur_analog_silent_controller() -> None:
     with tcp_listener("silent") as host:
         cfg = RegulatorConfig("ur_analog", 0.35,
                               ur_analog=UrAnalogSettings(host=host, signal="4-20mA"))
-        t0 = time.monotonic()
-        report = check_regulators(cfg, connect_timeout_s=0.5)
-        assert time.monotonic() - t0 < 1.5
+        with timed() as t:
+            report = check_regulators(cfg, connect_timeout_s=0.5)
+    assert 0.5 * 0.95 <= t.elapsed_s and t.within(0.5), t
     assert report.lines == (f"no RTDE answer from {host}:30004 within 0.5 s",)
 
 
+@pytest.mark.slow
 def test_arm_and_ur_analog_on_a_controller_that_stalls_after_the_handshake() -> None:
     """ur_rtde would wait for ever, holding the GIL; the rehearsal in a child is killed instead."""
+    child_start = interpreter_start(*REHEARSAL_IMPORTS)
     with tcp_listener("rtde") as host:
-        t0 = time.monotonic()
-        report = check_arm(ArmConfig(host=host, connect_timeout_s=0.5))
-        assert time.monotonic() - t0 < 0.5 + 3.0
+        with timed(child_start) as arm_t:
+            report = check_arm(ArmConfig(host=host, connect_timeout_s=0.5))
         cfg = RegulatorConfig("ur_analog", 0.35, ur_analog=UrAnalogSettings(host=host, signal="4-20mA"))
-        t0 = time.monotonic()
-        regulators = check_regulators(cfg, connect_timeout_s=0.5)
-        assert time.monotonic() - t0 < 0.5 + 3.0
+        with timed(child_start) as reg_t:
+            regulators = check_regulators(cfg, connect_timeout_s=0.5)
+    # One child each, started (not timed by the check) and then given the timeout.
+    assert 0.5 <= arm_t.elapsed_s and arm_t.within(0.5, baselines=3), arm_t
+    assert 0.5 <= reg_t.elapsed_s and reg_t.within(0.5, baselines=3), reg_t
     assert not report.ok and "answers RTDE but the connection did not complete" in report.lines[-1]
     assert not regulators.ok and "RTDE io at" in regulators.lines[-1]
 

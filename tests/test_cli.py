@@ -26,6 +26,7 @@ def test_sweep_fit_export(tmp_path):
     assert r.exit_code == 0 and "96" in r.output and "rig time" in r.output
 
 
+@pytest.mark.slow
 def test_default_sweep_reproduces_the_papers_law(tmp_path):
     """The main job: the full 9100-trial default sweep on the built-in mock rig."""
     run = tmp_path / "full"

@@ -2,13 +2,12 @@
 
 import json
 import re
-import time
 
 import pytest
 
 from fakes.listeners import tcp_listener, unused_loopback_host
 from fakes.serial_fakes import PtyBridge, pty_bridge
-from helpers import PAPER_PROFILE, flexflip, invoke
+from helpers import PAPER_PROFILE, flexflip, interpreter_start, invoke, timed
 
 SMALL = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:4", "--repeats", "2"]
 
@@ -27,19 +26,23 @@ def rig_profile(tmp_path, host: str, port: str, timeout_s: float = 1.0):
 
 @pytest.mark.parametrize("listener", ["nothing", "silent"])
 def test_check_reports_an_unreachable_arm_within_the_timeout(tmp_path, listener):
+    # The command's own start (interpreter, CLI, profile) is the baseline; the arm's timeout is
+    # 1 s (paid only by the silent listener; nothing listening is refused at once).
+    cli_start = interpreter_start("flexflip_cli.cli", "flexflip_cli.profile")
     with pty_bridge(PtyBridge()) as port:
         if listener == "nothing":
             host = unused_loopback_host()
-            t0 = time.monotonic()
-            r = flexflip("check", "--profile", rig_profile(tmp_path, host, port))
+            profile = rig_profile(tmp_path, host, port)
+            with timed(cli_start) as t:
+                r = flexflip("check", "--profile", profile)
         else:
             with tcp_listener("silent") as host:
-                t0 = time.monotonic()
-                r = flexflip("check", "--profile", rig_profile(tmp_path, host, port))
-        elapsed = time.monotonic() - t0
+                profile = rig_profile(tmp_path, host, port)
+                with timed(cli_start) as t:
+                    r = flexflip("check", "--profile", profile)
     assert r.returncode == 3, r.stderr
     assert "arm: FAILED" in r.stderr and host in r.stderr
-    assert elapsed < 1.0 + 1.0 + 1.5  # timeout + 1 s, plus interpreter start-up
+    assert t.within(1.0 if listener == "silent" else 0.0, baselines=3), t
     assert "regulators: ok" in r.stdout and "itvbridge" in r.stdout
 
 
@@ -78,6 +81,7 @@ def test_trials_bad_input(tmp_path):
     assert r.returncode == 2 and "--at" in r.stderr and not (tmp_path / "t").exists()
 
 
+@pytest.mark.slow
 def test_mechanics_dry_run_on_the_papers_rig(tmp_path):
     run = tmp_path / "mech"
     r = flexflip("sweep", "--profile", PAPER_PROFILE, "--dry-run", "--outcome-model", "mechanics",

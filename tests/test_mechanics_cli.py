@@ -131,6 +131,7 @@ def test_config_validation_names_the_key() -> None:
         MechanicsConfig.from_mapping(d["hand"], d["mechanics"], d["strip"], 0.15, -1.0)
 
 
+@pytest.mark.slow
 def test_outcomes_cover_the_failure_modes_and_rise_with_stiffness() -> None:
     model = MechanicsOutcome(_config(position_noise_mm=0.0, angle_noise_deg=0.0, pressure_noise_mpa=0.0))
     rng = np.random.default_rng(0)

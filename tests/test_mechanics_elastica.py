@@ -191,7 +191,8 @@ def _collocation(sol: ElasticaSolution, n: int = 2001) -> tuple[float, float, fl
     return float(res.y[4, -1]), float(res.p[0]), float(res.p[1]), float(np.degrees(res.y[2, -1]))
 
 
-@pytest.mark.parametrize(("x", "z"), [(-0.11, 0.97), (0.6, 0.79), (0.99, 0.14), (0.83, 0.51),
+@pytest.mark.parametrize(("x", "z"), [pytest.param(-0.11, 0.97, marks=pytest.mark.slow),
+                                      pytest.param(0.6, 0.79, marks=pytest.mark.slow), (0.99, 0.14), (0.83, 0.51),
                                       pytest.param(-0.9, 0.4, marks=pytest.mark.slow),
                                       pytest.param(0.86, 0.51, marks=pytest.mark.slow)])
 def test_taut_strips_match_collocation(x: float, z: float) -> None:
@@ -208,6 +209,7 @@ def test_taut_strips_match_collocation(x: float, z: float) -> None:
     assert 1.0 / sol.mu_min == pytest.approx(abs(normal) / abs(tangential), abs=1e-9)
 
 
+@pytest.mark.slow
 def test_every_point_of_the_map_resolves() -> None:
     x, z = np.meshgrid(np.linspace(-1.0, 1.0, 201), np.linspace(0.0, 1.0, 101), indexing="ij")
     g = solve_grid(x, z)
@@ -253,6 +255,7 @@ def test_incomplete_e_matches_scipy_and_its_derivative_near_m_one() -> None:
         assert d == pytest.approx(np.sqrt(m1 + m * np.cos(p) ** 2), abs=1e-8)
 
 
+@pytest.mark.slow
 def test_the_fast_table_check_of_an_s_agrees_with_sampling_the_shape() -> None:
     """Where the tangent swings within ±π the S's lowest point is an end; elsewhere it is sampled.
 

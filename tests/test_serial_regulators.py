@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-import time
 from collections.abc import Iterator
 
 import pytest
@@ -15,6 +14,7 @@ from flexflip_cli.backends.hw_config import RegulatorConfig, SerialSettings
 from flexflip_cli.backends.serial_regulators import SerialRegulators
 from flexflip_cli.errors import HardwareError, SafetyStop
 from tests.fakes.serial_fakes import PtyBridge, ScriptedPort, expected_protocol, pty_bridge
+from tests.helpers import timed
 
 
 def config(port: str = "/dev/ttyUSB0", *, max_mpa: float = 0.35, timeout_s: float = 0.2,
@@ -152,10 +152,9 @@ def test_real_port_round_trip_and_close(bridge: tuple[PtyBridge, str]) -> None:
 @pytest.mark.parametrize("mode", ["silent", "partial"])
 def test_real_port_timeout_is_an_error_not_a_hang(mode: str) -> None:
     with pty_bridge(PtyBridge(mode=mode)) as name:
-        t0 = time.monotonic()
-        with pytest.raises(HardwareError, match="timeout"):
+        with timed() as t, pytest.raises(HardwareError, match="timeout"):
             SerialRegulators(config(name, timeout_s=0.2))
-        assert time.monotonic() - t0 < 1.0
+    assert t.within(2 * 0.2), t  # the first command and the vent on the way out, at most
 
 
 def test_real_port_err_on_set_vents_both_channels() -> None:

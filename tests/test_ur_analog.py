@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import pytest
 from hypothesis import given
@@ -14,6 +13,7 @@ from flexflip_cli.backends.ur_analog import UrAnalogRegulators, monitor_pressure
 from flexflip_cli.errors import HardwareError, SafetyStop
 from tests.fakes.fake_rtde import FakeUr
 from tests.fakes.listeners import tcp_listener
+from tests.helpers import timed
 
 
 def config(signal: str = "0-10V", *, max_mpa: float = 0.35, **kw: object) -> RegulatorConfig:
@@ -101,7 +101,6 @@ def test_real_io_against_a_silent_controller_times_out() -> None:
     with tcp_listener("silent") as host:
         cfg = config()
         cfg = dataclasses.replace(cfg, ur_analog=dataclasses.replace(cfg.ur_analog, host=host))
-        t0 = time.monotonic()
-        with pytest.raises(HardwareError, match=f"no RTDE answer from {host}:30004 within 0.4 s"):
+        with timed() as t, pytest.raises(HardwareError, match=f"no RTDE answer from {host}:30004 within 0.4 s"):
             UrAnalogRegulators(cfg, connect_timeout_s=0.4)
-        assert time.monotonic() - t0 < 1.4
+    assert 0.4 * 0.95 <= t.elapsed_s and t.within(0.4), t

@@ -19,6 +19,7 @@ from flexflip_cli.errors import HardwareError, Interrupted, SafetyStop
 from flexflip_cli.geometry import Pose
 from flexflip_cli.runner import StopControl
 from tests.fakes.fake_rtde import FakeUr
+from tests.helpers import timed
 
 SAFETY = SafetyConfig((-900.0, -900.0, -50.0), (900.0, 200.0, 600.0), -20.0, 100.0)
 CONFIG = ArmConfig(host="192.168.1.10", connect_timeout_s=1.0, speed_mm_s=100.0,
@@ -176,14 +177,12 @@ def test_second_ctrl_c_stops_the_arm_in_the_middle_of_a_move() -> None:
         os.kill(os.getpid(), signal.SIGINT)
 
     timer = threading.Timer(0.3, press_ctrl_c_twice)
-    with control.installed():
-        t0 = time.monotonic()
+    with control.installed(), timed() as t:
         timer.start()
         with pytest.raises(Interrupted):
             arm.move_to(GOOD, speed_mm_s=20.0, accel_mm_s2=250.0)
-        elapsed = time.monotonic() - t0
     timer.join()
-    assert elapsed < 2.0
+    assert t.within(0.3 + 0.05), t  # stopped at the signals, not at arrival 5 s on
     assert "stopL" in _after_moveL(ur)
     z = arm.read_pose().t_mm[2]
     assert 200.0 + 1.0 < z < 300.0 - 1.0  # stopped part-way, not at either end
@@ -195,10 +194,10 @@ def test_a_stalled_move_times_out_and_stops_the_arm(monkeypatch: pytest.MonkeyPa
     ur = FakeUr(move_time_s=0.1, stall_moves=True)
     arm = connect(ur)
     near = Pose((300.0, -400.0, 299.0), DOWN)  # 1 mm: budget 2 × (1/50 + 50/250) + 0.2 s
-    t0 = time.monotonic()
-    with pytest.raises(HardwareError, match="did not complete"):
+    with timed() as t, pytest.raises(HardwareError, match="did not complete"):
         arm.move_to(near, speed_mm_s=50.0, accel_mm_s2=250.0)
-    assert time.monotonic() - t0 < 2.0
+    budget_s = 2 * (1 / 50 + 50 / 250) + 0.2
+    assert budget_s * 0.95 <= t.elapsed_s and t.within(budget_s), t
     assert "stopL" in _after_moveL(ur)
 
 

@@ -16,26 +16,24 @@ from flexflip_cli.backends.hw_config import ArmConfig, SafetyConfig
 from flexflip_cli.backends.ur import UrArm, construct_with_watchdog, probe_rtde
 from flexflip_cli.errors import HardwareError
 from tests.fakes.listeners import tcp_listener, unused_loopback_host
+from tests.helpers import interpreter_start, timed
 
 SAFETY = SafetyConfig((-900.0, -900.0, -50.0), (900.0, 200.0, 600.0), -20.0, 100.0)
 
 
 def test_nothing_listening_is_a_clear_error_quickly() -> None:
     host = unused_loopback_host()
-    t0 = time.monotonic()
-    with pytest.raises(HardwareError, match=f"nothing listening at {host}:30004"):
+    with timed() as t, pytest.raises(HardwareError, match=f"nothing listening at {host}:30004"):
         UrArm(ArmConfig(host=host, connect_timeout_s=2.0), SAFETY)
-    assert time.monotonic() - t0 < 1.0
+    assert t.within(0.0), t  # refused at once, not after the 2 s timeout
 
 
 def test_silent_listener_times_out_within_the_connect_timeout() -> None:
     with tcp_listener("silent") as host:
-        t0 = time.monotonic()
-        with pytest.raises(HardwareError) as err:
+        with timed() as t, pytest.raises(HardwareError) as err:
             UrArm(ArmConfig(host=host, connect_timeout_s=0.5), SAFETY)
-        elapsed = time.monotonic() - t0
     assert str(err.value) == f"no RTDE answer from {host}:30004 within 0.5 s"
-    assert 0.4 < elapsed < 1.5
+    assert 0.4 < t.elapsed_s and t.within(0.5), t
     assert err.value.recoverable
 
 
@@ -52,12 +50,11 @@ def test_watchdog_gives_up_and_discards_a_late_connection() -> None:
         release.wait(5.0)
         return "late link"
 
-    t0 = time.monotonic()
-    with pytest.raises(HardwareError, match=r"^RTDE receive at h:30004: no answer within 0\.2 s$"):
+    with timed() as t, pytest.raises(HardwareError, match=r"^RTDE receive at h:30004: no answer within 0\.2 s$"):
         construct_with_watchdog(slow_build, 0.2, "RTDE receive at h:30004", discarded.append)
-    assert time.monotonic() - t0 < 0.6
+    assert 0.2 <= t.elapsed_s and t.within(0.2), t
     release.set()
-    deadline = time.monotonic() + 2.0
+    deadline = time.monotonic() + 30.0  # a wait for the late build, not a limit on it
     while not discarded and time.monotonic() < deadline:
         time.sleep(0.01)
     assert discarded == ["late link"]
@@ -99,11 +96,13 @@ def _rehearsal_children() -> list[str]:
     return found
 
 
+@pytest.mark.slow
 def test_a_host_that_answers_the_handshake_then_stalls_is_refused_in_time() -> None:
+    child_start = interpreter_start("flexflip_cli.backends.ur", "rtde_control", "rtde_io", "rtde_receive")
     with tcp_listener("rtde") as host:
-        t0 = time.monotonic()
-        with pytest.raises(HardwareError, match=r"answers RTDE but the connection did not complete within 1 s"):
+        with timed(child_start) as t, pytest.raises(
+                HardwareError, match=r"answers RTDE but the connection did not complete within 1 s"):
             UrArm(ArmConfig(host=host, connect_timeout_s=1.0), SAFETY)
-        elapsed = time.monotonic() - t0
-    assert elapsed < 1.0 + 3.0  # the timeout runs once ur_rtde is imported in the child
+    # The timeout runs once ur_rtde is imported in the child: one child start, then 1 s.
+    assert 1.0 <= t.elapsed_s and t.within(1.0, baselines=3), t
     assert _rehearsal_children() == []

@@ -124,22 +124,21 @@ class _HangingCapture:
 
 
 def test_a_hanging_driver_fails_the_grab_instead_of_freezing_the_sweep(tmp_path):
-    import time
+    from tests.helpers import timed
 
     frames = [np.full((H, W), 10 * i, np.uint8) for i in range(3)]
     cam = OpenCvCamera(camera(device=write_sequence(tmp_path, frames), drop_frames=0, timeout_s=0.2))
     cam._cap.release()
     cam._cap = hanging = _HangingCapture()
-    t0 = time.monotonic()
-    with pytest.raises(HardwareError, match="did not return within 1.2 s") as info:
+    with timed() as t, pytest.raises(HardwareError, match="did not return within 1.2 s") as info:
         cam.grab()
-    assert 1.1 < time.monotonic() - t0 < 3.0 and info.value.recoverable
+    assert 1.1 < t.elapsed_s and t.within(1.2) and info.value.recoverable, t
     # Once hung, it stays refused at once (until reopened), and closing does not block on it.
-    t0 = time.monotonic()
-    with pytest.raises(HardwareError, match="hung on an earlier read"):
-        cam.grab()
-    cam.close()
-    assert time.monotonic() - t0 < 0.5 and not hanging.release_called
+    with timed() as t:
+        with pytest.raises(HardwareError, match="hung on an earlier read"):
+            cam.grab()
+        cam.close()
+    assert t.within(0.0) and not hanging.release_called, t
 
 
 def test_mock_camera_replays_frames_and_drops_the_ones_it_is_told_to():
