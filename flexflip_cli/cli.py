@@ -155,10 +155,21 @@ def sweep(
     label: str = typer.Option("", "--label", help="A label stored with the run."),
     outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Mock rig only: surrogate | mechanics."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+    store: Optional[str] = typer.Option(None, "--store", help="Shared run store postgresql://USER@HOST:PORT/DB (with --run)."),
+    run_name: Optional[str] = typer.Option(None, "--run", help="Name of a new shared run in --store."),
 ) -> None:
     """Run a sweep (or resume one), journalling every trial."""
     from flexflip_cli import sweeps
 
+    if store is not None or run_name is not None:
+        from flexflip_cli.cli_shared import shared_ref, sweep_shared
+
+        ref = shared_ref(store, run_name)
+        if out is not None or resume is not None:
+            raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
+        spec = _grid(grid, x, z, theta, repeats)
+        sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order, seed, label, progress)
+        return
     if resume is not None:
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
                                 ("--repeats", repeats), ("--grid", grid)) if v is not None]  # fmt: skip
@@ -264,26 +275,35 @@ def check(
 @app.command()
 @reports_errors
 def export(
-    run: Path = typer.Argument(..., help="A run directory."),
+    run: Optional[Path] = typer.Argument(None, help="A run directory."),
     csv: Optional[Path] = typer.Option(None, "--csv", help="Write the trial table as CSV here."),
     parquet: Optional[Path] = typer.Option(None, "--parquet", help="Write it as Parquet (needs pyarrow)."),
+    store: Optional[str] = typer.Option(None, "--store", help="Shared run store postgresql://USER@HOST:PORT/DB."),
+    run_name: Optional[str] = typer.Option(None, "--run", help="Shared run name (with --store)."),
 ) -> None:
     """Export a run's trial table."""
+    from flexflip_cli.cli_shared import pulled_copy, source_of
     from flexflip_cli.store import export_run
 
+    source = source_of(run, store, run_name)
     if csv is None and parquet is None:
         raise InputError("give --csv PATH and/or --parquet PATH")
-    for written in export_run(run, csv=csv, parquet=parquet):
+    with pulled_copy(source) as run_dir:
+        written_paths = export_run(run_dir, csv=csv, parquet=parquet)
+    for written in written_paths:
         typer.echo(str(written))
 
 
 def _register() -> None:
-    from flexflip_cli import cli_analysis, cli_theory, cli_vision
+    from flexflip_cli import cli_analysis, cli_shared, cli_theory, cli_vision
 
     app.command("fit")(cli_analysis.fit)
     app.command("report")(cli_analysis.report)
     app.command("table")(cli_analysis.table)
     app.command("status")(cli_analysis.status)
+    app.command("worker")(cli_shared.worker)
+    app.command("pull")(cli_shared.pull)
+    app.command("push")(cli_shared.push)
     app.command("tag")(cli_vision.tag_command)
     app.command("locate")(cli_vision.locate_command)
     app.add_typer(cli_theory.theory_app, name="theory", help="The paper's mechanics: elastica maps, tip paths.")

@@ -21,8 +21,13 @@ def _fail(exc: FlexflipError) -> typer.Exit:
     return typer.Exit(exc.exit_code)
 
 
+# A shared run (PostgreSQL) in place of a run directory: `--store URL --run NAME`.
+StoreOpt = Annotated[Optional[str], typer.Option("--store", help="Shared run store postgresql://USER@HOST:PORT/DB.")]
+RunNameOpt = Annotated[Optional[str], typer.Option("--run", help="Shared run name (with --store).")]
+
+
 def fit(
-    run: Annotated[Path, typer.Argument(help="Run directory or CSV of trials.")],
+    run: Annotated[Optional[Path], typer.Argument(help="Run directory or CSV of trials.")] = None,
     method: Annotated[str, typer.Option(help="threshold (the paper's) or band (max. likelihood).")]
     = "threshold",
     threshold: Annotated[float, typer.Option(help="Feasible = success rate ≥ this.")]
@@ -34,14 +39,29 @@ def fit(
     plot: Annotated[Optional[Path], typer.Option(help="Write the figures (PNG, SVG) here.")]
     = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the fit as JSON.")] = False,
+    by: Annotated[Optional[str], typer.Option("--by", help="rig: per-rig success rates where the rigs share configurations.")]
+    = None,
+    store: StoreOpt = None,
+    run_name: RunNameOpt = None,
 ) -> None:
     """Fit the z–θ law and the x interval. Exit 2 on bad input."""
     from flexflip_cli.analysis.figures import write_figures
     from flexflip_cli.analysis.load import load_trials
     from flexflip_cli.analysis.methods import fit_law, format_fit
+    from flexflip_cli.cli_shared import source_of
 
     try:
-        df = load_trials(run)
+        if by not in (None, "rig"):
+            raise InputError(f"--by: only 'rig' is known, got {by!r}")
+        df = load_trials(source_of(run, store, run_name, "a run directory or CSV"))
+        if by == "rig":
+            from flexflip_cli.analysis.rigs import compare_rigs
+
+            comparison = compare_rigs(df)
+            typer.echo(json.dumps(comparison.to_json(), indent=2) if as_json else comparison.format())
+            for warning in comparison.warnings:
+                typer.echo(f"flexflip: warning: {warning}", err=True)
+            return
         law = fit_law(df, method, threshold, x_fraction, n_boot=n_boot, seed=seed)
         paths = write_figures(df, law, plot) if plot is not None else []
     except FlexflipError as exc:
@@ -52,38 +72,54 @@ def fit(
 
 
 def report(
-    run: Annotated[Path, typer.Argument(help="Run directory.")],
-    out: Annotated[Path, typer.Option("--out", help="Directory for report.html.")],
+    run: Annotated[Optional[Path], typer.Argument(help="Run directory.")] = None,
+    out: Annotated[Path, typer.Option("--out", help="Directory for report.html.")] = ...,
     n_boot: Annotated[int, typer.Option(help="Bootstrap replicates.")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
+    store: StoreOpt = None,
+    run_name: RunNameOpt = None,
 ) -> None:
     """Write one self-contained HTML report of a run. Exit 2 on bad input."""
     from flexflip_cli.analysis.report import write_report
+    from flexflip_cli.cli_shared import pulled_copy, source_of
 
     try:
-        if not run.is_dir():
+        source = source_of(run, store, run_name)
+        if isinstance(source, Path) and not source.is_dir():
             raise InputError(f"{run} is not a run directory")
-        path = write_report(run, out, n_boot=n_boot, seed=seed)
+        with pulled_copy(source) as run_dir:
+            path = write_report(run_dir, out, n_boot=n_boot, seed=seed)
     except FlexflipError as exc:
         raise _fail(exc) from None
     typer.echo(f"wrote {path}")
 
 
 def table(
-    runs: Annotated[list[Path], typer.Argument(help="Validation runs (directories or CSVs).")],
+    runs: Annotated[Optional[list[Path]], typer.Argument(help="Validation runs (directories or CSVs).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
+    store: StoreOpt = None,
+    run_names: Annotated[Optional[list[str]], typer.Option("--run", help="Shared run name(s) in --store.")] = None,
 ) -> None:
     """Print the paper's Table II (successes/trials, rate, Wilson 95 % CI) for the runs given."""
     from flexflip_cli.analysis.load import load_trials, read_manifest
     from flexflip_cli.analysis.table import format_table, table_records, table_rows
+    from flexflip_cli.cli_shared import shared_ref
 
     try:
+        sources: list = list(runs or [])
+        if store is not None or run_names:
+            sources += [shared_ref(store, name) for name in (run_names or [None])]
+        if not sources:
+            raise InputError("give validation runs (directories or CSVs), or --store URL --run NAME")
         labelled = []
-        for run in runs:
+        for run in sources:
             df = load_trials(run)
-            label = read_manifest(run).get("label") if run.is_dir() else None
-            labelled.append((str(label) if label else (run.name if run.is_dir() else run.stem),
-                             df))
+            if not isinstance(run, Path):
+                label = read_manifest(run).get("label") or run.name
+            else:
+                label = read_manifest(run).get("label") if run.is_dir() else None
+                label = label or (run.name if run.is_dir() else run.stem)
+            labelled.append((str(label), df))
         rows = table_rows(labelled)
     except FlexflipError as exc:
         raise _fail(exc) from None
@@ -91,14 +127,24 @@ def table(
 
 
 def status(
-    run: Annotated[Path, typer.Argument(help="Run directory, possibly being written.")],
+    run: Annotated[Optional[Path], typer.Argument(help="Run directory, possibly being written.")] = None,
     watch: Annotated[bool, typer.Option(help="Refresh until the run stops.")] = False,
     interval_s: Annotated[float, typer.Option(help="Refresh period with --watch (s).")] = 2.0,
     max_updates: Annotated[int, typer.Option(hidden=True)] = 0,
+    store: StoreOpt = None,
+    run_name: RunNameOpt = None,
 ) -> None:
-    """Show a run's progress, successes, faults, ETA and current configuration."""
+    """Show a run's progress, successes, faults, ETA and current configuration (per rig on a shared run)."""
     from flexflip_cli.analysis.status import format_status, read_status
+    from flexflip_cli.cli_shared import source_of
 
+    try:
+        source = source_of(run, store, run_name, "a run directory")
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    if not isinstance(source, Path):
+        _shared_status(source, watch, interval_s, max_updates)
+        return
     updates = 0
     while True:
         try:
@@ -108,6 +154,23 @@ def status(
         typer.echo(format_status(st))
         updates += 1
         if not watch or st.status != "running" or (max_updates and updates >= max_updates):
+            return
+        typer.echo("")
+        time.sleep(interval_s)
+
+
+def _shared_status(ref, watch: bool, interval_s: float, max_updates: int) -> None:
+    from flexflip_cli.shared_store import format_shared_status, read_shared_status
+
+    updates = 0
+    while True:
+        try:
+            st = read_shared_status(ref)
+        except FlexflipError as exc:
+            raise _fail(exc) from None
+        typer.echo(format_shared_status(st))
+        updates += 1
+        if not watch or st["state"] != "running" or (max_updates and updates >= max_updates):
             return
         typer.echo("")
         time.sleep(interval_s)

@@ -25,6 +25,16 @@ class StoreError(InputError):
     """A run directory that is missing, not a run, or already holds a run."""
 
 
+class StoreUnavailable(FlexflipError):
+    """A shared run store (PostgreSQL) that cannot be reached or went away. Exit 3."""
+
+    exit_code = 3
+
+
+class ClaimLost(StoreUnavailable):
+    """This worker's lease on its trial was taken over: the trial is another worker's now."""
+
+
 class SafetyError(InputError):
     """A planned pose or pressure outside the profile's limits."""
 

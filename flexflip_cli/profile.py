@@ -191,6 +191,9 @@ _RUNNER = {
     "max_consecutive_faults": Key("int", 5, positive),
     "on_consecutive_faults": Key("str", "abort", one_of("abort", "pause")),
     "journal_sync": Key("str", "auto", one_of("auto", "full", "normal")),
+    # Shared runs: a claimed trial returns to the queue when its lease is not renewed for this
+    # long (wall seconds); 0 = a few times the trial time (see shared_store.lease_seconds).
+    "lease_s": Key("float", 0.0, non_negative),
 }
 
 # The surrogate's defaults live on the dataclass (calibrated to the paper, not physics).

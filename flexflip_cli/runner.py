@@ -361,7 +361,7 @@ class Sweep:
         consecutive = 0
         max_retries = self.runner_cfg["max_retries"]
         limit = self.runner_cfg["max_consecutive_faults"]
-        remaining = [t for t in plan if t.trial_index not in done]
+        remaining = store.remaining_trials(plan, done)
         n_done = len(done)
         status, message = "finished", ""
 
@@ -467,10 +467,7 @@ class Sweep:
                 self.store.record_attempt(int(current), 0, "aborted", "the sweep process ended during this trial", utc_now(), 0.0)
 
     def _fault_attempts(self) -> dict[int, int]:
-        rows = self.store.conn.execute(
-            "SELECT trial_index, COUNT(*) FROM attempts WHERE outcome = 'fault' GROUP BY trial_index"
-        ).fetchall()
-        return {int(i): int(n) for i, n in rows}
+        return self.store.fault_attempts()
 
 
 def build_mock_rig(profile: Profile, seed: int, *, fault_rates: dict[str, float] | None = None) -> Rig:

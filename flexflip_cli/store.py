@@ -43,6 +43,10 @@ TRIAL_COLUMNS = (
     "tcp_z_mm", "p1_readback_mpa", "p2_readback_mpa", "phase_s", "evidence",
 )  # fmt: skip
 
+# Which rig ran the trial: filled in by the store, not by the runner. Runs made before these
+# columns existed get them (empty) when they are next opened for writing.
+RIG_COLUMNS = ("rig_profile", "rig_profile_hash", "rig_host")
+
 _SCHEMA = """
 CREATE TABLE plan (
     trial_index INTEGER PRIMARY KEY, config_index INTEGER NOT NULL, repeat INTEGER NOT NULL,
@@ -55,7 +59,7 @@ CREATE TABLE trials (
     failure_mode TEXT, success INTEGER CHECK (success IN (0, 1)), reason TEXT,
     started_at TEXT NOT NULL, duration_s REAL, wall_s REAL, attempt INTEGER NOT NULL,
     tcp_x_mm REAL, tcp_y_mm REAL, tcp_z_mm REAL, p1_readback_mpa REAL, p2_readback_mpa REAL,
-    phase_s TEXT, evidence TEXT);
+    phase_s TEXT, evidence TEXT, rig_profile TEXT, rig_profile_hash TEXT, rig_host TEXT);
 CREATE TABLE attempts (
     id INTEGER PRIMARY KEY AUTOINCREMENT, trial_index INTEGER NOT NULL, attempt INTEGER NOT NULL,
     outcome TEXT NOT NULL, reason TEXT, started_at TEXT NOT NULL, duration_s REAL);
@@ -65,6 +69,30 @@ CREATE TABLE state (key TEXT PRIMARY KEY, value TEXT);
 
 def utc_now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+def profile_hash(profile_data: dict[str, Any]) -> str:
+    """A short digest of a profile as loaded (defaults filled in): equal profiles, equal hash."""
+    import hashlib
+
+    text = json.dumps(profile_data, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class RigIdentity:
+    """The rig a trial ran on: its profile's name and hash, and the host that drove it."""
+
+    profile: str
+    profile_hash: str
+    host: str
+
+    @classmethod
+    def of(cls, profile_data: dict[str, Any], host: str | None = None) -> RigIdentity:
+        return cls(str(profile_data.get("name", "")), profile_hash(profile_data), host or socket.gethostname())
+
+    def values(self) -> tuple[str, str, str]:
+        return (self.profile, self.profile_hash, self.host)
 
 
 @dataclass(frozen=True)
@@ -110,6 +138,20 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def full_manifest(manifest: dict[str, Any], n_trials: int) -> dict[str, Any]:
+    """The manifest as stored: format, creation time, host and versions, then the caller's keys."""
+    return {
+        "format": FORMAT,
+        "created_at": utc_now(),
+        "flexflip_version": __version__,
+        "host": socket.gethostname(),
+        "platform": platform.platform(),
+        "versions": _versions(),
+        "n_trials": n_trials,
+        **manifest,
+    }
+
+
 def is_run(path: Path) -> bool:
     return (path / MANIFEST).is_file() and (path / JOURNAL).is_file()
 
@@ -122,6 +164,7 @@ class RunStore:
         self.manifest = manifest
         self.conn = conn
         self._lock_fd = lock_fd
+        self.rig = RigIdentity.of(manifest.get("profile") or {})
 
     # --- creating and opening -------------------------------------------------------------
 
@@ -143,16 +186,7 @@ class RunStore:
         except OSError as exc:
             raise StoreError(f"cannot create {path}: {exc.strerror}") from None
         try:
-            full = {
-                "format": FORMAT,
-                "created_at": utc_now(),
-                "flexflip_version": __version__,
-                "host": socket.gethostname(),
-                "platform": platform.platform(),
-                "versions": _versions(),
-                "n_trials": len(plan),
-                **manifest,
-            }
+            full = full_manifest(manifest, len(plan))
             conn = sqlite3.connect(tmp / JOURNAL)
             conn.executescript(_SCHEMA)
             conn.executemany(
@@ -186,6 +220,7 @@ class RunStore:
         conn = sqlite3.connect(path / JOURNAL, isolation_level=None)
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute(f"PRAGMA synchronous={'FULL' if sync == 'full' else 'NORMAL'}")
+        _add_rig_columns(conn)
         return cls(path, manifest, conn, fd)
 
     def close(self) -> None:
@@ -207,6 +242,17 @@ class RunStore:
     def counts(self) -> dict[str, int]:
         return dict(self.conn.execute("SELECT outcome, COUNT(*) FROM trials GROUP BY outcome").fetchall())
 
+    def remaining_trials(self, plan: list[PlannedTrial], done: set[int]) -> list[PlannedTrial]:
+        """The trials this sweep still has to run, in run order (a shared store claims them one by one)."""
+        return [t for t in plan if t.trial_index not in done]
+
+    def fault_attempts(self) -> dict[int, int]:
+        """Faulted attempts so far per trial index (the retry count goes on across resumes)."""
+        rows = self.conn.execute(
+            "SELECT trial_index, COUNT(*) FROM attempts WHERE outcome = 'fault' GROUP BY trial_index"
+        ).fetchall()
+        return {int(i): int(n) for i, n in rows}
+
     # --- writing (each call is one committed transaction) ------------------------------------
 
     def _set_state(self, **values: Any) -> None:
@@ -222,7 +268,7 @@ class RunStore:
 
     def record_trial(self, row: TrialRow, rig_time_s: float) -> None:
         with self._transaction():
-            self.conn.execute(f"INSERT INTO trials VALUES ({', '.join('?' * len(TRIAL_COLUMNS))})", row.values())
+            self.conn.execute(_INSERT_TRIAL, row.values() + self.rig.values())
             self._set_state(current_trial="", rig_time_s=f"{rig_time_s:.3f}")
 
     def record_attempt(
@@ -241,6 +287,20 @@ class RunStore:
 
     def _transaction(self) -> _Transaction:
         return _Transaction(self.conn)
+
+
+_INSERT_TRIAL = (
+    f"INSERT INTO trials ({', '.join(TRIAL_COLUMNS + RIG_COLUMNS)})"
+    f" VALUES ({', '.join('?' * len(TRIAL_COLUMNS + RIG_COLUMNS))})"
+)
+
+
+def _add_rig_columns(conn: sqlite3.Connection) -> None:
+    """Give a journal written before rig identity existed its (empty) rig columns."""
+    have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
+    for column in RIG_COLUMNS:
+        if column not in have:
+            conn.execute(f"ALTER TABLE trials ADD COLUMN {column} TEXT")
 
 
 class _Transaction:

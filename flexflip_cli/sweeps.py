@@ -53,6 +53,15 @@ def create_run(
     extra: dict | None = None,
 ) -> RunStore:
     """Plan and check everything, then create the run; bad input writes nothing."""
+    trials, manifest = plan_run(prof, spec, order, seed, label=label, command=command, extra=extra)
+    return RunStore.create(out, manifest, trials, sync=journal_sync(prof))
+
+
+def plan_run(
+    prof: Profile, spec: GridSpec, order: str, seed: int, *, label: str = "", command: str = "sweep",
+    extra: dict | None = None,
+) -> tuple[list, dict]:
+    """The planned trials, checked against the profile's limits, and the run's manifest."""
     trials = plan_order(spec, order, seed)
     check = check_plan(prof, trials)
     if not check.ok:
@@ -69,7 +78,7 @@ def create_run(
         "estimated_rig_time_s": round(estimate_rig_time(prof, trials), 1),
         **(extra or {}),
     }
-    return RunStore.create(out, manifest, trials, sync=journal_sync(prof))
+    return trials, manifest
 
 
 def open_run(path: Path) -> tuple[RunStore, Profile]:

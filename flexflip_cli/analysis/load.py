@@ -1,4 +1,5 @@
-"""Read a run directory's trial journal, or a CSV of trials, into a pandas DataFrame."""
+"""Read a run directory's trial journal, a CSV of trials, or a shared run (PostgreSQL), into a
+pandas DataFrame. A shared run reads into the same columns as a journal (plus `worker`, `batch`)."""
 
 from __future__ import annotations
 
@@ -70,12 +71,20 @@ def _success_column(raw: pd.Series, path: Path) -> pd.Series:
     return values
 
 
-def load_trials(path: Path | str) -> pd.DataFrame:
-    """Trials of a run directory (its journal) or a CSV, with `success` as 1.0 / 0.0 / NaN."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path} does not exist")
-    df = _read_journal(path) if path.is_dir() else _read_csv(path)
+def _is_shared(source: object) -> bool:
+    return hasattr(source, "read_trials") and hasattr(source, "url")
+
+
+def load_trials(path: Path | str | object) -> pd.DataFrame:
+    """Trials of a run directory (its journal), a CSV or a shared run (`shared_store.SharedRun`),
+    with `success` as 1.0 / 0.0 / NaN."""
+    if _is_shared(path):
+        df = path.read_trials()
+    else:
+        path = Path(path)
+        if not path.exists():
+            raise InputError(f"{path} does not exist")
+        df = _read_journal(path) if path.is_dir() else _read_csv(path)
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
         raise InputError(f"{path} lacks the column(s) {', '.join(missing)}")
@@ -97,8 +106,12 @@ def counted_trials(df: pd.DataFrame) -> pd.DataFrame:
     return df.loc[keep]
 
 
-def read_manifest(run_dir: Path) -> dict[str, object]:
-    """The run's manifest.json as a dict; {} for a CSV or a run without one."""
+def read_manifest(run_dir: Path | object) -> dict[str, object]:
+    """The run's manifest.json (or a shared run's manifest) as a dict; {} for a CSV or a run without one."""
+    if _is_shared(run_dir):
+        from flexflip_cli.shared_store import read_shared_manifest
+
+        return read_shared_manifest(run_dir)
     path = Path(run_dir) / "manifest.json"
     if not path.is_file():
         return {}

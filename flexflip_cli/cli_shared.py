@@ -1,0 +1,153 @@
+"""CLI commands of a shared run (PostgreSQL): worker, pull, push, and `sweep --store`."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Iterator, Optional
+
+import typer
+
+from flexflip_cli.errors import FlexflipError, InputError
+
+StoreOpt = typer.Option(None, "--store", help="Shared run store: postgresql://USER@HOST:PORT/DB (needs the postgres extra).")
+RunNameOpt = typer.Option(None, "--run", help="The shared run's name in the store.")
+
+
+def _fail(exc: FlexflipError) -> typer.Exit:
+    typer.echo(f"flexflip: error: {exc}", err=True)
+    return typer.Exit(exc.exit_code)
+
+
+def shared_ref(store: str | None, run_name: str | None):
+    """`--store URL --run NAME` as a SharedRun (both or neither), or None."""
+    if store is None and run_name is None:
+        return None
+    from flexflip_cli.shared_store import SharedRun, check_run_name, check_url
+
+    if store is None or run_name is None:
+        raise InputError("a shared run needs both --store URL and --run NAME")
+    return SharedRun(check_url(store), check_run_name(run_name))
+
+
+def source_of(run: Path | None, store: str | None, run_name: str | None, what: str = "a run directory"):
+    """What an analysis command reads: a run directory / CSV, or a shared run (never both)."""
+    ref = shared_ref(store, run_name)
+    if ref is not None and run is not None:
+        raise InputError(f"give {what} or --store URL --run NAME, not both")
+    if ref is None and run is None:
+        raise InputError(f"give {what}, or --store URL --run NAME for a shared run")
+    return ref if ref is not None else run
+
+
+@contextmanager
+def pulled_copy(source) -> Iterator[Path]:
+    """A run directory for `source`: itself, or a shared run pulled into a temporary one."""
+    if isinstance(source, Path):
+        yield source
+        return
+    import tempfile
+
+    from flexflip_cli.shared_store import pull_run
+
+    with tempfile.TemporaryDirectory(prefix="flexflip-pull-") as tmp:
+        yield pull_run(source, Path(tmp) / source.name.replace("/", "_"))
+
+
+def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> None:
+    """Join `ref` with `prof` and work it; prints like `sweep`, exit 130 if stopped."""
+    from flexflip_cli import sweeps
+    from flexflip_cli.cli import EXIT_INTERRUPTED, _ask_to_continue, _hms
+    from flexflip_cli.shared_worker import open_worker, run_worker, worker_seed
+
+    store = open_worker(ref, prof)
+    typer.echo(f"worker     {store.worker} ({prof.name}) on {ref}, lease {store.lease_s:g} s", err=True)
+    try:
+        rig = sweeps.build_rig(prof, worker_seed(int(store.manifest.get("seed", 0)), store.worker))
+    except BaseException:
+        store.close()
+        raise
+    with sweeps.progress_display(enabled=progress) as on_progress:
+        result = run_worker(store, prof, rig, on_progress=on_progress, on_pause=_ask_to_continue,
+                            real_time_factor=real_time_factor)
+    c = result.counts
+    judged = c.get("success", 0) + c.get("failure", 0)
+    rate = f"{100 * c.get('success', 0) / judged:.1f} %" if judged else "n/a"
+    typer.echo(
+        f"{result.status}: {result.done}/{result.total} trials of the run done, {result.message}; success {c.get('success', 0)}/{judged} "
+        f"({rate}), faults {c.get('fault', 0)}, this rig's time {_hms(result.rig_time_s)}, wall {result.wall_s:.1f} s",
+        err=True,
+    )
+    typer.echo(str(ref))
+    if result.status != "finished":
+        typer.echo(f"flexflip: {result.message}", err=True)
+        raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: bool) -> None:
+    """`sweep --store URL --run NAME`: create the shared run (plan checked first), then work it."""
+    from flexflip_cli import sweeps
+    from flexflip_cli.shared_store import create_shared_run
+
+    trials, manifest = sweeps.plan_run(prof, spec, order, seed, label=label, command="sweep")
+    create_shared_run(ref, manifest, trials)
+    typer.echo(f"run        {ref} created ({len(trials)} trials); more rigs: flexflip worker --store URL --run {ref.name} --profile P",
+               err=True)
+    work_shared(ref, prof, progress=progress)
+
+
+def worker(
+    store: Annotated[str, typer.Option("--store", help="Shared run store: postgresql://USER@HOST:PORT/DB.")],
+    run_name: Annotated[str, typer.Option("--run", help="The shared run to work.")],
+    profile: Annotated[Optional[Path], typer.Option("--profile", "-p", help="This rig's hardware profile TOML.")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Mock every device but keep the profile's limits.")] = False,
+    real_time_factor: Annotated[float, typer.Option(
+        "--real-time-factor", help="Mock rig only: phase waits also take this × their rig time in wall time.")] = 0.0,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the progress bar.")] = True,
+) -> None:
+    """Join a shared run from this rig and work it until no trial is left. Exit 3 if the store is unreachable."""
+    from flexflip_cli import sweeps
+
+    try:
+        ref = shared_ref(store, run_name)
+        if real_time_factor < 0:
+            raise InputError(f"--real-time-factor must be >= 0, got {real_time_factor:g}")
+        prof = sweeps.prepare_profile(profile, dry_run)
+        if real_time_factor and not prof.is_mock:
+            raise InputError("--real-time-factor paces a mock rig; use it with --dry-run or a mock profile")
+        work_shared(ref, prof, progress=progress, real_time_factor=real_time_factor)
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+
+
+def pull(
+    store: Annotated[str, typer.Option("--store", help="Shared run store URL.")],
+    run_name: Annotated[str, typer.Option("--run", help="The shared run to pull.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="New run directory (refused if it exists).")],
+) -> None:
+    """Write a shared run as an ordinary run directory (manifest + SQLite journal), for archiving."""
+    from flexflip_cli.shared_store import pull_run
+
+    try:
+        path = pull_run(shared_ref(store, run_name), out)
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    typer.echo(str(path))
+
+
+def push(
+    run: Annotated[Path, typer.Argument(help="A local run directory.")],
+    store: Annotated[str, typer.Option("--store", help="Shared run store URL.")],
+    run_name: Annotated[Optional[str], typer.Option("--run", help="Name in the store (default: the directory's name).")]
+    = None,
+) -> None:
+    """Upload a local run to a shared store, so more rigs can finish it with `flexflip worker`."""
+    from flexflip_cli.shared_store import push_run
+
+    try:
+        ref = shared_ref(store, run_name or run.resolve().name)
+        n = push_run(run, ref)
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    typer.echo(f"pushed {n} trial rows as run {ref.name}", err=True)
+    typer.echo(str(ref))
