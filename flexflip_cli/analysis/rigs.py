@@ -182,9 +182,7 @@ def compare_rigs(df: pd.DataFrame) -> RigComparison:
         rates.append(RigRate(rig, int((counted["rig"] == rig).sum()), n, k, wilson95(k, n)))
     raw = []
     for a, b in combinations(names, 2):
-        ca = cells[cells["rig"] == a].set_index(CONFIG)
-        cb = cells[cells["rig"] == b].set_index(CONFIG)
-        both = ca.join(cb, how="inner", lsuffix="_a", rsuffix="_b")
+        both = cells[cells["rig"] == a].merge(cells[cells["rig"] == b], on=CONFIG, suffixes=("_a", "_b"))
         ka, na, kb, nb = (both[c].to_numpy(float) for c in ("k_a", "n_a", "k_b", "n_b"))
         stat, p, odds = cmh_test(ka, na - ka, kb, nb - kb)
         sa, ta, sb, tb = int(ka.sum()), int(na.sum()), int(kb.sum()), int(nb.sum())
