@@ -350,8 +350,8 @@ class SharedRunStore:
                 " WHERE run = %s AND worker = %s",
                 (status, self._rig_time_s, self.ref.name, self.worker),
             )
-        except (StoreUnavailable, *_db_errors()):
-            pass  # unreachable: the lease expires and another worker records the attempt
+        except Exception:  # noqa: BLE001 - best effort: if the store is gone, the lease expires and
+            pass  # another worker records the attempt
         finally:
             self.conn.close()
 

@@ -290,8 +290,9 @@ def test_server_stopped_mid_sweep_no_row_lost_or_doubled_rigs_made_safe(tmp_path
         thread = threading.Thread(target=lambda: results.append(
             run_worker(store, prof, recorded.rig, notify=messages.append, real_time_factor=0.02)))
         thread.start()
-        wait_for(lambda: query(url, "SELECT COUNT(*) FROM flexflip_trials WHERE run = %s", ref.name)[0][0] >= 30,
-                 what="30 trials before the outage")
+        other_id = worker_id(url, ref.name, other.pid)
+        wait_for(lambda: committed_by(url, ref.name, other_id) >= 10 and committed_by(url, ref.name, store.worker) >= 10,
+                 what="both rigs at work before the outage")
         t_down = time.monotonic()
         server.stop("fast")
         time.sleep(4.0)
