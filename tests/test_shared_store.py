@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 psycopg = pytest.importorskip("psycopg")
 
@@ -471,3 +473,74 @@ def test_push_a_partial_local_run_and_finish_it_with_a_worker(pg_server, tmp_pat
     assert (df["rig_profile"] == "local").sum() == 20 and (df["rig_profile"] == "rigB").sum() == 76
     kept = df[df["rig_profile"] == "local"].drop(columns=["worker", "batch"]).reset_index(drop=True)
     pd.testing.assert_frame_equal(kept, local.reset_index(drop=True)[kept.columns], check_dtype=False)
+
+
+# --- a law: whatever the interleaving, one committed row per planned trial ---------------
+
+
+OPS = st.lists(st.tuples(st.sampled_from(["claim", "begin", "commit", "expire", "fault"]), st.integers(0, 2)),
+               min_size=1, max_size=40)
+
+
+@given(ops=OPS)
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_any_interleaving_of_claims_commits_and_expired_leases_commits_each_trial_once(pg_server, tmp_path, ops):
+    url = pg_server.url
+    ref = new_run(url, GridSpec(AxisRange(60, 60, 1), AxisRange(120, 125, 1), AxisRange(0, 0, 1), 1))
+    prof = load_profile()
+    workers = [SharedRunStore(ref, RigIdentity.of(prof.data, f"host{i}"), 30.0) for i in range(3)]
+    held: dict[int, object] = {}
+    commits_by_owner = 0
+    try:
+        for op, i in ops:
+            w = workers[i]
+            owner_before = None
+            if i in held:
+                owner_before = query(url, "SELECT owner FROM flexflip_plan WHERE run = %s AND trial_index = %s",
+                                     ref.name, held[i].trial_index)[0][0]
+            if op == "claim" and i not in held:
+                w._last_reap = 0.0
+                t = w._claim_next()
+                if t is not None:
+                    held[i] = t
+            elif op == "begin" and i in held:
+                try:
+                    w.begin_trial(held[i].trial_index, 0.0)
+                except ClaimLost:
+                    assert owner_before != w.worker
+                    del held[i]
+            elif op == "fault" and i in held:
+                w.record_attempt(held[i].trial_index, 1, "fault", "injected", "2026-01-01T00:00:00.000+00:00", 1.0)
+            elif op == "commit" and i in held:
+                try:
+                    w.record_trial(_row(held[i]), 1.0)
+                    assert owner_before == w.worker
+                    commits_by_owner += 1
+                except ClaimLost:
+                    assert owner_before != w.worker
+                del held[i]
+            elif op == "expire" and i in held:
+                query(url, "UPDATE flexflip_plan SET lease_expires_at = now() - interval '1 s'"
+                      " WHERE run = %s AND owner = %s", ref.name, w.worker)
+        # The workers die where they are (no release); their leases run out; a new worker drains the run.
+        for w in workers:
+            w.conn.close()
+        query(url, "UPDATE flexflip_plan SET lease_expires_at = now() - interval '1 s' WHERE run = %s AND state = 'claimed'",
+              ref.name)
+        n_dead_claims = len(held)
+        drain = SharedRunStore(ref, RigIdentity.of(prof.data, "drain"), 30.0)
+        try:
+            for t in drain.remaining_trials(drain.plan(), set()):
+                drain.begin_trial(t.trial_index, 0.0)
+                drain.record_trial(_row(t), 1.0)
+        finally:
+            drain.close()
+    finally:
+        for w in workers:
+            if not w.conn.closed:
+                w.conn.close()
+    aborted = query(url, "SELECT COUNT(*) FROM flexflip_attempts WHERE run = %s AND outcome = 'aborted'", ref.name)[0][0]
+    assert aborted >= n_dead_claims
+    assert_each_planned_trial_once(url, ref.name)
+    n_rows = query(url, "SELECT COUNT(*) FROM flexflip_trials WHERE run = %s", ref.name)[0][0]
+    assert n_rows == 6 and commits_by_owner <= 6
