@@ -76,6 +76,10 @@ CREATE TABLE IF NOT EXISTS flexflip_attempts (
     started_at TEXT NOT NULL, duration_s DOUBLE PRECISION,
     rig_profile TEXT, rig_profile_hash TEXT, rig_host TEXT, worker TEXT);
 CREATE INDEX IF NOT EXISTS flexflip_attempts_trial ON flexflip_attempts (run, trial_index);
+CREATE TABLE IF NOT EXISTS flexflip_batches (
+    run TEXT NOT NULL REFERENCES flexflip_runs(run) ON DELETE CASCADE, batch INTEGER NOT NULL,
+    n_trials_before INTEGER NOT NULL, created_at TEXT NOT NULL, decision JSONB NOT NULL,
+    PRIMARY KEY (run, batch));
 CREATE TABLE IF NOT EXISTS flexflip_workers (
     run TEXT NOT NULL REFERENCES flexflip_runs(run) ON DELETE CASCADE, worker TEXT NOT NULL,
     rig_profile TEXT, rig_profile_hash TEXT, rig_host TEXT, pid INTEGER,
@@ -85,7 +89,22 @@ CREATE TABLE IF NOT EXISTS flexflip_workers (
 """
 _SCHEMA_LOCK = 0x666C6578  # advisory lock id: two first workers never race on CREATE TABLE
 
-_PLAN_COLUMNS = ("trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg")
+_PLAN_COLUMNS = ("trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "batch")
+
+
+def _planned(row) -> PlannedTrial:
+    """A plan row as a PlannedTrial (with its batch number where PlannedTrial has one)."""
+    t = PlannedTrial(int(row[0]), int(row[1]), int(row[2]), row[3], row[4], row[5])
+    if "batch" in getattr(PlannedTrial, "__dataclass_fields__", {}):
+        from dataclasses import replace
+
+        t = replace(t, batch=row[6])
+    return t
+
+
+def _batch_of(t: PlannedTrial, default: int) -> int:
+    batch = getattr(t, "batch", None)
+    return default if batch is None else int(batch)
 _ISO = "YYYY-MM-DD\"T\"HH24:MI:SS.MS\"+00:00\""  # the SQLite journal's started_at format, in UTC
 
 
@@ -235,7 +254,8 @@ def _insert_plan(conn, run: str, plan: list[PlannedTrial], batch: int, done: set
     ) as copy:
         for t in plan:
             state = "done" if t.trial_index in done else "queued"
-            copy.write_row((run, t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, batch, state))
+            copy.write_row((run, t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg,
+                            _batch_of(t, batch), state))
 
 
 def append_plan(ref: SharedRun, trials: list[PlannedTrial], batch: int, *, design_open: bool | None = None) -> None:
@@ -466,7 +486,7 @@ class SharedRunStore:
                 f"SELECT {', '.join(_PLAN_COLUMNS)} FROM flexflip_plan WHERE run = %s ORDER BY batch, trial_index",
                 (self.ref.name,),
             ).fetchall()
-        return [PlannedTrial(int(r[0]), int(r[1]), int(r[2]), r[3], r[4], r[5]) for r in rows]
+        return [_planned(r) for r in rows]
 
     def done_indices(self) -> set[int]:
         with self._db():
@@ -537,7 +557,7 @@ class SharedRunStore:
                 ).fetchone()
                 if row is None:
                     return None
-            t = PlannedTrial(int(row[0]), int(row[1]), int(row[2]), row[3], row[4], row[5])
+            t = _planned(row)
             n = self.conn.execute(
                 "SELECT COUNT(*) FROM flexflip_attempts WHERE run = %s AND trial_index = %s AND outcome = 'fault'",
                 (name, t.trial_index),
@@ -546,6 +566,39 @@ class SharedRunStore:
         self._claimed = t.trial_index
         self._claim_lost.clear()
         return t
+
+    # --- batches of an adaptive design (the same calls as the SQLite store's) --------------
+
+    def append_batch(self, number: int, trials: list[PlannedTrial], decision: dict[str, Any]) -> None:
+        """Append one batch's trials to the plan with its design decision, in one transaction.
+
+        (run, batch) is a primary key: if two workers plan the same batch, one append wins and the
+        other gets StoreError, and simply goes on claiming what the winner planned."""
+        psycopg = _psycopg()
+        try:
+            with self._db(), self.conn.transaction():
+                n_before = self.conn.execute("SELECT COUNT(*) FROM flexflip_plan WHERE run = %s", (self.ref.name,)).fetchone()[0]
+                self.conn.execute(
+                    "INSERT INTO flexflip_batches (run, batch, n_trials_before, created_at, decision) VALUES (%s, %s, %s, %s, %s)",
+                    (self.ref.name, number, n_before, _utc_now(), json.dumps(decision, default=float)),
+                )
+                _insert_plan(self.conn, self.ref.name, trials, number)
+        except psycopg.errors.UniqueViolation:
+            raise StoreError(f"run {self.ref.name!r}: batch {number} (or one of its trial indices) is already planned") from None
+
+    def batches(self) -> list[dict[str, Any]]:
+        """The adaptive design's decisions, in batch order (empty for a grid sweep)."""
+        with self._db():
+            rows = self.conn.execute("SELECT decision FROM flexflip_batches WHERE run = %s ORDER BY batch",
+                                     (self.ref.name,)).fetchall()
+        return [r[0] for r in rows]
+
+    def judged_trials(self) -> list[tuple[float, float, float, int]]:
+        """(x_mm, z_mm, theta_deg, success) of every success/failure trial of the run, in run order."""
+        with self._db():
+            return [tuple(r) for r in self.conn.execute(
+                "SELECT x_mm, z_mm, theta_deg, success FROM flexflip_trials WHERE run = %s AND success IS NOT NULL"
+                " ORDER BY trial_index", (self.ref.name,))]
 
     def _reap_expired(self) -> int:
         """Return expired leases to the queue, recording each abandoned attempt as aborted."""
@@ -624,7 +677,8 @@ class SharedRunStore:
                 if done is None:
                     lost = True
                     raise _psycopg().Rollback()
-                self.conn.execute(_INSERT_TRIAL, (self.ref.name, *row.values(), *self.rig.values(), self.worker, done[0]))
+                extra = () if "batch" in TRIAL_COLUMNS else (done[0],)
+                self.conn.execute(_INSERT_TRIAL, (self.ref.name, *row.values(), *self.rig.values(), self.worker, *extra))
                 self.conn.execute(
                     "UPDATE flexflip_workers SET rig_time_s = %s, current_trial = NULL, last_seen = now()"
                     " WHERE run = %s AND worker = %s",
@@ -661,9 +715,11 @@ class SharedRunStore:
             )
 
 
+# The journal's columns, then the rig's, the worker and (unless the journal has it) the batch.
+_TRIAL_INSERT_COLUMNS = TRIAL_COLUMNS + RIG_COLUMNS + ("worker",) + (() if "batch" in TRIAL_COLUMNS else ("batch",))
 _INSERT_TRIAL = (
-    f"INSERT INTO flexflip_trials (run, {', '.join(TRIAL_COLUMNS + RIG_COLUMNS)}, worker, batch)"
-    f" VALUES ({', '.join(['%s'] * (len(TRIAL_COLUMNS + RIG_COLUMNS) + 3))})"
+    f"INSERT INTO flexflip_trials (run, {', '.join(_TRIAL_INSERT_COLUMNS)})"
+    f" VALUES ({', '.join(['%s'] * (len(_TRIAL_INSERT_COLUMNS) + 1))})"
 )
 
 
@@ -698,7 +754,8 @@ def read_table(ref: SharedRun, table: str):
     """One table of a shared run as a DataFrame: `trials` (run order), `attempts`, `plan`, `workers`."""
     import pandas as pd
 
-    order = {"trials": "trial_index", "attempts": "id", "plan": "batch, trial_index", "workers": "started_at"}[table]
+    order = {"trials": "trial_index", "attempts": "id", "plan": "batch, trial_index", "workers": "started_at",
+             "batches": "batch"}[table]
     conn = connect(ref.url)
     try:
         if not _has_schema(conn):
@@ -828,6 +885,7 @@ def pull_run(ref: SharedRun, out) -> Any:
     plan_df = read_table(ref, "plan")
     trials = read_table(ref, "trials")
     attempts = read_table(ref, "attempts")
+    batches = read_table(ref, "batches")
     plan = [PlannedTrial(int(r.trial_index), int(r.config_index), int(r.repeat), r.x_mm, r.z_mm, r.theta_deg)
             for r in plan_df.itertuples()]
     parent = out.resolve().parent
@@ -845,6 +903,11 @@ def pull_run(ref: SharedRun, out) -> Any:
                              list(zip(plan_df["batch"].astype(int).tolist(), plan_df["trial_index"].astype(int).tolist())))
             _copy_frame(conn, "trials", trials)
             _copy_frame(conn, "attempts", attempts.drop(columns=["id"]))
+            if len(batches):
+                conn.execute(_SQLITE_BATCHES)
+                conn.executemany("INSERT INTO batches (batch, n_trials_before, created_at, decision) VALUES (?, ?, ?, ?)",
+                                 [(int(b.batch), int(b.n_trials_before), b.created_at, json.dumps(b.decision))
+                                  for b in batches.itertuples()])
             status = "finished" if len(trials) == len(plan) else "stopped"
             conn.executemany("INSERT OR REPLACE INTO state VALUES (?, ?)",
                              [("status", status), ("current_trial", ""), ("updated_at", utc_now()),
@@ -856,6 +919,11 @@ def pull_run(ref: SharedRun, out) -> Any:
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     return out
+
+
+# The SQLite journal's table of an adaptive design's decisions (as store.py defines it).
+_SQLITE_BATCHES = ("CREATE TABLE IF NOT EXISTS batches (batch INTEGER PRIMARY KEY, n_trials_before INTEGER NOT NULL,"
+                   " created_at TEXT NOT NULL, decision TEXT NOT NULL)")
 
 
 def _add_columns(conn, table: str, columns: dict[str, str]) -> None:
@@ -903,6 +971,8 @@ def push_run(run_dir, ref: SharedRun) -> int:
             trials = pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", sq)
             attempts = pd.read_sql_query("SELECT * FROM attempts ORDER BY id", sq)
             state = {r[0]: r[1] for r in sq.execute("SELECT key, value FROM state")}
+            has_batches = sq.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'batches'").fetchone()
+            batches = pd.read_sql_query("SELECT * FROM batches ORDER BY batch", sq) if has_batches else None
         finally:
             sq.close()
     finally:
@@ -930,11 +1000,11 @@ def push_run(run_dir, ref: SharedRun) -> int:
             full = {**manifest, "store": "postgresql", "run": ref.name,
                     "pushed_from": {"path": str(run_dir.resolve()), "pushed_at": utc_now()}}
             conn.execute("INSERT INTO flexflip_runs (run, manifest) VALUES (%s, %s)", (ref.name, json.dumps(full, default=str)))
-            batches = plan["batch"].fillna(0).astype(int).tolist() if "batch" in plan.columns else [0] * len(plan)
+            plan_batches = plan["batch"].fillna(0).astype(int).tolist() if "batch" in plan.columns else [0] * len(plan)
             with conn.cursor().copy(
                 "COPY flexflip_plan (run, trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch, state) FROM STDIN"
             ) as copy:
-                for t, b in zip(planned, batches):
+                for t, b in zip(planned, plan_batches):
                     copy.write_row((ref.name, t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, b,
                                     "done" if t.trial_index in done else "queued"))
             cols = list(TRIAL_COLUMNS + RIG_COLUMNS)
@@ -947,6 +1017,9 @@ def push_run(run_dir, ref: SharedRun) -> int:
             ) as copy:
                 for rec in attempts[a_cols].itertuples(index=False, name=None):
                     copy.write_row((ref.name, *(_plain(v) for v in rec), *rig.values()))
+            for b in ([] if batches is None else batches.itertuples()):
+                conn.execute("INSERT INTO flexflip_batches (run, batch, n_trials_before, created_at, decision)"
+                             " VALUES (%s, %s, %s, %s, %s)", (ref.name, int(b.batch), int(b.n_trials_before), b.created_at, b.decision))
     except _db_errors() as exc:
         raise _lost(exc, ref.url) from None
     finally:

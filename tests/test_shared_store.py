@@ -27,10 +27,11 @@ psycopg = pytest.importorskip("psycopg")
 
 from flexflip_cli import sweeps  # noqa: E402
 from flexflip_cli.analysis.load import load_trials  # noqa: E402
-from flexflip_cli.errors import ClaimLost  # noqa: E402
+from flexflip_cli.errors import ClaimLost, StoreError  # noqa: E402
 from flexflip_cli.grid import AxisRange, GridSpec  # noqa: E402
 from flexflip_cli.profile import load_profile  # noqa: E402
 from flexflip_cli.shared_store import SharedRun, SharedRunStore, append_plan, create_shared_run, set_design_open  # noqa: E402
+from flexflip_cli.shared_store import pull_run as sweeps_pull  # noqa: E402
 from flexflip_cli.store import RigIdentity, TrialRow  # noqa: E402
 from tests.helpers import MOCK_PROFILE, ROOT, flexflip  # noqa: E402
 
@@ -235,12 +236,33 @@ def test_batches_appended_while_the_design_is_open_are_worked(pg_server, tmp_pat
              what="the first batch")
     assert worker.is_alive(), "a worker must wait for more batches while the design is open"
     batch = [PlannedTrial(8 + i, 100 + i, 0, 70.0, 125.0 + i, 5.0) for i in range(3)]
-    append_plan(ref, batch, 1, design_open=False)
+    append_plan(ref, batch, 1)
+    # The planner's call, as on the SQLite store: trials and decision in one transaction.
+    planner = SharedRunStore(ref, RigIdentity.of(prof.data), 30.0)
+    try:
+        assert len(planner.judged_trials()) == 8
+        planner.append_batch(2, [PlannedTrial(11, 200, 0, 50.0, 121.0, 2.0)], {"why": "test", "n": 1})
+        with pytest.raises(StoreError):
+            planner.append_batch(2, [PlannedTrial(12, 201, 0, 50.0, 122.0, 2.0)], {"why": "again"})
+        assert planner.batches() == [{"why": "test", "n": 1}]
+    finally:
+        planner.close()
+    set_design_open(ref, False)
     worker.join(timeout=120)
     assert not worker.is_alive() and results[0].status == "finished"
-    got = query(url, "SELECT trial_index, batch FROM flexflip_trials WHERE run = %s AND batch = 1 ORDER BY 1", ref.name)
-    assert got == [(8, 1), (9, 1), (10, 1)]
+    got = query(url, "SELECT trial_index, batch FROM flexflip_trials WHERE run = %s AND batch > 0 ORDER BY 1", ref.name)
+    assert got == [(8, 1), (9, 1), (10, 1), (11, 2)]
     assert_each_planned_trial_once(url, ref.name)
+    # pull keeps the batches: the plan's batch numbers and the design's decisions.
+    import sqlite3
+
+    out = sweeps_pull(ref, tmp_path / "pulled")
+    conn = sqlite3.connect(out / "trials.sqlite")
+    import json
+
+    assert [json.loads(r[0]) for r in conn.execute("SELECT decision FROM batches")] == [{"why": "test", "n": 1}]
+    assert conn.execute("SELECT COUNT(*) FROM plan WHERE batch = 1").fetchone()[0] == 3
+    conn.close()
 
 
 # --- the server goes away mid-sweep -----------------------------------------------------
