@@ -162,8 +162,11 @@ def write_run(run_dir: Path, df: pd.DataFrame, *, done: int | None = None,
     return run_dir
 
 
-def live_writer(db_path: str, n_trials: int, committed: Any, delay_s: float) -> None:
-    """A sweep's journal writer in another process: one transaction per trial, count published."""
+def live_writer(db_path: str, n_trials: int, committed: Any, delay_s: float,
+                committing: Any = None) -> None:
+    """A sweep's journal writer in another process: one transaction per trial. `committed`
+    counts the trials known committed; `committing`, if given, those that may be (it is raised
+    just before each COMMIT), so a reader's count lies between the two."""
     conn = open_journal(Path(db_path))
     rng = np.random.default_rng(0)
     conn.execute("BEGIN")
@@ -190,6 +193,9 @@ def live_writer(db_path: str, n_trials: int, committed: Any, delay_s: float) -> 
         last = i == n_trials - 1
         _state(conn, status="finished" if last else "running",
                current_trial="" if last else i + 1, rig_time_s=rig_time_s, updated_at=str(i))
+        if committing is not None:
+            with committing.get_lock():
+                committing.value = i + 1
         conn.execute("COMMIT")
         with committed.get_lock():
             committed.value = i + 1

@@ -46,8 +46,8 @@ def test_status_follows_a_live_writer_without_disturbing_it(tmp_path: Path) -> N
     n_trials = 150
     db = tmp_path / "trials.sqlite"
     ctx = multiprocessing.get_context("spawn")
-    committed = ctx.Value("i", 0)
-    writer = ctx.Process(target=live_writer, args=(str(db), n_trials, committed, 0.004))
+    committed, committing = ctx.Value("i", 0), ctx.Value("i", 0)
+    writer = ctx.Process(target=live_writer, args=(str(db), n_trials, committed, 0.004, committing))
     writer.start()
     try:
         deadline = time.monotonic() + 30
@@ -62,7 +62,7 @@ def test_status_follows_a_live_writer_without_disturbing_it(tmp_path: Path) -> N
             t0 = time.monotonic()
             st = read_status(tmp_path)
             slowest_s = max(slowest_s, time.monotonic() - t0)
-            after = committed.value
+            after = committing.value
             assert before <= st.done <= after          # matches the journal at that instant
             assert st.done >= last_done                  # never goes backwards
             # One snapshot: the rig time in `state` agrees with the rows counted beside it.
