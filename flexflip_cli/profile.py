@@ -15,7 +15,6 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 
 from flexflip_cli.backends.surrogate import SurrogateOutcome
 from flexflip_cli.errors import ProfileError, SafetyError
@@ -279,17 +278,15 @@ class Profile:
     def target_poses(self, base_strip: Pose, x_mm: float, z_mm: float, theta_deg: float) -> tuple[Pose, Pose]:
         """(pre-approach, target) TCP poses in the base frame for one configuration."""
         target = base_strip @ hand_in_strip(x_mm, z_mm, theta_deg)
-        lift = self.data["arm"]["pre_approach_mm"]
-        up = base_strip.rotate([0.0, 0.0, lift])
-        return target.offset(*up), target
+        up = base_strip.axis(2) * self.data["arm"]["pre_approach_mm"]  # along the strip's Z
+        return target.offset(*up.tolist()), target
 
     def pose_violations(self, pose: Pose, what: str = "pose") -> list[str]:
         """Every way `pose` breaks the workspace box or the minimum TCP height; [] if none."""
         s = self.data["safety"]
         out = []
-        t = np.asarray(pose.t_mm)
-        lo, hi = np.asarray(s["workspace_min_mm"]), np.asarray(s["workspace_max_mm"])
-        for axis, v, a, b in zip("xyz", t, lo, hi):
+        t = pose.t_mm
+        for axis, v, a, b in zip("xyz", t, s["workspace_min_mm"], s["workspace_max_mm"]):
             if not a <= v <= b:
                 out.append(f"{what}: {axis} = {v:.1f} mm outside the workspace [{a:g}, {b:g}]")
         height = t[2] - s["table_z_mm"]

@@ -199,20 +199,30 @@ def check_plan(profile: Profile, plan: list[PlannedTrial], strip: Pose | None = 
 
 
 def estimate_rig_time(profile: Profile, plan: list[PlannedTrial]) -> float:
-    """Seconds the real rig would take, from a dry run of a sample of the plan on mocks."""
+    """Seconds the real rig would take: the mock arm's moves and the profile's phase times.
+
+    Every trial starts and ends at the observe pose, so its moves depend on its configuration
+    only: each distinct configuration is moved through once and counted as often as planned.
+    """
+    from collections import Counter
+
     from flexflip_cli.backends.mock import MockArm, VirtualClock
 
     timing = profile.section("timing")
     arm_cfg = profile.section("arm")
-    clock = VirtualClock()
-    arm = MockArm(clock, profile.observe_pose(), overhead_s=timing["move_overhead_s"], record_calls=False)
+    observe = profile.observe_pose()
     strip = profile.nominal_strip()
     fixed = timing["localize_s"] + timing["fix_s"] + timing["flex_s"] + timing["judge_s"] + timing["reset_s"]
-    for t in plan:
-        pre, target = profile.target_poses(strip, t.x_mm, t.z_mm, t.theta_deg)
+    clock = VirtualClock()
+    arm = MockArm(clock, observe, overhead_s=timing["move_overhead_s"], record_calls=False)
+    moves_s = 0.0
+    for (x_mm, z_mm, theta_deg), n in Counter((t.x_mm, t.z_mm, t.theta_deg) for t in plan).items():
+        start_s = clock.now()
+        pre, target = profile.target_poses(strip, x_mm, z_mm, theta_deg)
         _approach(arm, pre, target, arm_cfg)
-        _retreat(arm, pre, profile.observe_pose(), arm_cfg)
-    return clock.now() + fixed * len(plan)
+        _retreat(arm, pre, observe, arm_cfg)  # back at the observe pose for the next one
+        moves_s += n * (clock.now() - start_s)
+    return moves_s + fixed * len(plan)
 
 
 def _approach(arm: Arm, pre: Pose, target: Pose, arm_cfg: dict[str, Any]) -> None:
@@ -258,6 +268,7 @@ class Sweep:
         self.runner_cfg = profile.section("runner")
         self.pressures = profile.pressures
         self.observe = profile.observe_pose()
+        self.nominal_strip = profile.nominal_strip()
         self._strip: StripFix | None = None
         self._since_localized = 0
 
@@ -266,8 +277,7 @@ class Sweep:
     def _localize(self) -> StripFix:
         frame = self.rig.camera.grab()
         fix = self.rig.localizer.locate(frame, self.rig.arm.read_pose())
-        nominal = self.profile.nominal_strip()
-        offset = fix.base_strip.distance_mm(nominal)
+        offset = fix.base_strip.distance_mm(self.nominal_strip)
         limit = self.profile.section("strip")["max_offset_mm"]
         if offset > limit:
             raise LocalizationError(
@@ -344,7 +354,7 @@ class Sweep:
         clock.sleep(timing["reset_s"])
         _retreat(rig.arm, pre, self.observe, self.arm_cfg)
         lap("reset")
-        return _TrialOutcome(judgement, tuple(round(v, 3) for v in tcp), p1, p2, phases)
+        return _TrialOutcome(judgement, (round(tcp[0], 3), round(tcp[1], 3), round(tcp[2], 3)), p1, p2, phases)
 
     # --- the loop --------------------------------------------------------------------------
 
@@ -460,7 +470,12 @@ class Sweep:
         self.rig.arm.move_to(self.observe, speed_mm_s=self.arm_cfg["speed_mm_s"], accel_mm_s2=self.arm_cfg["accel_mm_s2"])
 
     def _recover_crashed_trial(self, done: set[int]) -> None:
-        """A trial that was in progress when the process ended is recorded as aborted, then rerun."""
+        """A trial that was in progress when the process ended is recorded as aborted, then rerun.
+
+        A run directory's journal marks a trial in progress from the commit of the trial before
+        it (store.py), so the marked trial may also have been about to start when the process
+        ended: either way it is run again.
+        """
         current = self.store.state().get("current_trial", "")
         if current and int(current) not in done:
             with self.control.critical():

@@ -7,6 +7,12 @@ Tables of the journal (WAL mode, so readers never block the sweep):
 - `attempts`: every attempt that did not give the final row (faults, aborted, crashed);
 - `state`: `status`, `current_trial`, `rig_time_s`, `updated_at`, for live status readers.
 
+One commit per trial (one fsync on a real rig): a trial's row and the mark of the trial that
+comes next in the run order (`current_trial`) are written in one transaction, so the journal
+names the trial in progress at every moment and `begin_trial` of that next trial has nothing to
+write. A process that dies during a trial is thus known on resume (the mark may also name a trial
+that was about to start: it is run again either way).
+
 A run is created in a sibling temporary directory and renamed into place, so a failed start
 leaves nothing behind; an existing run is never overwritten.
 """
@@ -25,13 +31,14 @@ import tempfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
-
-import pandas as pd
+from typing import TYPE_CHECKING, Any
 
 from flexflip_cli import __version__
 from flexflip_cli.errors import StoreError
 from flexflip_cli.grid import PlannedTrial
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 FORMAT = "flexflip-run/1"
 MANIFEST = "manifest.json"
@@ -63,7 +70,7 @@ CREATE TABLE trials (
 CREATE TABLE attempts (
     id INTEGER PRIMARY KEY AUTOINCREMENT, trial_index INTEGER NOT NULL, attempt INTEGER NOT NULL,
     outcome TEXT NOT NULL, reason TEXT, started_at TEXT NOT NULL, duration_s REAL);
-CREATE TABLE state (key TEXT PRIMARY KEY, value TEXT);
+CREATE TABLE state (key TEXT PRIMARY KEY, value TEXT) WITHOUT ROWID;
 """
 
 
@@ -95,6 +102,11 @@ class RigIdentity:
         return (self.profile, self.profile_hash, self.host)
 
 
+# Evidence may hold numpy numbers; one encoder for every row (json.dumps with `default` builds
+# a new one per call).
+_EVIDENCE_JSON = json.JSONEncoder(default=float)
+
+
 @dataclass(frozen=True)
 class TrialRow:
     """The final record of one trial."""
@@ -122,7 +134,7 @@ class TrialRow:
             self.failure_mode, success, self.reason, self.started_at, self.duration_s, self.wall_s,
             self.attempt, *tcp, self.p1_readback_mpa, self.p2_readback_mpa,
             json.dumps(self.phase_s) if self.phase_s is not None else None,
-            json.dumps(self.evidence, default=float) if self.evidence is not None else None,
+            _EVIDENCE_JSON.encode(self.evidence) if self.evidence is not None else None,
         )  # fmt: skip
 
 
@@ -164,6 +176,10 @@ class RunStore:
         self.manifest = manifest
         self.conn = conn
         self._lock_fd = lock_fd
+        # One commit per trial: the trial after each one in the run order, and the trial the
+        # journal now marks as in progress.
+        self._next_trial: dict[int, int] = {}
+        self._marked: int | str | None = None
         self.rig = RigIdentity.of(manifest.get("profile") or {})
 
     # --- creating and opening -------------------------------------------------------------
@@ -244,7 +260,9 @@ class RunStore:
 
     def remaining_trials(self, plan: list[PlannedTrial], done: set[int]) -> list[PlannedTrial]:
         """The trials this sweep still has to run, in run order (a shared store claims them one by one)."""
-        return [t for t in plan if t.trial_index not in done]
+        remaining = [t for t in plan if t.trial_index not in done]
+        self._next_trial = {a.trial_index: b.trial_index for a, b in zip(remaining, remaining[1:])}
+        return remaining
 
     def fault_attempts(self) -> dict[int, int]:
         """Faulted attempts so far per trial index (the retry count goes on across resumes)."""
@@ -257,19 +275,26 @@ class RunStore:
 
     def _set_state(self, **values: Any) -> None:
         values["updated_at"] = utc_now()
-        self.conn.executemany(
-            "INSERT OR REPLACE INTO state VALUES (?, ?)", [(k, str(v)) for k, v in values.items()]
-        )
+        pairs = [x for k, v in values.items() for x in (k, str(v))]
+        self.conn.execute(f"INSERT OR REPLACE INTO state VALUES {', '.join(['(?, ?)'] * len(values))}", pairs)
 
     def begin_trial(self, trial_index: int, rig_time_s: float) -> None:
-        """Mark a trial as in progress, so a crash during it is known on resume."""
+        """Mark a trial as in progress, so a crash during it is known on resume; already done if
+        the commit of the trial before it marked this one."""
+        if trial_index == self._marked:
+            return
         with self._transaction():
             self._set_state(current_trial=trial_index, rig_time_s=f"{rig_time_s:.3f}", status="running")
+        self._marked = trial_index
 
     def record_trial(self, row: TrialRow, rig_time_s: float) -> None:
+        """Commit a trial's final row and, in the same transaction, mark the trial after it in
+        the run order (from `remaining_trials`) as the one now in progress."""
+        following = self._next_trial.get(row.trial.trial_index)
         with self._transaction():
             self.conn.execute(_INSERT_TRIAL, row.values() + self.rig.values())
-            self._set_state(current_trial="", rig_time_s=f"{rig_time_s:.3f}")
+            self._set_state(current_trial="" if following is None else following, rig_time_s=f"{rig_time_s:.3f}")
+        self._marked = following
 
     def record_attempt(
         self, trial_index: int, attempt: int, outcome: str, reason: str, started_at: str, duration_s: float
@@ -284,6 +309,8 @@ class RunStore:
     def set_status(self, status: str, **extra: Any) -> None:
         with self._transaction():
             self._set_state(status=status, **extra)
+        if "current_trial" in extra:
+            self._marked = extra["current_trial"] if extra["current_trial"] != "" else None
 
     def _transaction(self) -> _Transaction:
         return _Transaction(self.conn)
@@ -346,6 +373,8 @@ def read_manifest(path: Path) -> dict[str, Any]:
 
 def _read_table(path: Path, query: str) -> pd.DataFrame:
     """One query of a run's journal, read-only, so a sweep writing it is never disturbed."""
+    import pandas as pd
+
     from flexflip_cli.analysis.load import connect_readonly
 
     read_manifest(path)

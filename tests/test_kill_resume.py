@@ -104,3 +104,57 @@ def test_first_ctrl_c_finishes_the_trial_and_resumes(tmp_path):
     proc = start("--resume", str(run))
     assert proc.wait(timeout=HANG_GUARD_S) == 0
     assert len(committed(run)) == TOTAL
+
+
+# A sweep that kills itself (SIGKILL, nothing runs after it) in the middle of one trial: after
+# the moves and both pressures, while the judge decides.
+CRASH_MID_TRIAL = """
+import os, signal, sys
+from pathlib import Path
+from flexflip_cli import sweeps
+from flexflip_cli.grid import AxisRange, GridSpec
+from flexflip_cli.profile import load_profile
+
+run, die_at = Path(sys.argv[1]), int(sys.argv[2])
+prof = load_profile()
+grid = GridSpec(AxisRange(40, 80, 20), AxisRange(120, 132, 4), AxisRange(0, 12, 4), 2)
+store = sweeps.create_run(run, prof, grid, "random", 3) if not run.exists() else sweeps.open_run(run)[0]
+rig = sweeps.build_rig(prof, 3)
+judge = rig.judge.judge
+
+def judge_or_die(ctx):
+    if ctx.trial_index == die_at:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return judge(ctx)
+
+rig.judge.judge = judge_or_die
+sweeps.run_stored(store, prof, rig=rig)
+"""
+
+
+def crash_mid_trial(run, die_at: int) -> int:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-c", CRASH_MID_TRIAL, str(run), str(die_at)], env=env,
+                          timeout=HANG_GUARD_S).returncode
+
+
+def test_a_trial_in_progress_at_a_crash_is_recorded_and_run_again(tmp_path):
+    from flexflip_cli.store import read_attempts, read_trials
+    from helpers import invoke
+
+    reference = tmp_path / "reference"
+    assert crash_mid_trial(reference, -1) == 0  # dies nowhere: the uninterrupted run
+    run = tmp_path / "run"
+    for die_at in (0, 5, 6, 17):  # the first trial, later ones, two in a row
+        assert crash_mid_trial(run, die_at) == -signal.SIGKILL
+        assert sorted(committed(run)) == list(range(die_at))  # the trials before it, not it
+    assert invoke("sweep", "--resume", run, "--no-progress").exit_code == 0
+    attempts = read_attempts(run)
+    crashed = attempts[attempts.outcome == "aborted"]
+    assert sorted(crashed.trial_index) == [0, 5, 6, 17]
+    assert set(crashed.reason) == {"the sweep process ended during this trial"}
+    # Each was run again once, and decided as the uninterrupted run decided it.
+    ours, theirs = read_trials(run), read_trials(reference)
+    assert list(ours.trial_index) == list(theirs.trial_index) == list(range(len(theirs)))
+    keys = ["trial_index", "x_mm", "z_mm", "theta_deg", "outcome", "failure_mode", "attempt"]
+    assert ours[keys].equals(theirs[keys])

@@ -2,6 +2,8 @@ import sqlite3
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from flexflip_cli import sweeps
 from flexflip_cli.errors import HardwareError, Interrupted, StoreError
@@ -10,7 +12,7 @@ from flexflip_cli.grid import plan_order
 from flexflip_cli.profile import load_profile
 from flexflip_cli.runner import StopControl, build_mock_rig
 from flexflip_cli.store import RunStore, read_attempts, read_trials
-from helpers import small_grid, tree
+from helpers import PAPER_PROFILE, small_grid, tree
 
 
 def new_run(path, seed=0, grid=None, order="random", profile=None):
@@ -189,6 +191,34 @@ def test_surrogate_band_matches_the_paper():
     modes = Counter(m.decide(80, 127, m.slope_deg_per_mm * 127 + m.intercept_deg, rng).failure_mode for _ in range(400))
     del modes[None]
     assert modes.most_common(1)[0][0] == "tip_not_pocketed"
+
+
+@given(x=st.floats(0, 150), z=st.floats(80, 180), theta=st.floats(-30, 40),
+       slope=st.floats(-2, 0), peak=st.floats(0, 1), width=st.floats(0.1, 5), sharp=st.floats(0.1, 20))
+def test_the_surrogates_one_trial_arithmetic_is_its_vectorised_law(x, z, theta, slope, peak, width, sharp):
+    from flexflip_cli.backends.surrogate import SurrogateOutcome
+
+    m = SurrogateOutcome(slope_deg_per_mm=slope, peak_success=peak, half_width_deg=width, edge_sharpness=sharp)
+    d, band, pocket = m.trial_probabilities(x, z, theta)
+    assert d == pytest.approx(theta - (slope * z + m.intercept_deg), abs=1e-9)
+    assert band == pytest.approx(float(m.band_probability(x, z, theta)), rel=1e-12, abs=1e-300)
+    assert pocket == pytest.approx(float(m.pocket_probability(x)), rel=1e-12, abs=1e-300)
+
+
+def test_the_rig_time_estimate_is_the_sum_of_its_trials_and_matches_a_mock_sweep(tmp_path):
+    from flexflip_cli.runner import estimate_rig_time
+
+    prof = load_profile(PAPER_PROFILE)  # real geometry and timing: moves of unequal length
+    grid = small_grid(repeats=3)
+    plan = plan_order(grid, "random", 4)
+    estimate = estimate_rig_time(prof, plan)
+    one_by_one = [estimate_rig_time(prof, [t]) for t in plan]
+    assert estimate == pytest.approx(sum(one_by_one), rel=1e-12)
+    assert len({round(v, 6) for v in one_by_one}) > 1  # the moves do differ between configurations
+    store, prof = new_run(tmp_path / "run", seed=4, grid=grid, profile=prof.as_dry_run())
+    result = sweeps.run_stored(store, prof)
+    # The mock sweep also grabs a frame per trial and makes one safe-start move: within 2 %.
+    assert result.rig_time_s == pytest.approx(estimate, rel=0.02)
 
 
 def test_a_signal_during_make_safe_waits_until_the_rig_is_safe():

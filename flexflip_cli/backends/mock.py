@@ -6,6 +6,7 @@ sleeping, so a dry run reports how long the real rig would take.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -244,9 +245,9 @@ class MockLocalizer:
     def locate(self, frame: np.ndarray, base_tcp: Pose) -> StripFix:
         self.clock.sleep(self.localize_s)
         self.faults.maybe("tag_lost")
-        dx, dy = self._rng.normal(0.0, self.noise_mm, 2) if self.noise_mm else (0.0, 0.0)
-        pose = self.nominal.offset(float(dx), float(dy), 0.0)
-        return StripFix(pose, {"tag_id": 0, "offset_mm": round(float(np.hypot(dx, dy)), 3)})
+        dx, dy = self._rng.normal(0.0, self.noise_mm, 2).tolist() if self.noise_mm else (0.0, 0.0)
+        pose = self.nominal.offset(dx, dy, 0.0)
+        return StripFix(pose, {"tag_id": 0, "offset_mm": round(math.hypot(dx, dy), 3)})
 
 
 class MockJudge:

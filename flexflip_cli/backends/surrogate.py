@@ -66,13 +66,23 @@ class SurrogateOutcome:
         """P(success) without positioning noise."""
         return self.band_probability(x_mm, z_mm, theta_deg) * self.pocket_probability(x_mm)
 
+    def trial_probabilities(self, x_mm: float, z_mm: float, theta_deg: float) -> tuple[float, float, float]:
+        """(band offset θ − centre (deg), band probability, pocket probability) at one point:
+        `band_probability` and `pocket_probability` in scalar arithmetic, for one trial at a time
+        (numpy's per-call overhead would be most of a mock trial)."""
+        d = theta_deg - (self.slope_deg_per_mm * z_mm + self.intercept_deg)
+        beyond = max(abs(x_mm - self.x_best_mm) - self.x_plateau_mm, 0.0)
+        width = self.half_width_deg * math.exp(-((beyond / self.x_falloff_mm) ** 2))
+        edge = min(max(self.edge_sharpness * (abs(d) - width), -50.0), 50.0)
+        band = self.peak_success / (1.0 + math.exp(edge))
+        past_pocket = max(x_mm - self.pocket_limit_mm, 0.0)
+        return d, band, math.exp(-((past_pocket / self.pocket_falloff_mm) ** 2))
+
     def decide(self, x_mm: float, z_mm: float, theta_deg: float, rng: np.random.Generator) -> Judgement:
         """One trial's outcome, with positioning noise, drawn from `rng`."""
         x = x_mm + rng.normal(0.0, self.position_noise_mm) if self.position_noise_mm else x_mm
         z = z_mm + rng.normal(0.0, self.position_noise_mm) if self.position_noise_mm else z_mm
-        band = float(self.band_probability(x, z, theta_deg))
-        pocket = float(self.pocket_probability(x))
-        d = theta_deg - (self.slope_deg_per_mm * z + self.intercept_deg)
+        d, band, pocket = self.trial_probabilities(float(x), float(z), float(theta_deg))
         evidence = {"band_offset_deg": round(d, 4), "p_band": round(band, 4), "p_pocket": round(pocket, 4)}
         if rng.random() >= band:
             mode = "no_contact" if d > 0 else "stuck_on_table"
