@@ -45,11 +45,12 @@ def tree(path: Path) -> list[str]:
 # same test, around the timed call, on the same machine at the same load.
 
 
-def interpreter_start(*modules: str) -> Callable[[], float]:
+def interpreter_start(*modules: str, then: str = "") -> Callable[[], float]:
     """A baseline: the wall time, when called, of a fresh interpreter importing `modules` (none:
-    just starting). A child process that does this work is timed against it; in-process waits
-    are timed against a bare start, a measure of how slow the machine is right now."""
-    code = "; ".join(f"import {m}" for m in modules) or "pass"
+    just starting) and running the statement `then`. A child process that does this work is
+    timed against it; in-process waits are timed against a bare start, a measure of how slow the
+    machine is right now."""
+    code = "; ".join([f"import {m}" for m in modules] + ([then] if then else [])) or "pass"
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
     def measure() -> float:

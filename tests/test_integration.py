@@ -24,21 +24,26 @@ def rig_profile(tmp_path, host: str, port: str, timeout_s: float = 1.0):
     return path
 
 
+def _check_start(profile):
+    return interpreter_start("flexflip_cli.cli", "flexflip_cli.backends.devices_check", "flexflip_cli.profile",
+                             then=f"flexflip_cli.profile.load_profile({str(profile)!r})")
+
+
 @pytest.mark.parametrize("listener", ["nothing", "silent"])
 def test_check_reports_an_unreachable_arm_within_the_timeout(tmp_path, listener):
-    # The command's own start (interpreter, CLI, profile) is the baseline; the arm's timeout is
-    # 1 s (paid only by the silent listener; nothing listening is refused at once).
-    cli_start = interpreter_start("flexflip_cli.cli", "flexflip_cli.profile")
+    # The baseline is the command's own start: the interpreter, the CLI and the checks imported,
+    # the profile loaded. The arm's timeout is 1 s (paid only by the silent listener; nothing
+    # listening is refused at once).
     with pty_bridge(PtyBridge()) as port:
         if listener == "nothing":
             host = unused_loopback_host()
             profile = rig_profile(tmp_path, host, port)
-            with timed(cli_start) as t:
+            with timed(_check_start(profile)) as t:
                 r = flexflip("check", "--profile", profile)
         else:
             with tcp_listener("silent") as host:
                 profile = rig_profile(tmp_path, host, port)
-                with timed(cli_start) as t:
+                with timed(_check_start(profile)) as t:
                     r = flexflip("check", "--profile", profile)
     assert r.returncode == 3, r.stderr
     assert "arm: FAILED" in r.stderr and host in r.stderr
