@@ -35,6 +35,28 @@ def test_a_run_journals_every_planned_trial_in_order(tmp_path):
     assert df.failure_mode[df.outcome == "failure"].isin(["no_contact", "stuck_on_table", "tip_not_pocketed"]).all()
 
 
+def test_one_commit_per_trial_and_the_trial_in_progress_is_always_marked(tmp_path):
+    store, prof = new_run(tmp_path / "run")
+    rig = build_mock_rig(prof, 0)
+    decide = rig.judge.judge
+    marks = []
+
+    def judge_and_look(ctx):
+        # Mid-trial, from another connection: the committed journal names this trial.
+        with sqlite3.connect(f"file:{tmp_path / 'run' / 'trials.sqlite'}?mode=ro", uri=True) as conn:
+            marks.append((ctx.trial_index, dict(conn.execute("SELECT key, value FROM state"))["current_trial"]))
+        return decide(ctx)
+
+    rig.judge.judge = judge_and_look
+    statements = []
+    store.conn.set_trace_callback(statements.append)
+    result = sweeps.run_stored(store, prof, rig=rig)
+    assert result.done == small_grid().n_trials
+    assert all(str(i) == mark for i, mark in marks) and len(marks) == result.done
+    commits = sum(1 for q in statements if q.strip().upper() == "COMMIT")
+    assert commits <= result.done + 3  # + the session's start, its first trial's mark, its end
+
+
 def test_out_is_never_overwritten(tmp_path):
     store, prof = new_run(tmp_path / "run")
     store.close()
