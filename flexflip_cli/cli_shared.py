@@ -10,10 +10,6 @@ import typer
 
 from flexflip_cli.errors import FlexflipError, InputError
 
-StoreOpt = typer.Option(None, "--store", help="Shared run store: postgresql://USER@HOST:PORT/DB (needs the postgres extra).")
-RunNameOpt = typer.Option(None, "--run", help="The shared run's name in the store.")
-
-
 def _fail(exc: FlexflipError) -> typer.Exit:
     typer.echo(f"flexflip: error: {exc}", err=True)
     return typer.Exit(exc.exit_code)

@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import socket
 import threading
 import time
 import uuid
@@ -325,6 +324,11 @@ class SharedRunStore:
         self.worker = f"{rig.host}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.notify = notify or (lambda msg: None)
         self.should_stop: Callable[[], bool] = lambda: False
+        # Whether this rig may run a trial (its profile's limits); trials appended after the worker
+        # joined (an adaptive batch) are checked as they are claimed, and a refused one is left
+        # in the queue for a rig that can run it.
+        self.accepts: Callable[[PlannedTrial], str | None] = lambda t: None
+        self._refused: set[int] = set()
         self.conn = connect(ref.url)
         self._faults: dict[int, int] = {}
         self._claimed: int | None = None  # the trial this worker holds a lease on
@@ -526,6 +530,16 @@ class SharedRunStore:
             self._last_reap = 0.0
 
     def _claim_next(self) -> PlannedTrial | None:
+        while True:
+            refusal: list = []
+            t = self._claim_one(refusal)
+            if not refusal:
+                return t
+            trial, why = refusal
+            self._refused.add(trial.trial_index)
+            self.notify(f"flexflip: trial {trial.trial_index} is outside this rig's limits ({why}); left to another rig")
+
+    def _claim_one(self, refusal: list) -> PlannedTrial | None:
         name, me = self.ref.name, self.worker
         if self.should_stop():
             return None
@@ -551,17 +565,24 @@ class SharedRunStore:
                     f" lease_expires_at = now() + make_interval(secs => %s)"
                     f" WHERE run = %s AND trial_index = ("
                     f"  SELECT trial_index FROM flexflip_plan WHERE run = %s AND state = 'queued'"
+                    f"  AND NOT (trial_index = ANY(%s))"
                     f"  ORDER BY batch, trial_index FOR UPDATE SKIP LOCKED LIMIT 1)"
                     f" RETURNING {', '.join(_PLAN_COLUMNS)}",
-                    (me, self.lease_s, name, name),
+                    (me, self.lease_s, name, name, sorted(self._refused)),
                 ).fetchone()
                 if row is None:
                     return None
+                why = self.accepts(_planned(row))
+                if why:
+                    refusal.extend([_planned(row), why])
+                    raise _psycopg().Rollback()  # the claim is undone: the trial stays queued
             t = _planned(row)
             n = self.conn.execute(
                 "SELECT COUNT(*) FROM flexflip_attempts WHERE run = %s AND trial_index = %s AND outcome = 'fault'",
                 (name, t.trial_index),
             ).fetchone()[0]
+        if refusal:  # rolled back above
+            return None
         self._faults[t.trial_index] = int(n)
         self._claimed = t.trial_index
         self._claim_lost.clear()
@@ -640,9 +661,10 @@ class SharedRunStore:
     def _nothing_left(self) -> bool:
         with self._db():
             row = self.conn.execute(
-                "SELECT (SELECT COUNT(*) FROM flexflip_plan WHERE run = %s AND state <> 'done'),"
+                "SELECT (SELECT COUNT(*) FROM flexflip_plan WHERE run = %s AND state <> 'done'"
+                "        AND NOT (trial_index = ANY(%s))),"
                 " (SELECT design_open FROM flexflip_runs WHERE run = %s)",
-                (self.ref.name, self.ref.name),
+                (self.ref.name, sorted(self._refused), self.ref.name),
             ).fetchone()
         return row[0] == 0 and not row[1]
 
@@ -1038,7 +1060,3 @@ def _plain(v: Any) -> Any:
     except (TypeError, ValueError):
         pass
     return v.item() if hasattr(v, "item") else v
-
-
-def default_host() -> str:
-    return socket.gethostname()

@@ -107,6 +107,7 @@ def open_worker(ref: SharedRun, prof: Profile, *, notify: Callable[[str], None] 
         n = max(1, int(store.manifest.get("n_trials") or len(plan)))
         per_trial_s = float(store.manifest.get("estimated_rig_time_s") or 0.0) / n
         store.lease_s = lease_seconds(prof.section("runner"), per_trial_s)
+        store.accepts = lambda t: next(iter(check_plan(prof, [t]).violations), None)
         store.register()
     except BaseException:
         store.close()

@@ -265,6 +265,35 @@ def test_batches_appended_while_the_design_is_open_are_worked(pg_server, tmp_pat
     conn.close()
 
 
+def test_a_batch_outside_a_rigs_limits_is_left_in_the_queue_for_another_rig(pg_server, tmp_path):
+    from flexflip_cli.grid import PlannedTrial
+    from flexflip_cli.shared_store import read_shared_status
+    from flexflip_cli.shared_worker import open_worker, run_worker
+
+    url = pg_server.url
+    ref = new_run(url, GridSpec(AxisRange(60, 60, 1), AxisRange(126, 127, 1), AxisRange(0, 0, 1), 1))
+    # Appended after the plan was made: z = 121 mm is below a TCP height of 124 mm.
+    append_plan(ref, [PlannedTrial(2, 50, 0, 60.0, 121.0, 0.0), PlannedTrial(3, 51, 0, 60.0, 128.0, 0.0)], 1)
+    strict = load_profile(rig_profile(tmp_path, "strict", min_tcp_height_mm=124.0))
+    messages: list[str] = []
+    with pytest.raises(Exception, match="limit violation"):
+        open_worker(ref, strict, notify=messages.append)  # the whole plan is checked on joining
+    query(url, "DELETE FROM flexflip_plan WHERE run = %s AND trial_index = 2", ref.name)
+    store = open_worker(ref, strict, notify=messages.append)
+    append_plan(ref, [PlannedTrial(4, 52, 0, 60.0, 121.0, 0.0)], 2)
+    result = run_worker(store, strict, sweeps.build_rig(strict, 0), notify=messages.append)
+    assert result.done == 3 and result.total == 4
+    assert any("trial 4 is outside this rig's limits" in m for m in messages)
+    st = read_shared_status(ref)
+    assert st["queued"] == 1 and st["claimed"] == 0 and st["state"] != "finished"
+    # A rig whose limits allow it finishes the run.
+    lenient = load_profile(rig_profile(tmp_path, "lenient"))
+    run_worker(open_worker(ref, lenient, notify=messages.append), lenient, sweeps.build_rig(lenient, 1),
+               notify=messages.append)
+    assert_each_planned_trial_once(url, ref.name)
+    assert query(url, "SELECT rig_profile FROM flexflip_trials WHERE run = %s AND trial_index = 4", ref.name) == [("lenient",)]
+
+
 # --- the server goes away mid-sweep -----------------------------------------------------
 
 
