@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -241,8 +242,12 @@ def trials(
         raise InputError(f"--repeats must be >= 1, got {repeats}")
     prof = sweeps.prepare_profile(profile, dry_run, outcome_model)
     if gsm is not None:
-        if gsm <= 0:
-            raise InputError(f"--gsm must be > 0, got {gsm:g}")
+        if not (math.isfinite(gsm) and gsm > 0):
+            raise InputError(f"--gsm must be a finite number > 0, got {gsm:g}")
+        if prof.devices.get("judge") == "mock" and prof.outcome_model != "mechanics":
+            raise InputError("--gsm changes only the mechanics outcome model; the mock surrogate "
+                             "has no paper stiffness (add --outcome-model mechanics, or a profile "
+                             "with [hand] and [mechanics] tables)")
         prof = replace(prof, data={**prof.data, "strip": {**prof.section("strip"), "gsm": gsm}})
     spec = GridSpec(AxisRange.checked(x_mm, x_mm, 1, "x"), AxisRange.checked(z_mm, z_mm, 1, "z"),
                     AxisRange.checked(theta_deg, theta_deg, 1, "theta"), repeats)  # fmt: skip
@@ -298,6 +303,7 @@ def _register() -> None:
     from flexflip_cli import cli_analysis, cli_shared, cli_theory, cli_vision
 
     app.command("fit")(cli_analysis.fit)
+    app.command("rates")(cli_analysis.rates)
     app.command("report")(cli_analysis.report)
     app.command("table")(cli_analysis.table)
     app.command("status")(cli_analysis.status)

@@ -1,4 +1,4 @@
-"""CLI commands over the analysis library: fit (with --method/--plot), report, table, status."""
+"""CLI commands over the analysis library: fit (with --method/--plot), rates, report, table, status."""
 
 from __future__ import annotations
 
@@ -28,13 +28,15 @@ RunNameOpt = Annotated[Optional[str], typer.Option("--run", help="Shared run nam
 
 def fit(
     run: Annotated[Optional[Path], typer.Argument(help="Run directory or CSV of trials.")] = None,
-    method: Annotated[str, typer.Option(help="threshold (the paper's) or band (max. likelihood).")]
+    method: Annotated[str, typer.Option(
+        help="threshold (the paper's), band (max. likelihood) or both side by side.")]
     = "threshold",
     threshold: Annotated[float, typer.Option(help="Feasible = success rate ≥ this.")]
     = DEFAULT_THRESHOLD,
     x_fraction: Annotated[float, typer.Option(help="x interval: count ≥ this × the best.")]
     = DEFAULT_X_FRACTION,
-    n_boot: Annotated[int, typer.Option(help="Bootstrap replicates / parameter draws.")] = 1000,
+    n_boot: Annotated[int, typer.Option(
+        help="Bootstrap replicates / parameter draws (0: no intervals).")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
     plot: Annotated[Optional[Path], typer.Option(help="Write the figures (PNG, SVG) here.")]
     = None,
@@ -44,16 +46,17 @@ def fit(
     store: StoreOpt = None,
     run_name: RunNameOpt = None,
 ) -> None:
-    """Fit the z–θ law and the x interval. Exit 2 on bad input."""
-    from flexflip_cli.analysis.figures import write_figures
+    """Fit the z–θ law and the x interval, with the band model's checks. Exit 2 on bad input."""
     from flexflip_cli.analysis.load import load_trials
-    from flexflip_cli.analysis.methods import fit_law, format_fit
+    from flexflip_cli.analysis.methods import fit_report, format_report
+    from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.cli_shared import source_of
 
     try:
         if by not in (None, "rig"):
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
-        df = load_trials(source_of(run, store, run_name, "a run directory or CSV"))
+        source = source_of(run, store, run_name, "a run directory or CSV")
+        df = load_trials(source)
         if by == "rig":
             from flexflip_cli.analysis.rigs import compare_rigs
 
@@ -62,13 +65,52 @@ def fit(
             for warning in comparison.warnings:
                 typer.echo(f"flexflip: warning: {warning}", err=True)
             return
-        law = fit_law(df, method, threshold, x_fraction, n_boot=n_boot, seed=seed)
-        paths = write_figures(df, law, plot) if plot is not None else []
+        result = fit_report(df, method, threshold, x_fraction, n_boot=n_boot, seed=seed,
+                            source=source_of_trials(source, df))
+        paths = []
+        if plot is not None:
+            from flexflip_cli.analysis.figures import write_figures
+
+            paths = write_figures(df, result.law, plot)
     except FlexflipError as exc:
         raise _fail(exc) from None
-    typer.echo(json.dumps(law.to_json(), indent=2) if as_json else format_fit(law))
+    typer.echo(json.dumps(result.to_json(), indent=2) if as_json else format_report(result))
     for path in paths:
         typer.echo(f"wrote {path}", err=as_json)
+
+
+def rates(
+    run: Annotated[Optional[Path], typer.Argument(help="Run directory or CSV of trials.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
+    as_csv: Annotated[bool, typer.Option("--csv", help="Print CSV.")] = False,
+    store: StoreOpt = None,
+    run_name: RunNameOpt = None,
+) -> None:
+    """Per-configuration success rates with Wilson 95 % intervals (success/failure trials)."""
+    from flexflip_cli.analysis.intervals import config_rates
+    from flexflip_cli.analysis.load import load_trials
+    from flexflip_cli.analysis.provenance import source_of_trials
+    from flexflip_cli.cli_shared import source_of
+
+    try:
+        if as_json and as_csv:
+            raise InputError("choose one of --json and --csv")
+        run_source = source_of(run, store, run_name, "a run directory or CSV")
+        df = load_trials(run_source)
+        table = config_rates(df)
+        source = source_of_trials(run_source, df)
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    table = table.rename(columns={"trials": "n"})
+    if as_json:
+        typer.echo(json.dumps({"source": source, "configurations": json.loads(
+            table.to_json(orient="records"))}, indent=2))
+    elif as_csv:
+        typer.echo(f"# source: {source}")
+        typer.echo(table.to_csv(index=False, float_format="%.6g"), nl=False)
+    else:
+        typer.echo(f"source   {source}")
+        typer.echo(table.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
 
 
 def report(
@@ -102,6 +144,7 @@ def table(
 ) -> None:
     """Print the paper's Table II (successes/trials, rate, Wilson 95 % CI) for the runs given."""
     from flexflip_cli.analysis.load import load_trials, read_manifest
+    from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.analysis.table import format_table, table_records, table_rows
     from flexflip_cli.cli_shared import shared_ref
 
@@ -119,7 +162,7 @@ def table(
             else:
                 label = read_manifest(run).get("label") if run.is_dir() else None
                 label = label or (run.name if run.is_dir() else run.stem)
-            labelled.append((str(label), df))
+            labelled.append((str(label), df, source_of_trials(run, df)))
         rows = table_rows(labelled)
     except FlexflipError as exc:
         raise _fail(exc) from None

@@ -397,7 +397,11 @@ def read_attempts(path: Path) -> pd.DataFrame:
 
 def export_run(path: Path, csv: Path | None = None, parquet: Path | None = None) -> list[Path]:
     """Write the trial table as CSV and/or Parquet (Parquet needs pyarrow)."""
+    from flexflip_cli.analysis.provenance import source_of_manifest
+
     df = read_trials(path)
+    # Every exported row says where its outcome came from, so a CSV cannot lose it.
+    df.insert(len(df.columns), "outcome_source", source_of_manifest(read_manifest(path)))
     written = []
     for target in (csv, parquet):
         if target is not None and Path(target).exists():

@@ -62,6 +62,8 @@ def plan_run(
     extra: dict | None = None,
 ) -> tuple[list, dict]:
     """The planned trials, checked against the profile's limits, and the run's manifest."""
+    from flexflip_cli.analysis.provenance import outcome_source
+
     trials = plan_order(spec, order, seed)
     check = check_plan(prof, trials)
     if not check.ok:
@@ -73,6 +75,8 @@ def plan_run(
         "order": order,
         "grid": spec.to_mapping(),
         "dry_run": prof.dry_run,
+        "mock_rig": prof.is_mock,
+        "outcome_source": outcome_source(prof.devices, prof.outcome_model),
         "profile_source": prof.source,
         "profile": prof.data,
         "estimated_rig_time_s": round(estimate_rig_time(prof, trials), 1),

@@ -9,7 +9,8 @@ from flexflip_cli import cli_analysis
 from tests.synthetic import PlantedBand, make_band_trials, write_run
 
 app = typer.Typer()
-for command in (cli_analysis.fit, cli_analysis.report, cli_analysis.table, cli_analysis.status):
+for command in (cli_analysis.fit, cli_analysis.rates, cli_analysis.report, cli_analysis.table,
+                cli_analysis.status):
     app.command()(command)
 runner = CliRunner()
 
@@ -28,7 +29,7 @@ def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
         assert res.exit_code == 0, res.output
         docs[method] = json.loads(res.stdout)
         assert len(list((tmp_path / method).glob("*.png"))) == 3
-    assert set(docs["threshold"]) == set(docs["band"])
+    assert set(docs["threshold"]) | {"model"} == set(docs["band"])
     assert set(docs["threshold"]["law"]) == set(docs["band"]["law"])
     assert docs["band"]["law"]["slope_ci95"][0] < -0.9 < docs["band"]["law"]["slope_ci95"][1]
 
@@ -37,6 +38,10 @@ def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
     ["fit", "/nonexistent/run"], ["fit", "{run}", "--method", "magic"],
     ["fit", "{run}", "--threshold", "2"], ["report", "/nonexistent", "--out", "{tmp}/o"],
     ["table", "/nonexistent.csv"], ["status", "{tmp}"],
+    ["fit", "{run}", "--threshold", "nan"], ["fit", "{run}", "--x-fraction", "nan"],
+    ["fit", "{run}", "--n-boot", "-5"], ["fit", "{run}", "--n-boot", "1000000000"],
+    ["fit", "{run}", "--method", "both", "--threshold", "0"],
+    ["rates", "/nonexistent/run"], ["rates", "{run}", "--json", "--csv"],
 ])
 def test_bad_input_is_one_line_exit_2_nothing_written(args: list[str], run_dir: Path,
                                                       tmp_path: Path) -> None:
@@ -68,11 +73,14 @@ def test_table_command_uses_labels(tmp_path: Path) -> None:
     res = runner.invoke(app, ["table", *runs, str(csv)])
     assert res.exit_code == 0, res.output
     lines = res.stdout.splitlines()
-    assert lines[0].startswith("Type of paper") and len(lines) == 5
+    assert lines[0].startswith("Type of paper") and len(lines) == 5 + 3
+    assert lines[5] == "outcomes of Writing Paper (70 gsm): mock surrogate"
+    assert lines[7].startswith("outcomes of extra: unknown")
     assert lines[2].startswith("Writing Paper (70 gsm)") and "/65" in lines[2]
     assert lines[4].startswith("extra") and "/20" in lines[4]
     res = runner.invoke(app, ["table", "--json", *runs])
     assert [r["trials"] for r in json.loads(res.stdout)] == [65, 65]
+    assert {r["source"] for r in json.loads(res.stdout)} == {"mock surrogate"}
 
 
 def test_status_command_and_watch(tmp_path: Path) -> None:
@@ -82,3 +90,41 @@ def test_status_command_and_watch(tmp_path: Path) -> None:
     res = runner.invoke(app, ["status", str(run), "--watch", "--interval-s", "0.01",
                               "--max-updates", "3"])
     assert res.exit_code == 0 and res.stdout.count("20/50 trials") == 3
+
+
+def test_fit_both_prints_the_methods_side_by_side_with_checks_and_source(run_dir: Path) -> None:
+    res = runner.invoke(app, ["fit", str(run_dir), "--method", "both", "--n-boot", "100"])
+    assert res.exit_code == 0, res.output
+    out = res.stdout
+    assert out.splitlines()[0] == "source   mock surrogate"
+    assert "method   threshold" in out and "method   band" in out
+    assert "threshold" in out and "slope (deg/mm)" in out and "checks   calibration per x" in out
+    res = runner.invoke(app, ["fit", str(run_dir), "--method", "both", "--json", "--n-boot", "100"])
+    doc = json.loads(res.stdout)
+    assert doc["method"] == "both" and doc["source"] == "mock surrogate"
+    assert doc["threshold"]["method"] == "threshold" and doc["band"]["method"] == "band"
+    assert doc["band"]["model"]["floor_identified"] in (True, False)
+    checks = doc["checks"]
+    assert {c["x_mm"] for c in checks["band_model"]["calibration_per_x"]} == \
+        {30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0}
+    assert {s["term"] for s in checks["band_model"]["shape"]} == {"skew", "curvature", "peak_z"}
+    assert isinstance(checks["warnings"], list)
+
+
+def test_rates_json_and_csv_match_the_trials(run_dir: Path, tmp_path: Path) -> None:
+    res = runner.invoke(app, ["rates", str(run_dir), "--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert doc["source"] == "mock surrogate"
+    rows = doc["configurations"]
+    df = make_band_trials(2)
+    assert len(rows) == df.groupby(["x_mm", "z_mm", "theta_deg"]).ngroups
+    some = next(r for r in rows if r["x_mm"] == 60 and r["z_mm"] == 127 and r["theta_deg"] == 6)
+    sel = df[(df.x_mm == 60) & (df.z_mm == 127) & (df.theta_deg == 6)]
+    assert (some["n"], some["successes"]) == (len(sel), int(sel.success.sum()))
+    assert some["wilson_low"] <= some["rate"] <= some["wilson_high"]
+    res = runner.invoke(app, ["rates", str(run_dir), "--csv"])
+    lines = res.stdout.splitlines()
+    assert lines[0] == "# source: mock surrogate"
+    assert lines[1] == "x_mm,z_mm,theta_deg,n,successes,rate,wilson_low,wilson_high"
+    assert len(lines) == 2 + len(rows)

@@ -6,7 +6,7 @@ import pytest
 
 from flexflip_cli.analysis.band import band_fit
 from flexflip_cli.analysis.figures import write_figures
-from flexflip_cli.analysis.intervals import threshold_fit
+from flexflip_cli.analysis.threshold import threshold_fit
 from tests.synthetic import PlantedBand, make_band_trials
 
 

@@ -6,10 +6,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flexflip_cli.analysis.intervals import (
-    bootstrap_threshold, config_rates, threshold_fit, wilson_interval,
-)
+from flexflip_cli.analysis.intervals import config_rates, wilson_interval
 from flexflip_cli.analysis.law import count_configs, recommended_configs, x_interval_from_counts
+from flexflip_cli.analysis.threshold import apply_rule, threshold_fit
 from flexflip_cli.errors import InputError
 from tests.synthetic import make_band_trials
 
@@ -98,15 +97,20 @@ def test_threshold_fit_recovers_a_noiseless_law(slope: float, intercept: float) 
     assert fit.x_interval_mm == (40.0, 60.0)
 
 
-def test_bootstrap_of_unanimous_configurations_is_degenerate() -> None:
-    # Every configuration is all-success or all-failure: resampling its trials changes nothing.
+def test_the_rule_vectorised_matches_least_squares_per_row() -> None:
     rows = [(x, z, 0.5 * z - 50 + dt, 5 if dt == 0 else 0, 5)
             for x in (40.0, 50.0) for z in np.arange(110.0, 120.0) for dt in (0.0, 3.0)]
     configs = count_configs(_trials(rows))
-    reps = bootstrap_threshold(configs, 0.6, 0.8, n_boot=50, seed=3)
-    assert np.allclose(reps.slope_deg_per_mm, 0.5)
-    assert np.allclose(reps.intercept_deg, -50.0)
-    assert np.all(reps.x_low_mm == 40.0) and np.all(reps.x_high_mm == 50.0)
+    rng = np.random.default_rng(3)
+    feasible = rng.random((20, configs.n.size)) < 0.5
+    lines = apply_rule(feasible, configs, 0.8)
+    for i, row in enumerate(feasible):
+        slope, intercept = np.polyfit(configs.z_mm[row], configs.theta_deg[row], 1)
+        assert lines.slope[i] == pytest.approx(slope, abs=1e-9)
+        assert lines.intercept[i] == pytest.approx(intercept, abs=1e-7)
+    exact = apply_rule(configs.rate >= 0.6, configs, 0.8)
+    assert exact.slope[0] == pytest.approx(0.5) and exact.intercept[0] == pytest.approx(-50.0)
+    assert (exact.x_low_mm[0], exact.x_high_mm[0]) == (40.0, 50.0)
 
 
 def test_threshold_fit_json_keys_and_intervals_on_band_data() -> None:
@@ -120,7 +124,7 @@ def test_threshold_fit_json_keys_and_intervals_on_band_data() -> None:
         assert key in law
     assert doc["n_trials"] < 9100  # the faults are not counted
     lo, hi = law["slope_ci95"]
-    assert lo < hi and abs(lo - hi) < 0.2
+    assert lo <= law["slope_deg_per_mm"] <= hi and abs(lo - hi) < 0.2
     assert len(doc["x_interval_mm"]) == 2
     assert sum(doc["feasible_per_x"].values()) == doc["n_feasible"]
     again = threshold_fit(make_band_trials(1, fault_fraction=0.05), n_boot=400, seed=2)

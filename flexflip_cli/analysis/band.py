@@ -1,60 +1,280 @@
-"""Maximum-likelihood band model of P(success | x, z, θ) fitted on every counted trial."""
+"""The robust band model of P(success | x, z, θ), fitted by maximum likelihood on every trial.
+
+P = γ + (1 − γ)·q(x)·exp(−½·|r / w(x)|^β),   r = θ − (a·z + b)
+
+- γ, the chance-success floor (a lucky flip, a judge that misreads), bounded to [0, 0.49];
+- q(x) ∈ (0, 1) the share of the remaining chance reached on the centre line, so the peak
+  γ + (1 − γ)·q(x) stays below 1 and carries the lapses (Wichmann & Hill 2001);
+- w(x) the band's half-width in θ (deg) and β ∈ [1.5, 8] its shape: 2 is Gaussian, larger
+  values give the flat-topped bands real rigs (and the mock surrogate) show.
+
+q and w are free per grid x when a sweep tests at most `PER_X_LIMIT` distinct x values (the
+paper's seven), otherwise quadratic in x (logit q and log w). Intervals of the line (slope,
+intercept and θ̂ at mid-z) are profile-likelihood intervals (likelihood-ratio χ²₁ cut-off); the
+x interval's end points come from draws of the Laplace approximation.
+
+Optional terms, fitted only to test the model (see analysis/checks.py): `skew` (the band wider
+on one side), `curvature` (a centre line curved in z) and `peak_z` (a peak that changes with z).
+"""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
 from scipy import optimize, special, stats
 
-from flexflip_cli.analysis.intervals import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, percentile_ci95
+from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
+from flexflip_cli.analysis.intervals import percentile_ci95
 from flexflip_cli.analysis.law import (
-    NAN_PAIR, ConfigCounts, LawFit, count_configs, r2_about_line, x_interval_from_counts,
+    NAN_PAIR, ConfigCounts, LawFit, count_configs, onehot_x, r2_about_line, x_interval_from_counts,
 )
 from flexflip_cli.errors import InputError
 
+PER_X_LIMIT = 12
+FLOOR_MAX = 0.49
+SHAPE_BOUNDS = (1.5, 8.0)
+# A floor needs trials where the band term is negligible to be measured at all; below this
+# many the floor is reported as not identified and fixed at 0 (never invented).
+MIN_OFF_BAND_TRIALS = 100
+OFF_BAND_LEVEL = 0.02
+EXTENSIONS: tuple[str, ...] = ("skew", "curvature", "peak_z")
+
 _P_EPS = 1e-12
+_CHI2_95 = float(stats.chi2.ppf(0.95, 1))
 _Z95 = float(stats.norm.ppf(0.975))
+_ETA_BOUND = 15.0
+_LOG_W_BOUNDS = (math.log(0.05), math.log(60.0))
+_EXT_BOUNDS = {"skew": (-3.0, 3.0), "curvature": (-0.5, 0.5), "peak_z": (-3.0, 3.0)}
+_Z_UNIT_MM = 10.0  # peak_z is per 10 mm of z, so its scale matches the other parameters
+
+
+@dataclass(frozen=True)
+class XBasis:
+    """How q(x) and w(x) vary with x: free per grid x ('per_x') or quadratic ('poly')."""
+
+    kind: str
+    grid_x_mm: tuple[float, ...]
+    x0_mm: float
+    xs_mm: float
+
+    @property
+    def size(self) -> int:
+        return len(self.grid_x_mm) if self.kind == "per_x" else min(3, len(self.grid_x_mm))
+
+    def matrix(self, x_mm: np.ndarray) -> np.ndarray:
+        """(n, size) basis rows at x (mm); per-x rows pick the nearest tested x."""
+        x = np.atleast_1d(np.asarray(x_mm, dtype=float))
+        grid = np.asarray(self.grid_x_mm)
+        if self.kind == "per_x":
+            index = np.abs(x[:, None] - grid[None, :]).argmin(axis=1)
+            out = np.zeros((x.size, grid.size))
+            out[np.arange(x.size), index] = 1.0
+            return out
+        u = (x - self.x0_mm) / self.xs_mm
+        return u[:, None] ** np.arange(self.size)[None, :]
 
 
 @dataclass(frozen=True)
 class BandModel:
-    """P = peak(x)·exp(−½((θ − a·(z − z0) − c)/w(x))²), peak logistic- and w log-polynomial in u.
-
-    u = (x − x0_mm)/xs_mm; `peak_coef` and `log_width_coef` are polynomial coefficients in u,
-    lowest order first; the width is in degrees.
-    """
+    """Fitted parameters of the band (mm, deg); see the module docstring for the formula."""
 
     slope_deg_per_mm: float
     centre_deg: float
     z0_mm: float
-    x0_mm: float
-    xs_mm: float
-    peak_coef: tuple[float, ...]
+    floor: float
+    shape: float
+    basis: XBasis
+    q_coef: tuple[float, ...]
     log_width_coef: tuple[float, ...]
+    skew: float = 0.0
+    curvature: float = 0.0
+    peak_z: float = 0.0
 
     @property
     def intercept_deg(self) -> float:
         """Intercept b of θ = a z + b (deg)."""
         return self.centre_deg - self.slope_deg_per_mm * self.z0_mm
 
-    def peak(self, x_mm: np.ndarray) -> np.ndarray:
-        """Success probability on the centre line at x (0–1)."""
-        u = (np.asarray(x_mm, dtype=float) - self.x0_mm) / self.xs_mm
-        return special.expit(np.polynomial.polynomial.polyval(u, self.peak_coef))
+    def theta_centre_deg(self, z_mm: np.ndarray | float) -> np.ndarray:
+        """The band's centre line θ(z) (deg)."""
+        zc = np.asarray(z_mm, dtype=float) - self.z0_mm
+        return self.slope_deg_per_mm * zc + self.centre_deg + self.curvature * zc * zc
 
-    def width_deg(self, x_mm: np.ndarray) -> np.ndarray:
-        """Band half-width (Gaussian σ in θ, deg) at x."""
-        u = (np.asarray(x_mm, dtype=float) - self.x0_mm) / self.xs_mm
-        return np.exp(np.polynomial.polynomial.polyval(u, self.log_width_coef))
+    def peak(self, x_mm: np.ndarray | float) -> np.ndarray:
+        """Success probability on the centre line at x (0–1, floor included)."""
+        q = special.expit(self.basis.matrix(x_mm) @ np.asarray(self.q_coef))
+        return self.floor + (1.0 - self.floor) * q
+
+    def width_deg(self, x_mm: np.ndarray | float) -> np.ndarray:
+        """Band half-width in θ at x (deg)."""
+        return np.exp(self.basis.matrix(x_mm) @ np.asarray(self.log_width_coef))
 
     def probability(self, x_mm: np.ndarray, z_mm: np.ndarray, theta_deg: np.ndarray) -> np.ndarray:
         """Modelled success probability at (x, z, θ) (mm, mm, deg)."""
-        r = (np.asarray(theta_deg, dtype=float) - self.slope_deg_per_mm * np.asarray(z_mm, float)
-             - self.intercept_deg)
-        return self.peak(x_mm) * np.exp(-0.5 * (r / self.width_deg(x_mm)) ** 2)
+        x, z, t = np.broadcast_arrays(np.asarray(x_mm, float), np.asarray(z_mm, float),
+                                      np.asarray(theta_deg, float))
+        design = _Design.build(x.ravel(), z.ravel(), t.ravel(), np.ones(x.size), np.zeros(x.size),
+                               self.basis, self.z0_mm, active=_active_of(self))
+        return design.probability(design.pack(self)).reshape(x.shape)
+
+
+def _active_of(model: BandModel) -> tuple[str, ...]:
+    return tuple(e for e in EXTENSIONS if getattr(model, e) != 0.0)
+
+
+@dataclass(frozen=True)
+class _Design:
+    """Per-configuration arrays and the parameter layout of one likelihood."""
+
+    B: np.ndarray          # (n_cfg, d) x basis
+    zc: np.ndarray         # z − pivot (mm)
+    theta: np.ndarray
+    n: np.ndarray
+    k: np.ndarray
+    basis: XBasis
+    z_pivot_mm: float
+    active: tuple[str, ...] = ()
+    min_width_deg: float = 0.05
+
+    @classmethod
+    def build(cls, x, z, theta, n, k, basis: XBasis, z_pivot_mm: float,
+              active: tuple[str, ...] = ()) -> _Design:
+        theta = np.asarray(theta, float)
+        steps = np.diff(np.unique(theta))
+        # A band narrower than half the θ spacing cannot be resolved by the grid: it would
+        # fit a spike through the few cells that happen to sit on the line.
+        min_width = max(0.5 * float(steps.min()), 0.05) if steps.size else 0.05
+        return cls(basis.matrix(x), np.asarray(z, float) - z_pivot_mm, theta,
+                   np.asarray(n, float), np.asarray(k, float), basis, float(z_pivot_mm), active,
+                   min_width)
+
+    # Layout: a, c, γ, log β, q coefficients, log-width coefficients, then active extensions.
+    @property
+    def d(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def n_params(self) -> int:
+        return 4 + 2 * self.d + len(self.active)
+
+    def ext_index(self, name: str) -> int:
+        return 4 + 2 * self.d + self.active.index(name)
+
+    def pack(self, m: BandModel) -> np.ndarray:
+        """Parameter vector of a model, its line re-pivoted to this design's z pivot."""
+        shift = self.z_pivot_mm - m.z0_mm
+        c = m.centre_deg + m.slope_deg_per_mm * shift + m.curvature * shift * shift
+        a = m.slope_deg_per_mm + 2.0 * m.curvature * shift
+        ext = [getattr(m, e) for e in self.active]
+        return np.array([a, c, m.floor, math.log(m.shape), *m.q_coef, *m.log_width_coef, *ext])
+
+    def unpack(self, beta: np.ndarray) -> BandModel:
+        d = self.d
+        ext = {e: float(beta[self.ext_index(e)]) for e in self.active}
+        return BandModel(float(beta[0]), float(beta[1]), self.z_pivot_mm, float(beta[2]),
+                         float(math.exp(beta[3])), self.basis, tuple(map(float, beta[4:4 + d])),
+                         tuple(map(float, beta[4 + d:4 + 2 * d])), **ext)
+
+    def bounds(self) -> list[tuple[float | None, float | None]]:
+        d = self.d
+        return ([(None, None), (None, None), (0.0, FLOOR_MAX),
+                 (math.log(SHAPE_BOUNDS[0]), math.log(SHAPE_BOUNDS[1]))]
+                + [(-_ETA_BOUND, _ETA_BOUND)] * d
+                + [(math.log(self.min_width_deg), _LOG_W_BOUNDS[1])] * d
+                + [_EXT_BOUNDS[e] for e in self.active])
+
+    def _ext(self, beta: np.ndarray, name: str) -> float:
+        return float(beta[self.ext_index(name)]) if name in self.active else 0.0
+
+    def _terms(self, beta: np.ndarray):
+        d = self.d
+        a, c, floor, beta_shape = beta[0], beta[1], beta[2], math.exp(beta[3])
+        skew, curv, peak_z = (self._ext(beta, e) for e in EXTENSIONS)
+        eta = self.B @ beta[4:4 + d] + peak_z * self.zc / _Z_UNIT_MM
+        q = special.expit(eta)
+        r = self.theta - (a * self.zc + c + curv * self.zc * self.zc)
+        side = np.where(r >= 0.0, 0.5, -0.5)
+        log_w = self.B @ beta[4 + d:4 + 2 * d] + skew * side
+        s = np.abs(r) * np.exp(-log_w)
+        s_pow = s ** beta_shape
+        e = np.exp(-0.5 * s_pow)
+        band = q * e
+        p = floor + (1.0 - floor) * band
+        return p, band, q, e, s, s_pow, r, side, floor, beta_shape
+
+    def probability(self, beta: np.ndarray) -> np.ndarray:
+        return self._terms(beta)[0]
+
+    def _partials(self, beta: np.ndarray):
+        """P and its partial derivatives per configuration, by parameter group."""
+        p, band, q, e, s, s_pow, r, side, floor, bs = self._terms(beta)
+        scale = 1.0 - floor
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # dA/ds = −½ β s^(β−1)·A, and ds/dr = sign(r)/w = s/r.
+            dA_ds = np.where(s > 0, -0.5 * bs * s_pow / s, 0.0) * band
+            ds_dr = np.where(r != 0, s / r, 0.0)
+            log_s = np.where(s > 0, np.log(np.where(s > 0, s, 1.0)), 0.0)
+        dP_dr = scale * dA_ds * ds_dr
+        dP_dlogw = scale * dA_ds * (-s)
+        dP_deta = scale * e * q * (1.0 - q)
+        line = [dP_dr * (-self.zc), -dP_dr, 1.0 - band,
+                scale * band * (-0.5) * bs * s_pow * log_s]
+        ext = {"skew": dP_dlogw * side, "curvature": dP_dr * (-self.zc * self.zc),
+               "peak_z": dP_deta * self.zc / _Z_UNIT_MM}
+        return p, line, dP_deta, dP_dlogw, [ext[name] for name in self.active]
+
+    def probability_and_jacobian(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """P per configuration and ∂P/∂β (n_cfg × n_params)."""
+        p, line, dP_deta, dP_dlogw, ext = self._partials(beta)
+        jac = np.column_stack(line + [dP_deta[:, None] * self.B, dP_dlogw[:, None] * self.B]
+                              + ext)
+        return p, jac
+
+    def nll(self, beta: np.ndarray) -> float:
+        p = np.clip(self.probability(beta), _P_EPS, 1.0 - _P_EPS)
+        return -float(np.sum(self.k * np.log(p) + (self.n - self.k) * np.log1p(-p)))
+
+    def nll_and_grad(self, beta: np.ndarray) -> tuple[float, np.ndarray]:
+        p, line, dP_deta, dP_dlogw, ext = self._partials(beta)
+        p = np.clip(p, _P_EPS, 1.0 - _P_EPS)
+        nll = -float(np.sum(self.k * np.log(p) + (self.n - self.k) * np.log1p(-p)))
+        g = (self.n - self.k) / (1.0 - p) - self.k / p
+        grad = np.concatenate([[np.dot(g, c) for c in line], (g * dP_deta) @ self.B,
+                               (g * dP_dlogw) @ self.B, [np.dot(g, c) for c in ext]])
+        return nll, grad
+
+    def fisher_information(self, beta: np.ndarray) -> np.ndarray:
+        """Expected information Σ n·(∂P/∂β)(∂P/∂β)ᵀ / (P(1−P)) of the binomial likelihood."""
+        p, jac = self.probability_and_jacobian(beta)
+        p = np.clip(p, 1e-9, 1.0 - 1e-9)
+        return jac.T @ (jac * (self.n / (p * (1.0 - p)))[:, None])
+
+    def minimise(self, start: np.ndarray, fixed: dict[int, float] | None = None,
+                 maxiter: int = 3000):
+        """L-BFGS-B from `start`; `fixed` pins parameters (index → value) by equal bounds."""
+        bounds = self.bounds()
+        x0 = np.asarray(start, dtype=float).copy()
+        for i, value in (fixed or {}).items():
+            bounds[i] = (value, value)
+            x0[i] = value
+        lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
+        hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
+        x0 = np.clip(x0, lo, hi)
+        return optimize.minimize(self.nll_and_grad, x0, jac=True, method="L-BFGS-B",
+                                 bounds=bounds, options={"maxiter": maxiter, "ftol": 1e-11,
+                                                         "gtol": 1e-6, "maxcor": 20})
+
+
+@dataclass(frozen=True)
+class LineProfile:
+    """A profile-likelihood 95 % interval of one quantity of the line, and how it was found."""
+
+    estimate: float
+    ci95: tuple[float, float]
+    method: str
 
 
 @dataclass(frozen=True)
@@ -66,72 +286,65 @@ class BandFit:
     covariance: np.ndarray
     neg_log_likelihood: float
     converged: bool
+    configs: ConfigCounts
+    floor_identified: bool
+    floor_note: str
+    floor_ci95: tuple[float, float]
+    off_band_trials: int
+    draws: np.ndarray | None = field(default=None, repr=False)
+    design: _Design | None = field(default=None, repr=False)
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def predicted(self) -> np.ndarray:
+        """Modelled P(success) of every tested configuration, aligned with `configs`."""
+        return self.model.probability(self.configs.x_mm, self.configs.z_mm, self.configs.theta_deg)
+
+    def model_json(self) -> dict[str, object]:
+        """The `model` object of `fit --json`: floor, shape, per-x peak and width."""
+        grid = self.configs.grid_x_mm
+        return {
+            "formula": "P = floor + (1 - floor) * q(x) * exp(-0.5 * |(theta - a z - b) / w(x)|^shape)",
+            "floor": _num(self.model.floor) if self.floor_identified else None,
+            "floor_ci95": [_num(v) for v in self.floor_ci95] if self.floor_identified else None,
+            "floor_identified": self.floor_identified,
+            "floor_note": self.floor_note,
+            "off_band_trials": self.off_band_trials,
+            "shape": _num(self.model.shape),
+            "x_basis": self.model.basis.kind,
+            "peak_per_x": {f"{x:g}": _num(float(v)) for x, v in zip(grid, self.model.peak(grid))},
+            "lapse_per_x": {f"{x:g}": _num(1.0 - float(v))
+                            for x, v in zip(grid, self.model.peak(grid))},
+            "width_deg_per_x": {f"{x:g}": _num(float(v))
+                                for x, v in zip(grid, self.model.width_deg(grid))},
+            "neg_log_likelihood": self.neg_log_likelihood,
+            "converged": self.converged,
+        }
 
     def to_json(self) -> dict[str, object]:
-        """`flexflip fit --method band --json` layout: the law keys plus the band's shape."""
+        """`flexflip fit --method band --json`: the law keys plus `model`."""
         out = self.law.to_json()
-        out["band"] = {
-            "peak_coef": list(self.model.peak_coef),
-            "log_width_coef": list(self.model.log_width_coef),
-            "x0_mm": self.model.x0_mm, "xs_mm": self.model.xs_mm,
-            "neg_log_likelihood": self.neg_log_likelihood, "converged": self.converged,
-        }
+        out["model"] = self.model_json()
         return out
 
 
-@dataclass(frozen=True)
-class _Design:
-    """Per-configuration arrays in the model's centred coordinates."""
-
-    u: np.ndarray
-    zc: np.ndarray
-    theta: np.ndarray
-    n: np.ndarray
-    k: np.ndarray
-    degree: int
-
-    def unpack(self, beta: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
-        d = self.degree + 1
-        return beta[0], beta[1], beta[2:2 + d], beta[2 + d:2 + 2 * d]
-
-    def probability_and_jacobian(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """P per configuration and ∂P/∂β (n_configs × n_params)."""
-        a, c, pc, wc = self.unpack(beta)
-        powers = self.u[:, None] ** np.arange(self.degree + 1)[None, :]
-        g = special.expit(powers @ pc)
-        inv_s2 = np.exp(-2.0 * (powers @ wc))
-        r = self.theta - a * self.zc - c
-        q = r * r * inv_s2
-        p = g * np.exp(-0.5 * q)
-        jac = np.column_stack([
-            p * r * inv_s2 * self.zc,
-            p * r * inv_s2,
-            (p * (1.0 - g))[:, None] * powers,
-            (p * q)[:, None] * powers,
-        ])
-        return p, jac
-
-    def nll_and_grad(self, beta: np.ndarray) -> tuple[float, np.ndarray]:
-        p, jac = self.probability_and_jacobian(beta)
-        p = np.clip(p, _P_EPS, 1.0 - _P_EPS)
-        nll = -float(np.sum(self.k * np.log(p) + (self.n - self.k) * np.log1p(-p)))
-        dnll_dp = -(self.k / p - (self.n - self.k) / (1.0 - p))
-        return nll, jac.T @ dnll_dp
-
-    def fisher_information(self, beta: np.ndarray) -> np.ndarray:
-        """Expected information Σ n·(∂P/∂β)(∂P/∂β)ᵀ / (P(1−P)) of the binomial likelihood."""
-        p, jac = self.probability_and_jacobian(beta)
-        p = np.clip(p, 1e-9, 1.0 - 1e-9)
-        weight = self.n / (p * (1.0 - p))
-        return jac.T @ (jac * weight[:, None])
+def _num(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
 
 
-def _starts(configs: ConfigCounts, design: _Design, z0: float) -> list[np.ndarray]:
-    """Initial parameter vectors: lines through the successes and through the best configurations."""
-    d = design.degree + 1
+def _x_basis(grid_x: np.ndarray) -> XBasis:
+    kind = "per_x" if grid_x.size <= PER_X_LIMIT else "poly"
+    return XBasis(kind, tuple(map(float, grid_x)), float(grid_x.mean()),
+                  float(max(np.ptp(grid_x) / 2.0, 1.0)))
+
+
+def _starts(configs: ConfigCounts, design: _Design) -> list[np.ndarray]:
+    """Initial vectors: lines through the successes and through the best configurations."""
+    d = design.d
     rate = configs.rate
     starts = []
-    for weights in (configs.k.astype(float), np.where(rate >= 0.5 * rate.max(), configs.n, 0.0)):
+    low = rate[rate < 0.5]
+    floor0 = float(np.clip(low.mean(), 0.0, 0.3)) if low.size else 0.0
+    for weights in (np.where(rate >= 0.5 * rate.max(), configs.n, 0.0), configs.k.astype(float)):
         if weights.sum() <= 0 or np.ptp(design.zc[weights > 0]) == 0:
             continue
         a, c = np.polynomial.polynomial.polyfit(design.zc, design.theta, 1, w=np.sqrt(weights))[::-1]
@@ -139,71 +352,218 @@ def _starts(configs: ConfigCounts, design: _Design, z0: float) -> list[np.ndarra
         sd = math.sqrt(max(float(np.average(resid ** 2, weights=weights)), 0.25))
         peak = min(max(float(rate.max()), 0.05), 0.95)
         for width in (sd, 0.5 * sd):
-            beta = np.zeros(2 + 2 * d)
-            beta[:2] = (a, c)
-            beta[2] = special.logit(peak)
-            beta[2 + d] = math.log(width)
-            starts.append(beta)
+            for floor in sorted({0.0, floor0}):
+                beta = np.zeros(design.n_params)
+                beta[:4] = (a, c, floor, math.log(2.0))
+                beta[4:4 + d] = _basis_const(design, special.logit(peak))
+                beta[4 + d:4 + 2 * d] = _basis_const(design, math.log(width))
+                starts.append(beta)
     if not starts:
         raise InputError("no successes spread over z: the band model has nothing to fit")
     return starts
 
 
-def _wald_ci(estimate: float, variance: float) -> tuple[float, float]:
-    if not (math.isfinite(variance) and variance >= 0):
-        return NAN_PAIR
-    half = _Z95 * math.sqrt(variance)
-    return estimate - half, estimate + half
+def _basis_const(design: _Design, value: float) -> np.ndarray:
+    """Coefficients giving the same value at every x."""
+    out = np.zeros(design.d)
+    if design.basis.kind == "per_x":
+        out[:] = value
+    else:
+        out[0] = value
+    return out
 
 
-def band_fit(df: pd.DataFrame, threshold: float = DEFAULT_THRESHOLD,
-             x_fraction: float = DEFAULT_X_FRACTION, *, n_draws: int = 1000,
-             seed: int = 0) -> BandFit:
-    """Fit the band model by maximum likelihood; Wald 95 % CIs from the Fisher information.
+def _check_fittable(configs: ConfigCounts) -> None:
+    n, k = int(configs.n.sum()), int(configs.k.sum())
+    if k == 0:
+        raise InputError(f"all {n} counted trials are failures: there is no band to fit")
+    if k == n:
+        raise InputError(f"all {n} counted trials are successes: the band's edges are not in the data")
+    if np.unique(configs.z_mm).size < 2:
+        raise InputError("the trials test a single z: a z–θ law needs at least two z values")
+    if np.unique(configs.theta_deg).size < 2:
+        raise InputError("the trials test a single θ: the band model needs at least two θ values")
 
-    The x interval applies the threshold method's rule to the model's predicted feasible
-    configurations (P ≥ threshold on the tested cells); its CI comes from parameter draws.
-    """
-    configs = count_configs(df)
+
+def fit_band_model(configs: ConfigCounts, *, active: tuple[str, ...] = (),
+                   start: BandModel | None = None, floor_fixed: float | None = None,
+                   z_pivot_mm: float | None = None) -> tuple[_Design, np.ndarray, float, bool]:
+    """Maximum-likelihood parameters of the band (with `active` extensions) on counts."""
     grid_x = configs.grid_x_mm
-    degree = min(2, grid_x.size - 1)
-    x0 = float(grid_x.mean())
-    xs = float(max(np.ptp(grid_x) / 2.0, 1.0))
-    z0 = float(np.average(configs.z_mm, weights=configs.n))
-    design = _Design(u=(configs.x_mm - x0) / xs, zc=configs.z_mm - z0, theta=configs.theta_deg,
-                     n=configs.n.astype(float), k=configs.k.astype(float), degree=degree)
+    basis = start.basis if start is not None else _x_basis(grid_x)
+    z0 = float(np.average(configs.z_mm, weights=configs.n)) if z_pivot_mm is None else z_pivot_mm
+    design = _Design.build(configs.x_mm, configs.z_mm, configs.theta_deg, configs.n, configs.k,
+                           basis, z0, active)
+    fixed = {2: floor_fixed} if floor_fixed is not None else None
+    starts = [design.pack(start)] if start is not None else _starts(configs, design)
+    if len(starts) > 2:
+        # A short run from every start, then full fits from the two best: the band's
+        # likelihood has far-off local optima (a steep line through chance successes) that
+        # the starting value alone does not tell apart.
+        short = [design.minimise(s, fixed, maxiter=60) for s in starts]
+        starts = [r.x for r in sorted(short, key=lambda r: r.fun)[:2]]
     best = None
-    for start in _starts(configs, design, z0):
-        res = optimize.minimize(design.nll_and_grad, start, jac=True, method="BFGS",
-                                options={"gtol": 1e-6, "maxiter": 2000})
+    for s in starts:
+        res = design.minimise(s, fixed)
         if best is None or res.fun < best.fun:
             best = res
     assert best is not None
-    beta = best.x
+    # L-BFGS-B may stop on "abnormal termination in line search" at an optimum; the projected
+    # gradient is what tells.
+    converged = bool(best.success) or _projected_gradient(design, best.x, best.jac) < 1e-2
+    return design, best.x, float(best.fun), converged
+
+
+def _projected_gradient(design: _Design, beta: np.ndarray, grad: np.ndarray) -> float:
+    g = np.asarray(grad, dtype=float).copy()
+    for i, (lo, hi) in enumerate(design.bounds()):
+        if lo is not None and beta[i] <= lo + 1e-9 and g[i] > 0:
+            g[i] = 0.0
+        if hi is not None and beta[i] >= hi - 1e-9 and g[i] < 0:
+            g[i] = 0.0
+    return float(np.max(np.abs(g))) if g.size else 0.0
+
+
+def _covariance(design: _Design, beta: np.ndarray, floor_fixed: bool) -> np.ndarray:
+    """Inverse expected information; parameters pinned at a bound get zero variance."""
     info = design.fisher_information(beta)
-    cov = np.linalg.pinv(info, hermitian=True)
-    a, c, pc, wc = design.unpack(beta)
-    model = BandModel(float(a), float(c), z0, x0, xs, tuple(map(float, pc)), tuple(map(float, wc)))
-    var_b = cov[1, 1] + z0 * z0 * cov[0, 0] - 2.0 * z0 * cov[0, 1]
+    free = np.ones(beta.size, dtype=bool)
+    if floor_fixed:
+        free[2] = False
+    for i, (lo, hi) in enumerate(design.bounds()):
+        if i == 2:
+            continue  # the floor at 0 is a real estimate; its draws are clipped at the bound
+        if (lo is not None and beta[i] <= lo + 1e-9) or (hi is not None and beta[i] >= hi - 1e-9):
+            free[i] = False
+    cov = np.zeros((beta.size, beta.size))
+    sub = info[np.ix_(free, free)]
+    cov[np.ix_(free, free)] = np.linalg.pinv(sub, hermitian=True)
+    return cov
 
-    def counts_per_x(p: np.ndarray) -> np.ndarray:
-        x_index = np.searchsorted(grid_x, configs.x_mm)
-        onehot = np.zeros((configs.x_mm.size, grid_x.size))
-        onehot[np.arange(configs.x_mm.size), x_index] = 1.0
-        return (p >= threshold).astype(float) @ onehot
 
-    p_hat = model.probability(configs.x_mm, configs.z_mm, configs.theta_deg)
-    per_x = counts_per_x(p_hat)
+def _profile_ci(design: _Design, beta_hat: np.ndarray, nll_hat: float, index: int,
+                se: float, fixed: dict[int, float] | None = None) -> tuple[tuple[float, float], bool]:
+    """Profile-likelihood 95 % interval of parameter `index`: 2Δℓ = χ²₁(0.95) on each side.
+
+    Each end is found by the secant method on the signed root of the deviance, which is close
+    to linear in the parameter, so two or three constrained fits usually settle it.
+    """
+    est = float(beta_hat[index])
+    target = math.sqrt(_CHI2_95)
+    step0 = se if math.isfinite(se) and se > 0 else max(abs(est) * 0.01, 0.01)
+    lo_b, hi_b = design.bounds()[index]
+    ok = True
+    ends = []
+    for sign in (-1.0, 1.0):
+        warm = beta_hat.copy()
+        bound = lo_b if sign < 0 else hi_b
+
+        def signed_root(v: float) -> float:
+            nonlocal warm
+            res = design.minimise(warm, {**(fixed or {}), index: v})
+            if np.all(np.isfinite(res.x)):
+                warm = res.x
+            return math.sqrt(max(2.0 * (res.fun - nll_hat), 0.0))
+
+        prev_v, prev_r = est, 0.0
+        v = est + sign * target * step0
+        end = math.nan
+        for _ in range(10):
+            if bound is not None and sign * (v - bound) >= 0:
+                v = bound
+            r = signed_root(v)
+            if abs(r - target) < 5e-3:
+                end = v
+                break
+            if v == bound and r < target:
+                end = v  # the interval reaches the parameter's bound
+                break
+            if r <= prev_r + 1e-9:
+                # Flat or non-monotone: step further out instead of extrapolating.
+                prev_v, prev_r, v = v, r, v + sign * 2.0 * abs(v - est)
+                continue
+            v_next = v + (target - r) * (v - prev_v) / (r - prev_r)
+            prev_v, prev_r, v = v, r, v_next
+        if not math.isfinite(end):
+            ok = False
+        ends.append(float(end))
+    return (min(ends), max(ends)), ok
+
+
+def _line_profile(configs: ConfigCounts, model: BandModel, z_ref_mm: float | None,
+                  fixed_floor: bool, nll_hat: float) -> LineProfile:
+    """Profile interval of the slope (z_ref None) or of the line's θ at z_ref (deg)."""
+    pivot = model.z0_mm if z_ref_mm is None else z_ref_mm
+    design = _Design.build(configs.x_mm, configs.z_mm, configs.theta_deg, configs.n, configs.k,
+                           model.basis, pivot)
+    beta = design.pack(model)
+    fixed = {2: model.floor} if fixed_floor else None
+    cov = _covariance(design, beta, fixed_floor)
+    index = 0 if z_ref_mm is None else 1
+    se = math.sqrt(max(cov[index, index], 0.0))
+    ci, ok = _profile_ci(design, beta, nll_hat, index, se, fixed)
+    if ok:
+        return LineProfile(float(beta[index]), ci, "profile likelihood")
+    return LineProfile(float(beta[index]), (beta[index] - _Z95 * se, beta[index] + _Z95 * se),
+                       "Wald (profile did not close)")
+
+
+def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHOLD,
+             x_fraction: float = DEFAULT_X_FRACTION, *, n_draws: int = 1000,
+             seed: int = 0) -> BandFit:
+    """Fit the robust band model; profile-likelihood CIs of the line (when n_draws > 0).
+
+    The x interval applies the threshold rule to the model's predicted feasible configurations
+    (P ≥ threshold on the tested cells); its end points' spread comes from `n_draws` draws of
+    the Laplace approximation of the parameters.
+    """
+    configs = df if isinstance(df, ConfigCounts) else count_configs(df)
+    _check_fittable(configs)
+    design, beta, nll, converged = fit_band_model(configs)
+    model = design.unpack(beta)
+    band_term = (model.probability(configs.x_mm, configs.z_mm, configs.theta_deg) - model.floor) \
+        / max(1.0 - model.floor, 1e-12)
+    off_band = int(configs.n[band_term < OFF_BAND_LEVEL].sum())
+    floor_identified = off_band >= MIN_OFF_BAND_TRIALS
+    if floor_identified:
+        floor_note = f"fitted from {off_band} off-band trials"
+    else:
+        floor_note = (f"not identified: {off_band} off-band trials (< {MIN_OFF_BAND_TRIALS}); "
+                      "fitted with no floor")
+        design, beta, nll, converged = fit_band_model(configs, start=replace(model, floor=0.0),
+                                                      floor_fixed=0.0)
+        model = design.unpack(beta)
+    cov = _covariance(design, beta, not floor_identified)
+    grid_x = configs.grid_x_mm
+    p_hat = design.probability(beta)
+    onehot = onehot_x(configs)
+    per_x = (p_hat >= threshold).astype(float) @ onehot
     lo, hi = x_interval_from_counts(per_x, x_fraction)
     x_interval = (float(grid_x[lo]), float(grid_x[hi])) if lo >= 0 else NAN_PAIR
+
+    z_mid = float(np.mean([configs.z_mm.min(), configs.z_mm.max()]))
+    slope_ci = intercept_ci = mid_ci = NAN_PAIR
+    floor_ci = NAN_PAIR
     x_ci = (NAN_PAIR, NAN_PAIR)
-    if n_draws > 0 and np.all(np.isfinite(cov)):
+    x_freq: tuple[tuple[tuple[float, float], ...], tuple[tuple[float, float], ...]] = ((), ())
+    draws = None
+    ci_method = ""
+    if n_draws > 0:
+        profiles = [_line_profile(configs, model, z_ref, not floor_identified, nll)
+                    for z_ref in (None, 0.0, z_mid)]
+        slope_ci, intercept_ci, mid_ci = (p.ci95 for p in profiles)
+        ci_method = ", ".join(sorted({p.method for p in profiles}))
+        if floor_identified:
+            floor_ci, _ = _profile_ci(design, beta, nll, 2, math.sqrt(max(cov[2, 2], 0.0)))
         rng = np.random.default_rng(seed)
-        draws = rng.multivariate_normal(beta, cov, size=n_draws, method="eigh")
-        p_draws = np.stack([design.probability_and_jacobian(b)[0] for b in draws])
-        lo_d, hi_d = x_interval_from_counts(counts_per_x(p_draws), x_fraction)
-        x_ci = (percentile_ci95(np.where(lo_d >= 0, grid_x[np.clip(lo_d, 0, None)], np.nan)),
-                percentile_ci95(np.where(hi_d >= 0, grid_x[np.clip(hi_d, 0, None)], np.nan)))
+        draws = _laplace_draws(design, beta, cov, n_draws, rng)
+        p_draws = np.stack([design.probability(b) for b in draws])
+        lo_d, hi_d = x_interval_from_counts((p_draws >= threshold).astype(float) @ onehot,
+                                            x_fraction)
+        x_lo_d = np.where(lo_d >= 0, grid_x[np.clip(lo_d, 0, None)], np.nan)
+        x_hi_d = np.where(hi_d >= 0, grid_x[np.clip(hi_d, 0, None)], np.nan)
+        x_ci = (percentile_ci95(x_lo_d), percentile_ci95(x_hi_d))
+        x_freq = (end_frequency(x_lo_d, grid_x), end_frequency(x_hi_d, grid_x))
     observed_feasible = configs.rate >= threshold
     r2, resid_sd = r2_about_line(configs.z_mm[observed_feasible],
                                  configs.theta_deg[observed_feasible],
@@ -218,16 +578,37 @@ def band_fit(df: pd.DataFrame, threshold: float = DEFAULT_THRESHOLD,
         slope_deg_per_mm=model.slope_deg_per_mm,
         intercept_deg=model.intercept_deg,
         r2=r2,
-        slope_ci95=_wald_ci(model.slope_deg_per_mm, float(cov[0, 0])),
-        intercept_ci95=_wald_ci(model.intercept_deg, float(var_b)),
+        slope_ci95=slope_ci,
+        intercept_ci95=intercept_ci,
         x_interval_mm=x_interval,
         x_interval_ci95_mm=x_ci,
         feasible_per_x=tuple((float(x), int(n)) for x, n in zip(grid_x, per_x)),
         z_range_mm=(float(configs.z_mm.min()), float(configs.z_mm.max())),
         theta_range_deg=(float(configs.theta_deg.min()), float(configs.theta_deg.max())),
         residual_sd_deg=resid_sd,
+        z_mid_mm=z_mid,
+        theta_mid_ci95=mid_ci,
+        ci_method=(f"{ci_method} (χ²₁ cut-off); x end points from {n_draws} Laplace draws"
+                   if n_draws > 0 else ""),
+        ci_note=None if n_draws > 0 else "intervals not computed (--n-boot 0)",
+        x_end_frequency=x_freq,
     )
-    # BFGS often stops with "precision loss" at a true optimum; a small gradient is what counts.
-    converged = bool(best.success) or float(np.max(np.abs(best.jac))) < 1e-2
-    return BandFit(law=law, model=model, covariance=cov, neg_log_likelihood=float(best.fun),
-                   converged=converged)
+    return BandFit(law=law, model=model, covariance=cov, neg_log_likelihood=nll,
+                   converged=converged, configs=configs, floor_identified=floor_identified,
+                   floor_note=floor_note, floor_ci95=floor_ci, off_band_trials=off_band,
+                   draws=draws, design=design)
+
+
+def _laplace_draws(design: _Design, beta: np.ndarray, cov: np.ndarray, n: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Parameter draws from N(β̂, cov), clipped into the parameters' bounds."""
+    draws = rng.multivariate_normal(beta, cov, size=n, method="eigh")
+    lo = np.array([-np.inf if b[0] is None else b[0] for b in design.bounds()])
+    hi = np.array([np.inf if b[1] is None else b[1] for b in design.bounds()])
+    return np.clip(draws, lo, hi)
+
+
+def end_frequency(values: np.ndarray, grid_x: np.ndarray) -> tuple[tuple[float, float], ...]:
+    """Share of replicates whose end point is each grid x (NaN replicates count as none)."""
+    total = max(values.size, 1)
+    return tuple((float(x), float(np.sum(values == x)) / total) for x in grid_x)

@@ -51,6 +51,14 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
     )
 
 
+def onehot_x(configs: ConfigCounts) -> np.ndarray:
+    """(n_configs, n_x) indicator of each configuration's grid x: feasibility @ it = count per x."""
+    x_index = np.searchsorted(configs.grid_x_mm, configs.x_mm)
+    out = np.zeros((configs.x_mm.size, configs.grid_x_mm.size))
+    out[np.arange(configs.x_mm.size), x_index] = 1.0
+    return out
+
+
 def x_interval_from_counts(counts: np.ndarray, x_fraction: float) -> tuple[np.ndarray, np.ndarray]:
     """Index bounds (inclusive) of the contiguous run around the best x with count ≥ fraction·best.
 
@@ -91,6 +99,16 @@ class LawFit:
     z_range_mm: tuple[float, float]
     theta_range_deg: tuple[float, float]
     residual_sd_deg: float
+    z_mid_mm: float = math.nan
+    theta_mid_ci95: tuple[float, float] = NAN_PAIR
+    ci_method: str = ""
+    ci_note: str | None = None
+    x_end_frequency: tuple[tuple[tuple[float, float], ...], tuple[tuple[float, float], ...]] = ((), ())
+
+    @property
+    def theta_mid_deg(self) -> float:
+        """θ̂ at the middle of the tested z range (deg): the law's best-determined value."""
+        return float(self.theta_hat_deg(self.z_mid_mm))
 
     def theta_hat_deg(self, z_mm: np.ndarray | float) -> np.ndarray:
         """The law's wrist angle (deg) at height z (mm)."""
@@ -112,9 +130,17 @@ class LawFit:
                 "slope_ci95": [_num(v) for v in self.slope_ci95],
                 "intercept_ci95": [_num(v) for v in self.intercept_ci95],
                 "residual_sd_deg": _num(self.residual_sd_deg),
+                "z_mid_mm": _num(self.z_mid_mm),
+                "theta_mid_deg": _num(self.theta_mid_deg),
+                "theta_mid_ci95": [_num(v) for v in self.theta_mid_ci95],
+                "ci_method": self.ci_method,
+                "ci_note": self.ci_note,
             },
             "x_interval_mm": [_num(v) for v in self.x_interval_mm],
             "x_interval_ci95_mm": [[_num(v) for v in pair] for pair in self.x_interval_ci95_mm],
+            "x_interval_end_frequency": {
+                side: {_x_key(x): round(f, 4) for x, f in freq}
+                for side, freq in zip(("low", "high"), self.x_end_frequency)},
             "feasible_per_x": {_x_key(x): int(c) for x, c in self.feasible_per_x},
             "z_range_mm": [_num(v) for v in self.z_range_mm],
         }

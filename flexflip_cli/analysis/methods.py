@@ -1,47 +1,217 @@
-"""Choose a fitting method by name: the paper's threshold fit or the band model."""
+"""Choose a fitting method by name, run the model checks, and format the result."""
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, field
+
 import pandas as pd
 
-from flexflip_cli.analysis.band import band_fit
-from flexflip_cli.analysis.intervals import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, threshold_fit
-from flexflip_cli.analysis.law import LawFit
+from flexflip_cli.analysis.band import BandFit, band_fit
+from flexflip_cli.analysis.checks import BandChecks, check_band, disagreement
+from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
+from flexflip_cli.analysis.law import LawFit, count_configs
+from flexflip_cli.analysis.threshold import threshold_fit, validate_rule
 from flexflip_cli.errors import InputError
 
-METHODS: tuple[str, ...] = ("threshold", "band")
+METHODS: tuple[str, ...] = ("threshold", "band", "both")
+MAX_N_BOOT = 100_000
+
+
+def validate_fit_options(threshold: float, x_fraction: float, n_boot: int) -> None:
+    """Refuse options no fit can use: NaN or out-of-range rule, negative or absurd n_boot."""
+    validate_rule(threshold, x_fraction)
+    if not 0 <= n_boot <= MAX_N_BOOT:
+        raise InputError(f"--n-boot must be between 0 and {MAX_N_BOOT}, got {n_boot}")
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """What `flexflip fit` reports: the method's law(s), the band's checks, the warnings."""
+
+    method: str
+    threshold: LawFit | None
+    band: BandFit | None
+    checks: BandChecks | None
+    warnings: tuple[str, ...]
+    source: str = ""
+    errors: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def law(self) -> LawFit:
+        """The law of the chosen method (the threshold one for `both`)."""
+        if self.method == "band":
+            assert self.band is not None
+            return self.band.law
+        assert self.threshold is not None
+        return self.threshold
+
+    def checks_json(self) -> dict[str, object]:
+        return {
+            "band_model": self.checks.to_json() if self.checks is not None else None,
+            "band_describes_data": (self.checks.misfit() is None) if self.checks else None,
+            "warnings": list(self.warnings),
+            "errors": dict(self.errors),
+        }
+
+    def to_json(self) -> dict[str, object]:
+        if self.method == "both":
+            out: dict[str, object] = {
+                "method": "both",
+                "threshold": self.threshold.to_json() if self.threshold else None,
+                "band": self.band.to_json() if self.band else None,
+            }
+        elif self.method == "band":
+            assert self.band is not None
+            out = self.band.to_json()
+        else:
+            out = self.law.to_json()
+        out["checks"] = self.checks_json()
+        out["source"] = self.source
+        return out
+
+
+def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = DEFAULT_THRESHOLD,
+               x_fraction: float = DEFAULT_X_FRACTION, *, n_boot: int = 1000, seed: int = 0,
+               source: str = "", checks: bool = True) -> FitReport:
+    """Fit by `method`; the band model is fitted in every case for the checks and intervals."""
+    if method not in METHODS:
+        raise InputError(f"unknown fit method {method!r}; choose one of {', '.join(METHODS)}")
+    validate_fit_options(threshold, x_fraction, n_boot)
+    configs = count_configs(df)
+    errors: dict[str, str] = {}
+    band: BandFit | None = None
+    try:
+        band = band_fit(configs, threshold, x_fraction, n_draws=n_boot, seed=seed)
+    except InputError as exc:
+        if method == "band":
+            raise
+        errors["band"] = str(exc)
+    thr: LawFit | None = None
+    if method != "band":
+        try:
+            thr = threshold_fit(configs, threshold, x_fraction, n_boot=n_boot, seed=seed,
+                                band=band if band is not None else errors.get("band"))
+        except InputError as exc:
+            if method == "threshold" or band is None:
+                raise
+            errors["threshold"] = str(exc)
+    band_checks = check_band(band, seed) if (band is not None and checks) else None
+    warnings: list[str] = []
+    if band is not None and not band.converged:
+        warnings.append("band model: the optimiser did not converge; do not trust its numbers")
+    if band_checks is not None:
+        warnings += band_checks.warnings()
+    if band is not None and not band.floor_identified and n_boot > 0:
+        warnings.append(f"band model: chance-success floor {band.floor_note}")
+    if thr is not None and band is not None:
+        warnings += disagreement(thr, band.law)
+    return FitReport(method, thr, band, band_checks, tuple(warnings), source, errors)
 
 
 def fit_law(df: pd.DataFrame, method: str = "threshold", threshold: float = DEFAULT_THRESHOLD,
             x_fraction: float = DEFAULT_X_FRACTION, *, n_boot: int = 1000,
             seed: int = 0) -> LawFit:
-    """The z–θ law and x interval by `method`; n_boot bootstrap replicates / parameter draws."""
-    if method == "threshold":
-        return threshold_fit(df, threshold, x_fraction, n_boot=n_boot, seed=seed)
+    """The z–θ law and x interval by `method` ('threshold' or 'band'), without the checks."""
     if method == "band":
         return band_fit(df, threshold, x_fraction, n_draws=n_boot, seed=seed).law
-    raise InputError(f"unknown fit method {method!r}; choose one of {', '.join(METHODS)}")
+    if method == "threshold":
+        return threshold_fit(df, threshold, x_fraction, n_boot=n_boot, seed=seed)
+    raise InputError(f"unknown fit method {method!r}; choose one of threshold, band")
+
+
+def _ci(pair: tuple[float, float], fmt: str) -> str:
+    if not all(math.isfinite(v) for v in pair):
+        return "null"
+    return f"[{pair[0]:{fmt}}, {pair[1]:{fmt}}]"
 
 
 def format_fit(fit: LawFit) -> str:
     """A readable summary: the law with its intervals, the x interval, feasible count per x."""
-    lo, hi = fit.slope_ci95
-    blo, bhi = fit.intercept_ci95
     lines = [
         f"method   {fit.method}: trials {fit.n_trials}, configurations {fit.n_configs}, "
         f"feasible {fit.n_feasible} (rate ≥ {fit.threshold:g})",
         f"law      θ̂ = {fit.slope_deg_per_mm:+.3f} z {fit.intercept_deg:+.2f}   (deg, mm; R² {fit.r2:.3f}, "
         f"residual sd {fit.residual_sd_deg:.2f}°)",
-        f"95 %     slope [{lo:+.3f}, {hi:+.3f}]   intercept [{blo:.2f}, {bhi:.2f}]",
+        f"95 %     slope {_ci(fit.slope_ci95, '+.3f')}   intercept {_ci(fit.intercept_ci95, '.2f')}"
+        f"   θ̂({fit.z_mid_mm:g}) = {fit.theta_mid_deg:.2f}° {_ci(fit.theta_mid_ci95, '.2f')}",
     ]
+    if fit.ci_note:
+        lines.append(f"         intervals: {fit.ci_note}")
+    elif fit.ci_method:
+        lines.append(f"         intervals: {fit.ci_method}")
     x_lo, x_hi = fit.x_interval_mm
     inside = (lambda x: x_lo <= x <= x_hi) if x_lo == x_lo else (lambda x: False)
     if x_lo == x_lo:
         lines.append(f"x        {x_lo:g} ≤ x ≤ {x_hi:g} mm   (feasible count ≥ {fit.x_fraction:g} × the best)")
     else:
         lines.append("x        no interval (no feasible configuration)")
-    lines += ["", "   x (mm)  feasible (z, θ)"]
+    low_freq, high_freq = (dict(f) for f in fit.x_end_frequency)
+    show_freq = bool(low_freq)
+    lines += ["", "   x (mm)  feasible (z, θ)" + (" " * 24 + "chosen as low / high end"
+                                                     if show_freq else "")]
     best = max((c for _, c in fit.feasible_per_x), default=0) or 1
     for x, c in fit.feasible_per_x:
-        lines.append(f"   {x:6g}  {c:4d}  {'█' * round(30 * c / best):<30} {'◀' if inside(x) else ''}")
+        row = f"   {x:6g}  {c:4d}  {'█' * round(30 * c / best):<30} {'◀' if inside(x) else ' '}"
+        if show_freq:
+            row += f"  {low_freq.get(x, 0.0):5.0%} / {high_freq.get(x, 0.0):5.0%}"
+        lines.append(row)
     return "\n".join(lines)
+
+
+def format_band_model(band: BandFit) -> str:
+    m = band.model
+    floor = (f"{m.floor:.3f} {_ci(band.floor_ci95, '.3f')}" if band.floor_identified
+             else band.floor_note)
+    lines = [f"band     floor {floor}; shape {m.shape:.2f} (2 = Gaussian, larger = flatter top)",
+             "   x (mm)  peak   width (deg)"]
+    grid = band.configs.grid_x_mm
+    for x, peak, width in zip(grid, m.peak(grid), m.width_deg(grid)):
+        lines.append(f"   {x:6g}  {peak:5.3f}  {width:6.2f}")
+    return "\n".join(lines)
+
+
+def format_checks(report: FitReport) -> str:
+    lines = []
+    if report.checks is not None:
+        c = report.checks
+        per_x = "  ".join(f"{k.x_mm:g}: p={k.p_value:.2f}" for k in c.calibration)
+        lines.append(f"checks   calibration per x  {per_x}")
+        lines.append("         shape (LR p)       " + "  ".join(
+            f"{s.term} {s.p_value:.2g}" for s in c.shape))
+    for name, message in report.errors.items():
+        lines.append(f"         {name} method could not fit: {message}")
+    lines += [f"warning  {w}" for w in report.warnings]
+    if not report.warnings:
+        lines.append("         no warnings")
+    return "\n".join(lines)
+
+
+def format_report(report: FitReport) -> str:
+    """The readable `flexflip fit` output for any method."""
+    parts = [f"source   {report.source}"] if report.source else []
+    if report.method == "both":
+        for law in (report.threshold, report.band.law if report.band else None):
+            if law is not None:
+                parts += [format_fit(law), ""]
+        if report.threshold is not None and report.band is not None:
+            parts += [_side_by_side(report.threshold, report.band.law), ""]
+    else:
+        parts += [format_fit(report.law), ""]
+    if report.band is not None and report.method in ("band", "both"):
+        parts += [format_band_model(report.band), ""]
+    parts.append(format_checks(report))
+    return "\n".join(parts)
+
+
+def _side_by_side(thr: LawFit, band: LawFit) -> str:
+    rows = [("", "threshold", "band"),
+            ("slope (deg/mm)", f"{thr.slope_deg_per_mm:+.3f} {_ci(thr.slope_ci95, '+.3f')}",
+             f"{band.slope_deg_per_mm:+.3f} {_ci(band.slope_ci95, '+.3f')}"),
+            ("intercept (deg)", f"{thr.intercept_deg:.2f} {_ci(thr.intercept_ci95, '.2f')}",
+             f"{band.intercept_deg:.2f} {_ci(band.intercept_ci95, '.2f')}"),
+            (f"θ̂({thr.z_mid_mm:g}) (deg)", f"{thr.theta_mid_deg:.2f} {_ci(thr.theta_mid_ci95, '.2f')}",
+             f"{band.theta_mid_deg:.2f} {_ci(band.theta_mid_ci95, '.2f')}"),
+            ("x interval (mm)", f"{thr.x_interval_mm[0]:g}–{thr.x_interval_mm[1]:g}",
+             f"{band.x_interval_mm[0]:g}–{band.x_interval_mm[1]:g}")]
+    return "\n".join(f"   {a:<18} {b:<30} {c}" for a, b, c in rows)

@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from flexflip_cli.analysis.band import band_fit
+from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.figures import write_figures
-from flexflip_cli.analysis.intervals import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, threshold_fit
 from flexflip_cli.analysis.law import LawFit, recommended_configs
 from flexflip_cli.analysis.load import counted_trials, load_trials, read_manifest
+from flexflip_cli.analysis.methods import FitReport, fit_report
+from flexflip_cli.analysis.provenance import source_of_manifest
 from flexflip_cli.analysis.status import format_duration, read_status
 from flexflip_cli.errors import InputError
 
@@ -29,7 +30,8 @@ h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ccc;margin-top:2e
 table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:.2em .6em}
 th{background:#f3f3f3;text-align:left}td.n{text-align:right;font-variant-numeric:tabular-nums}
 img{max-width:100%;height:auto;display:block;margin:1em 0}pre{background:#f7f7f7;padding:.5em}
-.note{color:#555;font-size:.9em}
+.note{color:#555;font-size:.9em}.warn{color:#8a4b00;font-weight:600}
+.source{background:#fff4d6;border:1px solid #e0c060;padding:.4em .8em}
 """
 
 
@@ -39,22 +41,19 @@ class _Fits:
     band: LawFit | None
     threshold_error: str
     band_error: str
+    report: FitReport | None = None
 
 
 def _fit_both(df: pd.DataFrame, threshold: float, x_fraction: float, n_boot: int,
-              seed: int) -> _Fits:
-    """Both fits; a method that cannot fit this run is reported, not raised."""
-    thr = band = None
-    thr_err = band_err = ""
+              seed: int, source: str) -> _Fits:
+    """Both fits with the checks; a method that cannot fit this run is reported, not raised."""
     try:
-        thr = threshold_fit(df, threshold, x_fraction, n_boot=n_boot, seed=seed)
+        rep = fit_report(df, "both", threshold, x_fraction, n_boot=n_boot, seed=seed,
+                         source=source)
     except InputError as exc:
-        thr_err = str(exc)
-    try:
-        band = band_fit(df, threshold, x_fraction, n_draws=n_boot, seed=seed).law
-    except InputError as exc:
-        band_err = str(exc)
-    return _Fits(thr, band, thr_err, band_err)
+        return _Fits(None, None, str(exc), str(exc))
+    return _Fits(rep.threshold, rep.band.law if rep.band else None,
+                 rep.errors.get("threshold", ""), rep.errors.get("band", ""), rep)
 
 
 def _e(value: object) -> str:
@@ -118,11 +117,12 @@ def _law_section(fits: _Fits) -> str:
     for name, fit, err in (("threshold (paper)", fits.threshold, fits.threshold_error),
                            ("band (max. likelihood)", fits.band, fits.band_error)):
         if fit is None:
-            rows.append((name, f"not fitted: {err}", "", "", "", "", ""))
+            rows.append((name, f"not fitted: {err}", "", "", "", "", "", ""))
             continue
         (llo, lhi), (hlo, hhi) = fit.x_interval_ci95_mm
         rows.append((name, f"θ̂ = {_fmt(fit.slope_deg_per_mm)} z + {_fmt(fit.intercept_deg, 2)}",
-                     _ci(fit.slope_ci95), _ci(fit.intercept_ci95, 2), _fmt(fit.r2),
+                     _ci(fit.slope_ci95), _ci(fit.intercept_ci95, 2),
+                     f"{_fmt(fit.theta_mid_deg, 2)} {_ci(fit.theta_mid_ci95, 2)}", _fmt(fit.r2),
                      f"{fit.x_interval_mm[0]:g} ≤ x ≤ {fit.x_interval_mm[1]:g} mm",
                      f"low {_ci((llo, lhi), 0)}, high {_ci((hlo, hhi), 0)}"))
     ref = fits.threshold or fits.band
@@ -131,8 +131,41 @@ def _law_section(fits: _Fits) -> str:
         lead = (f"<p>{ref.n_trials} counted trials over {ref.n_configs} configurations; feasible"
                 f" = success rate ≥ {ref.threshold:g}; the x interval keeps x values whose "
                 f"feasible count is ≥ {ref.x_fraction:g} × the best.</p>")
-    return lead + _table(("method", "law (deg, mm)", "slope 95 % CI", "intercept 95 % CI", "R²",
-                          "x interval", "x interval ends 95 % CI (mm)"), rows)
+    z_mid = f"{ref.z_mid_mm:g}" if ref is not None else "mid-z"
+    notes = "".join(f'<p class="note">{_e(f.method)} intervals: {_e(f.ci_note or f.ci_method)}</p>'
+                    for f in (fits.threshold, fits.band) if f is not None)
+    return lead + _table(("method", "law (deg, mm)", "slope 95 % CI", "intercept 95 % CI",
+                          f"θ̂({z_mid}) 95 % CI", "R²", "x interval",
+                          "x interval ends 95 % CI (mm)"), rows) + notes + _checks_html(fits)
+
+
+def _checks_html(fits: _Fits) -> str:
+    rep = fits.report
+    if rep is None:
+        return ""
+    out = ""
+    if rep.band is not None:
+        b = rep.band
+        floor = (f"{b.model.floor:.3f} {_ci(b.floor_ci95)}" if b.floor_identified
+                 else b.floor_note)
+        grid = b.configs.grid_x_mm
+        out += (f"<h3>Band model</h3><p>chance-success floor {_e(floor)}; shape "
+                f"{b.model.shape:.2f} (2 = Gaussian)</p>"
+                + _table(("x (mm)", "peak", "width (deg)"),
+                         [(float(x), round(float(p), 3), round(float(w), 2)) for x, p, w in
+                          zip(grid, b.model.peak(grid), b.model.width_deg(grid))]))
+    if rep.checks is not None:
+        out += "<h3>Model checks</h3>" + _table(
+            ("check", "statistic", "p-value"),
+            [(f"calibration at x = {c.x_mm:g} mm", round(c.statistic, 2), round(c.p_value, 4))
+             for c in rep.checks.calibration]
+            + [(f"shape: {s.term}", round(s.lr_statistic, 2), float(f"{s.p_value:.3g}"))
+               for s in rep.checks.shape])
+    if rep.warnings:
+        out += "".join(f'<p class="warn">warning: {_e(w)}</p>' for w in rep.warnings)
+    else:
+        out += '<p class="note">No warnings: the band model describes the data and the methods agree.</p>'
+    return out
 
 
 def _recommend_section(df: pd.DataFrame, fits: _Fits) -> str:
@@ -223,7 +256,8 @@ def write_report(run_dir: Path | str, out_dir: Path | str, *,
         status_html = (f"<p>Status <b>{_e(st.status)}</b>: {st.done}/{st.planned} trials done, "
                        f"{st.faults} faults retried, rig time {_e(format_duration(st.rig_time_s))}"
                        f", updated {_e(st.updated_at)}.</p>")
-    fits = _fit_both(df, threshold, x_fraction, n_boot, seed)
+    source = source_of_manifest(manifest)
+    fits = _fit_both(df, threshold, x_fraction, n_boot, seed, source)
     out_dir.mkdir(parents=True, exist_ok=True)
     title = str(manifest.get("label") or run_dir.name)
     sections = [
@@ -238,7 +272,8 @@ def write_report(run_dir: Path | str, out_dir: Path | str, *,
     page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>flexflip report: {_e(title)}</title><style>{_CSS}</style></head>"
             f"<body><h1>flexflip report: {_e(title)}</h1>"
-            f'<p class="note">{_e(run_dir)}</p>{body}</body></html>\n')
+            f'<p class="note">{_e(run_dir)}</p>'
+            f'<p class="source">Outcomes from: <b>{_e(source)}</b></p>{body}</body></html>\n')
     path = out_dir / "report.html"
     path.write_text(page, encoding="utf-8")
     return path

@@ -22,6 +22,7 @@ class TableRow:
     trials: int
     rate: float
     ci95: tuple[float, float]
+    source: str = ""
 
     def cells(self) -> tuple[str, str, str, str]:
         """The row as the paper prints it (rates in %, one decimal)."""
@@ -35,18 +36,18 @@ class TableRow:
         """A JSON record: label, successes, trials, rate and rate_ci95 (fractions, 0–1)."""
         return {"label": self.label, "successes": self.successes, "trials": self.trials,
                 "rate": self.rate if self.trials else None,
-                "rate_ci95": list(self.ci95) if self.trials else None}
+                "rate_ci95": list(self.ci95) if self.trials else None, "source": self.source}
 
 
-def table_rows(runs: Sequence[tuple[str, pd.DataFrame]]) -> list[TableRow]:
-    """One row per (label, trials) run, counting success / failure trials only."""
+def table_rows(runs: Sequence[tuple]) -> list[TableRow]:
+    """One row per (label, trials[, source]) run, counting success / failure trials only."""
     rows = []
-    for label, df in runs:
+    for label, df, *rest in runs:
         counted = counted_trials(df)
         n = int(len(counted))
         k = int(counted["success"].sum())
         rows.append(TableRow(label=label, successes=k, trials=n, rate=k / n if n else float("nan"),
-                             ci95=wilson_interval(k, n)))
+                             ci95=wilson_interval(k, n), source=rest[0] if rest else ""))
     return rows
 
 
@@ -61,6 +62,11 @@ def format_table(rows: Sequence[TableRow]) -> str:
         out.append("  ".join([label, *rest]).rstrip())
         if i == 0:
             out.append("-" * len(out[0]))
+    sources = sorted({row.source for row in rows if row.source})
+    if len(sources) == 1:
+        out.append(f"outcomes from: {sources[0]}")
+    elif sources:
+        out += [f"outcomes of {row.label}: {row.source}" for row in rows if row.source]
     return "\n".join(out)
 
 

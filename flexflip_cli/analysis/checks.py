@@ -1,0 +1,193 @@
+"""Checks that say when the band model does not describe the data, and when methods disagree.
+
+- Calibration per x: observed against predicted successes in bins of the predicted rate within
+  thirds of the z range, Pearson X² with its p-value by parametric bootstrap at the fitted parameters (the χ²
+  approximation is poor with five trials per configuration).
+- Shape: likelihood-ratio tests (χ²₁) of the band against the band with one more term: `skew`
+  (wider on one side of the centre line: lopsided), `curvature` (a centre line curved in z) and
+  `peak_z` (a peak that changes with z).
+- Agreement: the threshold and band lines compared through their 95 % intervals.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import stats
+
+from flexflip_cli.analysis.band import EXTENSIONS, BandFit, fit_band_model
+from flexflip_cli.analysis.law import LawFit
+
+WARN_P = 0.01      # a check below this warns
+REJECT_P = 0.001   # below this the band model is taken not to describe the data
+N_SIM = 400
+_BIN_EDGES = np.array([0.0, 0.05, 0.2, 0.4, 0.6, 0.8, 0.95, 1.0 + 1e-9])
+_SHAPE_WORDS = {
+    "skew": "lopsided (the band is wider on one side of its centre line)",
+    "curvature": "curved (the centre line bends in z)",
+    "peak_z": "a peak that changes with z",
+}
+_EXT_UNITS = {"skew": "log width ratio above/below", "curvature": "deg/mm²",
+              "peak_z": "logit per 10 mm"}
+
+
+@dataclass(frozen=True)
+class CalibrationCheck:
+    """Observed against predicted successes at one x (or over all x when x_mm is NaN)."""
+
+    x_mm: float
+    statistic: float
+    p_value: float
+    bins: int
+
+
+@dataclass(frozen=True)
+class ShapeCheck:
+    """Likelihood-ratio test of one added term of the band."""
+
+    term: str
+    estimate: float
+    lr_statistic: float
+    p_value: float
+
+
+@dataclass(frozen=True)
+class BandChecks:
+    calibration: tuple[CalibrationCheck, ...]
+    overall: CalibrationCheck
+    shape: tuple[ShapeCheck, ...]
+
+    def warnings(self) -> list[str]:
+        out = []
+        bad_x = [c for c in self.calibration if c.p_value < WARN_P / max(len(self.calibration), 1)]
+        if self.overall.p_value < WARN_P or bad_x:
+            where = ", ".join(f"x = {c.x_mm:g} (p = {c.p_value:.3g})" for c in bad_x) or \
+                f"overall p = {self.overall.p_value:.3g}"
+            out.append(f"band model: observed rates do not match the predicted ones at {where}")
+        for s in self.shape:
+            if s.p_value < WARN_P:
+                out.append(f"band model: the data look {_SHAPE_WORDS[s.term]} "
+                           f"(likelihood-ratio p = {s.p_value:.2g})")
+        return out
+
+    def misfit(self) -> str | None:
+        """Why the band model does not describe the data (p < REJECT_P), or None."""
+        reasons = [f"{s.term} p = {s.p_value:.2g}" for s in self.shape if s.p_value < REJECT_P]
+        if self.overall.p_value < REJECT_P:
+            reasons.append(f"calibration p = {self.overall.p_value:.2g}")
+        return "; ".join(reasons) or None
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "calibration_per_x": [
+                {"x_mm": c.x_mm, "statistic": _num(c.statistic), "p_value": _num(c.p_value),
+                 "bins": c.bins} for c in self.calibration],
+            "calibration_overall": {"statistic": _num(self.overall.statistic),
+                                    "p_value": _num(self.overall.p_value),
+                                    "test": "Pearson X² over bins of predicted rate × thirds of z, "
+                                            f"parametric bootstrap ({N_SIM} sets)"},
+            "shape": [{"term": s.term, "meaning": _SHAPE_WORDS[s.term],
+                       "estimate": _num(s.estimate), "unit": _EXT_UNITS[s.term],
+                       "lr_statistic": _num(s.lr_statistic), "p_value": _num(s.p_value)}
+                      for s in self.shape],
+        }
+
+
+def _num(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def _pearson(k: np.ndarray, n: np.ndarray, p: np.ndarray, bin_of: np.ndarray,
+             n_bins: int) -> np.ndarray:
+    """Pearson X² per leading row of k (…, n_cfg) over bins of predicted rate."""
+    k2 = np.atleast_2d(k)
+    obs = np.stack([np.bincount(bin_of, weights=row, minlength=n_bins) for row in k2])
+    exp = np.bincount(bin_of, weights=n * p, minlength=n_bins)
+    var = np.bincount(bin_of, weights=n * p * (1.0 - p), minlength=n_bins)
+    use = var > 1e-9
+    return (((obs[:, use] - exp[use]) ** 2) / var[use]).sum(axis=1)
+
+
+def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCheck, ...],
+                                                             CalibrationCheck]:
+    """Per-x and overall calibration tests of the fitted band."""
+    configs = fit.configs
+    p = np.clip(fit.predicted(), 1e-9, 1 - 1e-9)
+    n_rate_bins = _BIN_EDGES.size - 1
+    rate_bin = np.clip(np.searchsorted(_BIN_EDGES, p, side="right") - 1, 0, n_rate_bins - 1)
+    # Bins of predicted rate within thirds of the z range, so a misfit confined to some z is
+    # not averaged away by the cells elsewhere that share its predicted rate.
+    z = configs.z_mm
+    z_third = np.minimum((3 * (z - z.min()) / max(np.ptp(z), 1e-9)).astype(int), 2)
+    bin_of = rate_bin + n_rate_bins * z_third
+    n_bins = 3 * n_rate_bins
+    rng = np.random.default_rng(seed)
+    sims = rng.binomial(configs.n[None, :], p[None, :], size=(N_SIM, p.size)).astype(float)
+    x_index = np.searchsorted(configs.grid_x_mm, configs.x_mm)
+    per_x = []
+    total_obs = np.zeros(1)
+    total_sim = np.zeros(N_SIM)
+    for j, x in enumerate(configs.grid_x_mm):
+        sel = x_index == j
+        obs = _pearson(configs.k[sel].astype(float), configs.n[sel], p[sel], bin_of[sel], n_bins)
+        sim = _pearson(sims[:, sel], configs.n[sel], p[sel], bin_of[sel], n_bins)
+        total_obs = total_obs + obs
+        total_sim = total_sim + sim
+        p_value = (1.0 + np.sum(sim >= obs[0])) / (1.0 + N_SIM)
+        per_x.append(CalibrationCheck(float(x), float(obs[0]), float(p_value),
+                                      int(np.unique(bin_of[sel]).size)))
+    p_all = (1.0 + np.sum(total_sim >= total_obs[0])) / (1.0 + N_SIM)
+    overall = CalibrationCheck(math.nan, float(total_obs[0]), float(p_all),
+                               int(np.unique(bin_of).size))
+    return tuple(per_x), overall
+
+
+def shape_checks(fit: BandFit) -> tuple[ShapeCheck, ...]:
+    """Likelihood-ratio test of each added term, each fitted from the base model's optimum."""
+    out = []
+    floor_fixed = None if fit.floor_identified else 0.0
+    base = replace(fit.model)
+    for term in EXTENSIONS:
+        design, beta, nll, _ = fit_band_model(fit.configs, active=(term,), start=base,
+                                              floor_fixed=floor_fixed)
+        lr = max(2.0 * (fit.neg_log_likelihood - nll), 0.0)
+        out.append(ShapeCheck(term, float(beta[design.ext_index(term)]), lr,
+                              float(stats.chi2.sf(lr, 1))))
+    return tuple(out)
+
+
+def check_band(fit: BandFit, seed: int = 0) -> BandChecks:
+    """All model checks of a band fit; computed once per fit and kept with it."""
+    cached = fit.cache.get("checks")
+    if cached is None:
+        per_x, overall = calibration_checks(fit, seed)
+        cached = BandChecks(per_x, overall, shape_checks(fit))
+        fit.cache["checks"] = cached
+    return cached
+
+
+def band_misfit(fit: BandFit) -> str | None:
+    """Why the band model does not describe the data, or None."""
+    return check_band(fit).misfit()
+
+
+def disagreement(threshold: LawFit, band: LawFit) -> list[str]:
+    """Warnings where the two methods' 95 % intervals do not overlap."""
+    out = []
+    for name, a, b, ca, cb, unit in (
+        ("slope", threshold.slope_deg_per_mm, band.slope_deg_per_mm, threshold.slope_ci95,
+         band.slope_ci95, "deg/mm"),
+        (f"θ̂ at z = {band.z_mid_mm:g} mm", threshold.theta_mid_deg, band.theta_mid_deg,
+         threshold.theta_mid_ci95, band.theta_mid_ci95, "°"),
+    ):
+        if not all(math.isfinite(v) for v in (*ca, *cb)):
+            continue
+        if ca[1] < cb[0] or cb[1] < ca[0]:
+            out.append(f"threshold and band disagree beyond their intervals on the {name}: "
+                       f"{a:+.3f} [{ca[0]:+.3f}, {ca[1]:+.3f}] against {b:+.3f} "
+                       f"[{cb[0]:+.3f}, {cb[1]:+.3f}] {unit} (thresholding is pulled toward the "
+                       "side of a clipped θ range with more room; see README, or a wrong band "
+                       "shape biases the band model — look at --plot)")
+    return out

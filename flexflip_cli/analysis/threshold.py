@@ -1,0 +1,190 @@
+"""The paper's threshold fit, with intervals for what it estimates.
+
+The rule: configurations with observed rate ≥ threshold are feasible; θ̂ = a z + b by least
+squares of θ on z over them; the x interval is the contiguous run of grid x around the x with
+the most feasible cells whose count stays ≥ x_fraction × the best.
+
+What it estimates is the line (and x interval) the same rule gives when every configuration's
+*true* rate is known. With five repeats the observed feasible set differs from the true one in a
+biased way (cells just below the threshold pass by chance, more of them on the side of the θ
+range with more room), so resampling the observed trials measures the estimator's noise around
+the wrong centre. The intervals here are instead a parametric bootstrap from the robust band
+model (analysis/band.py): draw the band's parameters from their Laplace approximation, compute
+the rule's line on those true rates (the estimand of that draw) and on binomial trials drawn from
+them (the estimator), and correct the observed estimate by the quantiles of estimator − estimand.
+The interval is widened to contain the point estimate itself. When the band model cannot be
+fitted, or the model checks reject it, no honest interval can be made and the intervals are
+reported as null with the reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
+from flexflip_cli.analysis.law import (
+    NAN_PAIR, ConfigCounts, LawFit, count_configs, onehot_x, r2_about_line, x_interval_from_counts,
+)
+from flexflip_cli.errors import InputError
+
+DEFAULT_N_BOOT = 1000
+
+
+@dataclass(frozen=True)
+class RuleLines:
+    """The rule's line and x interval for a stack of feasibility sets (NaN where degenerate)."""
+
+    slope: np.ndarray
+    intercept: np.ndarray
+    x_low_mm: np.ndarray
+    x_high_mm: np.ndarray
+
+
+def apply_rule(feasible: np.ndarray, configs: ConfigCounts, x_fraction: float) -> RuleLines:
+    """The paper's rule on (…, n_configs) boolean feasibility, vectorised over leading axes."""
+    w = np.atleast_2d(feasible).astype(float)
+    z, t = configs.z_mm[None, :], configs.theta_deg[None, :]
+    sw = w.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z_mean = (w * z).sum(axis=1) / sw
+        t_mean = (w * t).sum(axis=1) / sw
+        dz = z - z_mean[:, None]
+        szz = (w * dz ** 2).sum(axis=1)
+        szt = (w * dz * (t - t_mean[:, None])).sum(axis=1)
+        slope = np.where((sw >= 2) & (szz > 0), szt / szz, np.nan)
+    intercept = t_mean - slope * z_mean
+    lo, hi = x_interval_from_counts(w @ onehot_x(configs), x_fraction)
+    grid = configs.grid_x_mm
+    x_low = np.where(lo >= 0, grid[np.clip(lo, 0, None)], np.nan)
+    x_high = np.where(hi >= 0, grid[np.clip(hi, 0, None)], np.nan)
+    return RuleLines(slope, intercept, x_low, x_high)
+
+
+def corrected_interval(estimate: float, estimator: np.ndarray, estimand: np.ndarray,
+                       ) -> tuple[float, float]:
+    """Basic-bootstrap 95 % interval of the estimand from replicate (estimator, estimand) pairs,
+    widened to contain the estimate; NaN if fewer than 90 % of the replicates are defined."""
+    err = estimator - estimand
+    err = err[np.isfinite(err)]
+    if err.size < 0.9 * estimator.size or err.size == 0:
+        return NAN_PAIR
+    q_lo, q_hi = np.percentile(err, [2.5, 97.5])
+    lo, hi = estimate - q_hi, estimate - q_lo
+    return float(min(lo, estimate)), float(max(hi, estimate))
+
+
+def validate_rule(threshold: float, x_fraction: float) -> None:
+    """The rule's parameters: threshold and x fraction in (0, 1]."""
+    if not (math.isfinite(threshold) and 0.0 < threshold <= 1.0):
+        raise InputError(f"threshold must be in (0, 1], got {threshold}")
+    if not (math.isfinite(x_fraction) and 0.0 < x_fraction <= 1.0):
+        raise InputError(f"x fraction must be in (0, 1], got {x_fraction}")
+
+
+def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHOLD,
+                  x_fraction: float = DEFAULT_X_FRACTION, *, n_boot: int = DEFAULT_N_BOOT,
+                  seed: int = 0, band=None) -> LawFit:
+    """The paper's fit; with n_boot > 0, intervals from the band model's parametric bootstrap.
+
+    `band` is a fitted BandFit of the same data (one is fitted when needed and not given), or
+    an error message string saying why none could be fitted.
+    """
+    validate_rule(threshold, x_fraction)
+    configs = df if isinstance(df, ConfigCounts) else count_configs(df)
+    feasible = configs.rate >= threshold
+    z_f, t_f = configs.z_mm[feasible], configs.theta_deg[feasible]
+    if feasible.sum() < 2 or np.ptp(z_f) == 0:
+        raise InputError(f"{int(feasible.sum())} feasible configuration(s) at rate ≥ {threshold}"
+                         " span too little z to fit a line")
+    observed = apply_rule(feasible, configs, x_fraction)
+    slope, intercept = float(observed.slope[0]), float(observed.intercept[0])
+    r2, resid_sd = r2_about_line(z_f, t_f, slope, intercept)
+    per_x = feasible.astype(float) @ onehot_x(configs)
+    grid = configs.grid_x_mm
+    z_mid = float(np.mean([configs.z_mm.min(), configs.z_mm.max()]))
+    slope_ci = intercept_ci = mid_ci = NAN_PAIR
+    x_ci = (NAN_PAIR, NAN_PAIR)
+    x_freq: tuple = ((), ())
+    note: str | None = "intervals not computed (--n-boot 0)"
+    method = ""
+    if n_boot > 0:
+        note, reps = _bootstrap(configs, threshold, x_fraction, n_boot, seed, band)
+        if reps is not None:
+            est, truth = reps
+            slope_ci = corrected_interval(slope, est.slope, truth.slope)
+            intercept_ci = corrected_interval(intercept, est.intercept, truth.intercept)
+            mid = slope * z_mid + intercept
+            mid_ci = corrected_interval(mid, est.slope * z_mid + est.intercept,
+                                        truth.slope * z_mid + truth.intercept)
+            x_ci = (_x_range(est.x_low_mm, float(observed.x_low_mm[0])),
+                    _x_range(est.x_high_mm, float(observed.x_high_mm[0])))
+            from flexflip_cli.analysis.band import end_frequency
+
+            x_freq = (end_frequency(est.x_low_mm, grid), end_frequency(est.x_high_mm, grid))
+            method = (f"parametric bootstrap from the band model ({n_boot} replicates), "
+                      "bias-corrected for the rule's estimand")
+            if not all(math.isfinite(v) for v in (*slope_ci, *intercept_ci)):
+                note = "too many bootstrap replicates had no feasible line"
+                slope_ci = intercept_ci = mid_ci = NAN_PAIR
+    return LawFit(
+        method="threshold",
+        n_trials=int(configs.n.sum()),
+        n_configs=int(configs.n.size),
+        n_feasible=int(feasible.sum()),
+        threshold=float(threshold),
+        x_fraction=float(x_fraction),
+        slope_deg_per_mm=slope,
+        intercept_deg=intercept,
+        r2=r2,
+        slope_ci95=slope_ci,
+        intercept_ci95=intercept_ci,
+        x_interval_mm=(float(observed.x_low_mm[0]), float(observed.x_high_mm[0])),
+        x_interval_ci95_mm=x_ci,
+        feasible_per_x=tuple((float(x), int(c)) for x, c in zip(grid, per_x)),
+        z_range_mm=(float(configs.z_mm.min()), float(configs.z_mm.max())),
+        theta_range_deg=(float(configs.theta_deg.min()), float(configs.theta_deg.max())),
+        residual_sd_deg=resid_sd,
+        z_mid_mm=z_mid,
+        theta_mid_ci95=mid_ci,
+        ci_method=method,
+        ci_note=note,
+        x_end_frequency=x_freq,
+    )
+
+
+def _x_range(values: np.ndarray, estimate: float) -> tuple[float, float]:
+    finite = values[np.isfinite(values)]
+    if finite.size < 0.5 * values.size:
+        return NAN_PAIR
+    lo, hi = np.percentile(finite, [2.5, 97.5])
+    return float(min(lo, estimate)), float(max(hi, estimate))
+
+
+def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boot: int,
+               seed: int, band) -> tuple[str | None, tuple[RuleLines, RuleLines] | None]:
+    """(estimator replicates, estimand replicates), or the reason there are none."""
+    from flexflip_cli.analysis.band import band_fit
+    from flexflip_cli.analysis.checks import band_misfit
+
+    if band is None:
+        try:
+            band = band_fit(configs, threshold, x_fraction, n_draws=n_boot, seed=seed)
+        except InputError as exc:
+            band = str(exc)
+    if isinstance(band, str):
+        return f"no interval: the band model the bootstrap draws from cannot be fitted ({band})", None
+    misfit = band_misfit(band)
+    if misfit:
+        return f"no interval: the band model does not describe these data ({misfit})", None
+    if band.draws is None or band.design is None:
+        return "no interval: the band model was fitted without parameter draws", None
+    rng = np.random.default_rng(seed + 1)
+    p_true = np.stack([band.design.probability(b) for b in band.draws[:n_boot]])
+    k_star = rng.binomial(configs.n[None, :], p_true)
+    estimator = apply_rule(k_star / configs.n[None, :] >= threshold, configs, x_fraction)
+    estimand = apply_rule(p_true >= threshold, configs, x_fraction)
+    return None, (estimator, estimand)
