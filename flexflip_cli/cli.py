@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -17,6 +18,11 @@ from typing import Any, Callable, Optional
 import typer
 
 from flexflip_cli.errors import FlexflipError, InputError, SafetyError
+
+# The fits multiply small matrices; on a busy 2-core machine OpenBLAS threads only contend with
+# each other (a band fit took twice as long with them). Set before numpy is first imported;
+# a user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 app = typer.Typer(
     name="flexflip",

@@ -1,8 +1,9 @@
 """Checks that say when the band model does not describe the data, and when methods disagree.
 
 - Calibration per x: observed against predicted successes in bins of the predicted rate within
-  thirds of the z range, Pearson X² with its p-value by parametric bootstrap at the fitted parameters (the χ²
-  approximation is poor with five trials per configuration).
+  thirds of the z range, Pearson X² with its p-value from a parametric bootstrap at the fitted
+  parameters (the plain χ² approximation is poor with five trials per configuration): the
+  simulated statistics fix a scaled χ² (Satterthwaite) whose tail gives the p-value.
 - Shape: likelihood-ratio tests (χ²₁) of the band against the band with one more term: `skew`
   (wider on one side of the centre line: lopsided), `curvature` (a centre line curved in z) and
   `peak_z` (a peak that changes with z).
@@ -87,7 +88,7 @@ class BandChecks:
             "calibration_overall": {"statistic": _num(self.overall.statistic),
                                     "p_value": _num(self.overall.p_value),
                                     "test": "Pearson X² over bins of predicted rate × thirds of z, "
-                                            f"parametric bootstrap ({N_SIM} sets)"},
+                                            f"parametric bootstrap ({N_SIM} sets), scaled χ² tail"},
             "shape": [{"term": s.term, "meaning": _SHAPE_WORDS[s.term],
                        "estimate": _num(s.estimate), "unit": _EXT_UNITS[s.term],
                        "lr_statistic": _num(s.lr_statistic), "p_value": _num(s.p_value)}
@@ -108,6 +109,16 @@ def _pearson(k: np.ndarray, n: np.ndarray, p: np.ndarray, bin_of: np.ndarray,
     var = np.bincount(bin_of, weights=n * p * (1.0 - p), minlength=n_bins)
     use = var > 1e-9
     return (((obs[:, use] - exp[use]) ** 2) / var[use]).sum(axis=1)
+
+
+def _tail(observed: float, simulated: np.ndarray) -> float:
+    """Upper-tail p-value of `observed` under the simulated null, through a scaled χ² matched to
+    the simulations' mean and variance (Satterthwaite), so p-values below 1/N_SIM exist."""
+    mean, var = float(simulated.mean()), float(simulated.var(ddof=1))
+    if not (mean > 0 and var > 0):
+        return 1.0 if observed <= mean + 1e-9 else 0.0
+    scale, dof = var / (2.0 * mean), 2.0 * mean * mean / var
+    return float(stats.chi2.sf(observed / scale, dof))
 
 
 def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCheck, ...],
@@ -135,10 +146,10 @@ def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCh
         sim = _pearson(sims[:, sel], configs.n[sel], p[sel], bin_of[sel], n_bins)
         total_obs = total_obs + obs
         total_sim = total_sim + sim
-        p_value = (1.0 + np.sum(sim >= obs[0])) / (1.0 + N_SIM)
+        p_value = _tail(obs[0], sim)
         per_x.append(CalibrationCheck(float(x), float(obs[0]), float(p_value),
                                       int(np.unique(bin_of[sel]).size)))
-    p_all = (1.0 + np.sum(total_sim >= total_obs[0])) / (1.0 + N_SIM)
+    p_all = _tail(total_obs[0], total_sim)
     overall = CalibrationCheck(math.nan, float(total_obs[0]), float(p_all),
                                int(np.unique(bin_of).size))
     return tuple(per_x), overall

@@ -161,8 +161,13 @@ def format_fit(fit: LawFit) -> str:
 
 def format_band_model(band: BandFit) -> str:
     m = band.model
-    floor = (f"{m.floor:.3f} {_ci(band.floor_ci95, '.3f')}" if band.floor_identified
-             else band.floor_note)
+    if not band.floor_identified:
+        floor = band.floor_note
+    elif math.isfinite(band.floor_ci95[0]):
+        lo, hi = band.floor_ci95
+        floor = f"{100 * m.floor:.2f} % [{100 * lo:.2f}, {100 * hi:.2f}] % ({band.floor_note})"
+    else:
+        floor = f"{100 * m.floor:.2f} % ({band.floor_note})"
     lines = [f"band     floor {floor}; shape {m.shape:.2f} (2 = Gaussian, larger = flatter top)",
              "   x (mm)  peak   width (deg)"]
     grid = band.configs.grid_x_mm
