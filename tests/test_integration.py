@@ -129,3 +129,11 @@ def test_the_mechanics_dry_run_of_the_papers_grid_lands_near_the_papers_law(tmp_
     assert abs(law["slope_deg_per_mm"] - (-0.90)) < 0.06
     assert abs(law["slope_deg_per_mm"] * 127 + law["intercept_deg"] - (-0.90 * 127 + 120.5)) < 1.0
     assert json.loads(r.stdout)["x_interval_mm"] == [50.0, 70.0]
+    assert law["slope_deg_per_mm"] == pytest.approx(-0.928, abs=0.0005)
+    assert law["intercept_deg"] == pytest.approx(123.9, abs=0.05)
+    # README: no honest interval for the rule, because the band model check rejects this band.
+    assert law["slope_ci95"] == [None, None] and "does not describe" in law["ci_note"]
+    r = flexflip("fit", run, "--json", "--n-boot", "50", "--method", "band")
+    doc = json.loads(r.stdout)
+    assert doc["law"]["slope_deg_per_mm"] == pytest.approx(-1.05, abs=0.005)
+    assert any("do not match" in w for w in doc["checks"]["warnings"])
