@@ -122,10 +122,12 @@ def report(
     run_name: RunNameOpt = None,
 ) -> None:
     """Write one self-contained HTML report of a run. Exit 2 on bad input."""
+    from flexflip_cli.analysis.methods import validate_fit_options
     from flexflip_cli.analysis.report import write_report
     from flexflip_cli.cli_shared import pulled_copy, source_of
 
     try:
+        validate_fit_options(DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, n_boot)
         source = source_of(run, store, run_name)
         if isinstance(source, Path) and not source.is_dir():
             raise InputError(f"{run} is not a run directory")

@@ -42,6 +42,7 @@ def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
     ["fit", "{run}", "--n-boot", "-5"], ["fit", "{run}", "--n-boot", "1000000000"],
     ["fit", "{run}", "--method", "both", "--threshold", "0"],
     ["rates", "/nonexistent/run"], ["rates", "{run}", "--json", "--csv"],
+    ["report", "{run}", "--out", "{tmp}/o", "--n-boot", "-1"],
 ])
 def test_bad_input_is_one_line_exit_2_nothing_written(args: list[str], run_dir: Path,
                                                       tmp_path: Path) -> None:

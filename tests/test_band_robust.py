@@ -154,3 +154,21 @@ def test_fit_options_no_fit_can_use_are_refused(kw, match) -> None:
     df = _paper_truth().trials(np.random.default_rng(0))
     with pytest.raises(InputError, match=match):
         fit_report(df, "threshold", **kw)
+
+
+@pytest.mark.parametrize("body, match", [
+    ("x_mm,z_mm,theta_deg,success\n" + "".join(f"60,{z},{t},1\n" for z in (120, 121) for t in range(4)),
+     "successes"),
+    ("x_mm,z_mm,theta_deg,success\n" + "".join(f"60,{z},{t},0\n" for z in (120, 121) for t in range(4)),
+     "failures"),
+    ("x_mm,z_mm,theta_deg,success\n60,inf,3,1\n60,121,3,0\n60,122,4,1\n", "infinite"),
+    ("x_mm,z_mm,theta_deg,success\n60,120,3,1\n60,120,4,0\n60,120,5,1\n", "z"),
+])
+def test_fit_refuses_csvs_no_law_can_be_fitted_to(tmp_path, body: str, match: str) -> None:
+    from flexflip_cli.analysis.load import load_trials
+
+    path = tmp_path / "t.csv"
+    path.write_text(body)
+    for method in ("threshold", "band", "both"):
+        with pytest.raises(InputError, match=match):
+            fit_report(load_trials(path), method, n_boot=10)

@@ -27,7 +27,7 @@ import pandas as pd
 from scipy import optimize, special, stats
 
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
-from flexflip_cli.analysis.intervals import percentile_ci95
+from flexflip_cli.analysis.intervals import end_frequency, percentile_ci95
 from flexflip_cli.analysis.law import (
     NAN_PAIR, ConfigCounts, LawFit, count_configs, onehot_x, r2_about_line, x_interval_from_counts,
 )
@@ -606,9 +606,3 @@ def _laplace_draws(design: _Design, beta: np.ndarray, cov: np.ndarray, n: int,
     lo = np.array([-np.inf if b[0] is None else b[0] for b in design.bounds()])
     hi = np.array([np.inf if b[1] is None else b[1] for b in design.bounds()])
     return np.clip(draws, lo, hi)
-
-
-def end_frequency(values: np.ndarray, grid_x: np.ndarray) -> tuple[tuple[float, float], ...]:
-    """Share of replicates whose end point is each grid x (NaN replicates count as none)."""
-    total = max(values.size, 1)
-    return tuple((float(x), float(np.sum(values == x)) / total) for x in grid_x)

@@ -35,3 +35,9 @@ def percentile_ci95(values: np.ndarray) -> tuple[float, float]:
         return NAN_PAIR
     lo, hi = np.percentile(finite, [2.5, 97.5])
     return float(lo), float(hi)
+
+
+def end_frequency(values: np.ndarray, grid_x: np.ndarray) -> tuple[tuple[float, float], ...]:
+    """Share of replicates whose end point is each grid x (NaN replicates count as none)."""
+    total = max(values.size, 1)
+    return tuple((float(x), float(np.sum(values == x)) / total) for x in grid_x)

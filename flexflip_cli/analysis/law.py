@@ -40,6 +40,10 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
     counted = counted_trials(df)
     if counted.empty:
         raise InputError("no success/failure trials to fit")
+    coords = counted[["x_mm", "z_mm", "theta_deg"]].to_numpy(float)
+    if not np.isfinite(coords).all():
+        bad = int((~np.isfinite(coords)).any(axis=1).sum())
+        raise InputError(f"{bad} counted trial(s) have an infinite x_mm, z_mm or theta_deg")
     grouped = (counted.groupby(["x_mm", "z_mm", "theta_deg"], sort=True)["success"]
                .agg(["size", "sum"]).reset_index())
     return ConfigCounts(

@@ -15,7 +15,7 @@ from flexflip_cli.analysis.threshold import threshold_fit, validate_rule
 from flexflip_cli.errors import InputError
 
 METHODS: tuple[str, ...] = ("threshold", "band", "both")
-MAX_N_BOOT = 100_000
+MAX_N_BOOT = 10_000  # each replicate holds a rate per configuration: 10k × 1820 × 8 B ≈ 150 MB
 
 
 def validate_fit_options(threshold: float, x_fraction: float, n_boot: int) -> None:
@@ -79,6 +79,10 @@ def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = D
         raise InputError(f"unknown fit method {method!r}; choose one of {', '.join(METHODS)}")
     validate_fit_options(threshold, x_fraction, n_boot)
     configs = count_configs(df)
+    n, k = int(configs.n.sum()), int(configs.k.sum())
+    if k in (0, n):
+        raise InputError(f"all {n} counted trials are {'failures' if k == 0 else 'successes'}: "
+                         "there is no band edge to fit a law to")
     errors: dict[str, str] = {}
     band: BandFit | None = None
     try:

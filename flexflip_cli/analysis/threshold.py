@@ -25,7 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from flexflip_cli.analysis.band import BandFit, band_fit
+from flexflip_cli.analysis.checks import band_misfit
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
+from flexflip_cli.analysis.intervals import end_frequency, percentile_ci95
 from flexflip_cli.analysis.law import (
     NAN_PAIR, ConfigCounts, LawFit, count_configs, onehot_x, r2_about_line, x_interval_from_counts,
 )
@@ -87,7 +90,7 @@ def validate_rule(threshold: float, x_fraction: float) -> None:
 
 def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHOLD,
                   x_fraction: float = DEFAULT_X_FRACTION, *, n_boot: int = DEFAULT_N_BOOT,
-                  seed: int = 0, band=None) -> LawFit:
+                  seed: int = 0, band: BandFit | str | None = None) -> LawFit:
     """The paper's fit; with n_boot > 0, intervals from the band model's parametric bootstrap.
 
     `band` is a fitted BandFit of the same data (one is fitted when needed and not given), or
@@ -122,8 +125,6 @@ def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_TH
                                         truth.slope * z_mid + truth.intercept)
             x_ci = (_x_range(est.x_low_mm, float(observed.x_low_mm[0])),
                     _x_range(est.x_high_mm, float(observed.x_high_mm[0])))
-            from flexflip_cli.analysis.band import end_frequency
-
             x_freq = (end_frequency(est.x_low_mm, grid), end_frequency(est.x_high_mm, grid))
             method = (f"parametric bootstrap from the band model ({n_boot} replicates), "
                       "bias-corrected for the rule's estimand")
@@ -157,19 +158,17 @@ def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_TH
 
 
 def _x_range(values: np.ndarray, estimate: float) -> tuple[float, float]:
-    finite = values[np.isfinite(values)]
-    if finite.size < 0.5 * values.size:
+    """Percentile range of replicate end points, widened to hold the estimate."""
+    lo, hi = percentile_ci95(values)
+    if not math.isfinite(lo):
         return NAN_PAIR
-    lo, hi = np.percentile(finite, [2.5, 97.5])
-    return float(min(lo, estimate)), float(max(hi, estimate))
+    return min(lo, estimate), max(hi, estimate)
 
 
 def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boot: int,
-               seed: int, band) -> tuple[str | None, tuple[RuleLines, RuleLines] | None]:
+               seed: int, band: BandFit | str | None,
+               ) -> tuple[str | None, tuple[RuleLines, RuleLines] | None]:
     """(estimator replicates, estimand replicates), or the reason there are none."""
-    from flexflip_cli.analysis.band import band_fit
-    from flexflip_cli.analysis.checks import band_misfit
-
     if band is None:
         try:
             band = band_fit(configs, threshold, x_fraction, n_draws=n_boot, seed=seed)
