@@ -29,7 +29,8 @@ from scipy import optimize, special, stats
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.intervals import end_frequency, percentile_ci95
 from flexflip_cli.analysis.law import (
-    NAN_PAIR, ConfigCounts, LawFit, count_configs, onehot_x, r2_about_line, x_interval_from_counts,
+    NAN_PAIR, ConfigCounts, LawFit, count_configs, grid_fields, mid_z_mm, onehot_x, r2_about_line,
+    x_interval_from_counts,
 )
 from flexflip_cli.errors import InputError
 
@@ -541,7 +542,7 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
     lo, hi = x_interval_from_counts(per_x, x_fraction)
     x_interval = (float(grid_x[lo]), float(grid_x[hi])) if lo >= 0 else NAN_PAIR
 
-    z_mid = float(np.mean([configs.z_mm.min(), configs.z_mm.max()]))
+    z_mid = mid_z_mm(configs)
     slope_ci = intercept_ci = mid_ci = NAN_PAIR
     floor_ci = NAN_PAIR
     x_ci = (NAN_PAIR, NAN_PAIR)
@@ -570,11 +571,7 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
                                  model.slope_deg_per_mm, model.intercept_deg)
     law = LawFit(
         method="band",
-        n_trials=int(configs.n.sum()),
-        n_configs=int(configs.n.size),
         n_feasible=int((p_hat >= threshold).sum()),
-        threshold=float(threshold),
-        x_fraction=float(x_fraction),
         slope_deg_per_mm=model.slope_deg_per_mm,
         intercept_deg=model.intercept_deg,
         r2=r2,
@@ -582,11 +579,8 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
         intercept_ci95=intercept_ci,
         x_interval_mm=x_interval,
         x_interval_ci95_mm=x_ci,
-        feasible_per_x=tuple((float(x), int(n)) for x, n in zip(grid_x, per_x)),
-        z_range_mm=(float(configs.z_mm.min()), float(configs.z_mm.max())),
-        theta_range_deg=(float(configs.theta_deg.min()), float(configs.theta_deg.max())),
         residual_sd_deg=resid_sd,
-        z_mid_mm=z_mid,
+        **grid_fields(configs, threshold, x_fraction, per_x),
         theta_mid_ci95=mid_ci,
         ci_method=(f"{ci_method} (χ²₁ cut-off); x end points from {n_draws} Laplace draws"
                    if n_draws > 0 else ""),

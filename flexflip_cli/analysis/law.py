@@ -150,6 +150,27 @@ class LawFit:
         }
 
 
+def grid_fields(configs: ConfigCounts, threshold: float, x_fraction: float,
+                feasible_per_x: np.ndarray) -> dict[str, object]:
+    """The LawFit fields every method takes from the tested grid and the rule's settings."""
+    return {
+        "n_trials": int(configs.n.sum()),
+        "n_configs": int(configs.n.size),
+        "threshold": float(threshold),
+        "x_fraction": float(x_fraction),
+        "feasible_per_x": tuple((float(x), int(c))
+                                for x, c in zip(configs.grid_x_mm, feasible_per_x)),
+        "z_range_mm": (float(configs.z_mm.min()), float(configs.z_mm.max())),
+        "theta_range_deg": (float(configs.theta_deg.min()), float(configs.theta_deg.max())),
+        "z_mid_mm": mid_z_mm(configs),
+    }
+
+
+def mid_z_mm(configs: ConfigCounts) -> float:
+    """The middle of the tested z range (mm), where θ̂ is reported with its interval."""
+    return 0.5 * (float(configs.z_mm.min()) + float(configs.z_mm.max()))
+
+
 def _num(value: float) -> float | None:
     return None if not math.isfinite(value) else float(value)
 

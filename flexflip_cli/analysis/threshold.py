@@ -30,7 +30,8 @@ from flexflip_cli.analysis.checks import band_misfit
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.intervals import end_frequency, percentile_ci95
 from flexflip_cli.analysis.law import (
-    NAN_PAIR, ConfigCounts, LawFit, count_configs, onehot_x, r2_about_line, x_interval_from_counts,
+    NAN_PAIR, ConfigCounts, LawFit, count_configs, grid_fields, mid_z_mm, onehot_x, r2_about_line,
+    x_interval_from_counts,
 )
 from flexflip_cli.errors import InputError
 
@@ -108,7 +109,7 @@ def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_TH
     r2, resid_sd = r2_about_line(z_f, t_f, slope, intercept)
     per_x = feasible.astype(float) @ onehot_x(configs)
     grid = configs.grid_x_mm
-    z_mid = float(np.mean([configs.z_mm.min(), configs.z_mm.max()]))
+    z_mid = mid_z_mm(configs)
     slope_ci = intercept_ci = mid_ci = NAN_PAIR
     x_ci = (NAN_PAIR, NAN_PAIR)
     x_freq: tuple = ((), ())
@@ -133,11 +134,7 @@ def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_TH
                 slope_ci = intercept_ci = mid_ci = NAN_PAIR
     return LawFit(
         method="threshold",
-        n_trials=int(configs.n.sum()),
-        n_configs=int(configs.n.size),
         n_feasible=int(feasible.sum()),
-        threshold=float(threshold),
-        x_fraction=float(x_fraction),
         slope_deg_per_mm=slope,
         intercept_deg=intercept,
         r2=r2,
@@ -145,11 +142,8 @@ def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_TH
         intercept_ci95=intercept_ci,
         x_interval_mm=(float(observed.x_low_mm[0]), float(observed.x_high_mm[0])),
         x_interval_ci95_mm=x_ci,
-        feasible_per_x=tuple((float(x), int(c)) for x, c in zip(grid, per_x)),
-        z_range_mm=(float(configs.z_mm.min()), float(configs.z_mm.max())),
-        theta_range_deg=(float(configs.theta_deg.min()), float(configs.theta_deg.max())),
         residual_sd_deg=resid_sd,
-        z_mid_mm=z_mid,
+        **grid_fields(configs, threshold, x_fraction, per_x),
         theta_mid_ci95=mid_ci,
         ci_method=method,
         ci_note=note,
