@@ -63,6 +63,33 @@ RepeatsOpt = typer.Option(None, "--repeats", help="Trials per configuration. Def
 GridOpt = typer.Option(None, "--grid", help="Grid TOML file (x, z, theta, repeats); options above override it.")
 OrderOpt = typer.Option("random", "--order", help="random | serpentine | blocked.")
 SeedOpt = typer.Option(0, "--seed", help="Seed of the random order and of the mock rig.")
+AdaptiveOpt = typer.Option(False, "--adaptive", help="Choose each batch by expected information gain (the grid gives the candidates).")
+TargetSlopeOpt = typer.Option(None, "--target-slope", help="Adaptive: stop at this 95 % half-width of the slope (deg/mm). Default 0.05.")
+TargetThetaOpt = typer.Option(None, "--target-theta", help="Adaptive: stop at this 95 % half-width of θ̂ at mid-z (deg). Default 0.5.")
+MaxTrialsOpt = typer.Option(None, "--max-trials", help="Adaptive: never run more trials than this. Default 1820.")
+BatchOpt = typer.Option(None, "--batch", help="Adaptive: trials per batch (the first, space-filling batch is twice this). Default 40.")
+
+
+def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | None, target_theta: float | None,
+                       max_trials: int | None, batch: int | None):
+    """The adaptive settings from the options (None for a grid sweep); misuse is bad input."""
+    given = [n for n, v in (("--target-slope", target_slope), ("--target-theta", target_theta),
+                            ("--max-trials", max_trials), ("--batch", batch)) if v is not None]  # fmt: skip
+    if not adaptive:
+        if given:
+            raise InputError(f"{given[0]} needs --adaptive")
+        return None
+    if order is not None:
+        raise InputError("--adaptive chooses the order itself (serpentine within each batch); drop --order")
+    from flexflip_cli.adaptive.planner import AdaptiveSettings
+
+    defaults = AdaptiveSettings()
+    return AdaptiveSettings(
+        target_slope=defaults.target_slope if target_slope is None else target_slope,
+        target_theta=defaults.target_theta if target_theta is None else target_theta,
+        max_trials=defaults.max_trials if max_trials is None else max_trials,
+        batch=defaults.batch if batch is None else batch,
+    )
 
 
 def _grid(grid_file: Path | None, x: str | None, z: str | None, theta: str | None, repeats: int | None):
@@ -102,17 +129,39 @@ def plan(
     theta: Optional[str] = ThetaOpt,
     repeats: Optional[int] = RepeatsOpt,
     grid: Optional[Path] = GridOpt,
-    order: str = OrderOpt,
+    order: Optional[str] = typer.Option(None, "--order", help="random | serpentine | blocked. Default random."),
     seed: int = SeedOpt,
     json_out: bool = typer.Option(False, "--json", help="Print the plan summary as JSON."),
+    adaptive: bool = AdaptiveOpt,
+    target_slope: Optional[float] = TargetSlopeOpt,
+    target_theta: Optional[float] = TargetThetaOpt,
+    max_trials: Optional[int] = MaxTrialsOpt,
+    batch: Optional[int] = BatchOpt,
+    dry_run: bool = typer.Option(False, "--dry-run", help="Adaptive: simulate on the profile's mock outcome model."),
+    outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Adaptive: simulate on surrogate | mechanics."),
 ) -> None:
-    """Trial count, order, estimated rig time, and every pose checked against the profile's limits."""
+    """Trial count, order, estimated rig time, and every pose checked against the profile's limits.
+
+    With --adaptive: the trials and rig time an adaptive sweep will take, by simulating it on the
+    profile's outcome model, next to the full grid's.
+    """
     from flexflip_cli.grid import plan_order
     from flexflip_cli.profile import load_profile
     from flexflip_cli.runner import check_plan, estimate_rig_time
 
-    prof = load_profile(profile)
+    settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch)
+    order = order or "random"
+    if settings is None and (dry_run or outcome_model):
+        raise InputError("--dry-run and --outcome-model choose the model --adaptive is simulated on; add --adaptive")
+    if settings is not None:
+        from flexflip_cli import sweeps
+
+        prof = sweeps.prepare_profile(profile, dry_run, outcome_model)
+    else:
+        prof = load_profile(profile)
     spec = _grid(grid, x, z, theta, repeats)
+    if settings is not None:
+        settings.checked(spec)
     trials = plan_order(spec, order, seed)
     check = check_plan(prof, trials)
     rig_s = estimate_rig_time(prof, trials)
@@ -127,6 +176,10 @@ def plan(
         "poses_checked": check.n_poses,
         "violations": check.violations,
     }
+    if settings is not None and check.ok:
+        from flexflip_cli.sweeps import estimate_adaptive
+
+        summary["adaptive"] = estimate_adaptive(prof, spec, settings, seed)
     if json_out:
         typer.echo(json.dumps(summary, indent=2))
     else:
@@ -135,6 +188,15 @@ def plan(
         typer.echo(f"trials     {len(trials)} ({spec.n_configs} configurations), order {order}, seed {seed}")
         typer.echo(f"rig time   ≈ {_hms(rig_s)} ({rig_s / max(1, len(trials)):.1f} s per trial)")
         typer.echo(f"poses      {check.n_poses} checked against the workspace and minimum TCP height")
+        if "adaptive" in summary:
+            a = summary["adaptive"]
+            typer.echo(f"adaptive   ≈ {a['n_trials']} trials, rig time ≈ {_hms(a['estimated_rig_time_s'])} "
+                       f"({100 * a['n_trials'] / max(1, len(trials)):.0f} % of the full grid's trials; "
+                       f"simulated on the {a['outcome_model']} model, seed {seed}: {a['reason']})")
+            law = a["law"]
+            if law:
+                typer.echo(f"           slope ±{law['slope_half_width']:.3f} deg/mm, θ̂({law['z_mid_mm']:g}) "
+                           f"±{law['theta_half_width']:.2f}°, x {law['x_interval_mm']} (P {law['p_interval']:.2f})")
     if not check.ok:
         for v in check.violations[:20]:
             typer.echo(f"flexflip: violation: {v}", err=True)
@@ -156,7 +218,7 @@ def sweep(
     theta: Optional[str] = ThetaOpt,
     repeats: Optional[int] = RepeatsOpt,
     grid: Optional[Path] = GridOpt,
-    order: str = OrderOpt,
+    order: Optional[str] = typer.Option(None, "--order", help="random | serpentine | blocked. Default random."),
     seed: int = SeedOpt,
     dry_run: bool = typer.Option(False, "--dry-run", help="Mock every device but keep the profile's geometry and limits."),
     label: str = typer.Option("", "--label", help="A label stored with the run."),
@@ -164,6 +226,11 @@ def sweep(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
     store: Optional[str] = typer.Option(None, "--store", help="Shared run store postgresql://USER@HOST:PORT/DB (with --run)."),
     run_name: Optional[str] = typer.Option(None, "--run", help="Name of a new shared run in --store."),
+    adaptive: bool = AdaptiveOpt,
+    target_slope: Optional[float] = TargetSlopeOpt,
+    target_theta: Optional[float] = TargetThetaOpt,
+    max_trials: Optional[int] = MaxTrialsOpt,
+    batch: Optional[int] = BatchOpt,
 ) -> None:
     """Run a sweep (or resume one), journalling every trial."""
     from flexflip_cli import sweeps
@@ -174,20 +241,30 @@ def sweep(
         ref = shared_ref(store, run_name)
         if out is not None or resume is not None:
             raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
+        if adaptive:
+            raise InputError("--adaptive runs on one rig's journal for now; drop --store/--run")
         spec = _grid(grid, x, z, theta, repeats)
-        sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order, seed, label, progress)
+        sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
+                     progress)
         return
     if resume is not None:
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
-                                ("--repeats", repeats), ("--grid", grid)) if v is not None]  # fmt: skip
+                                ("--repeats", repeats), ("--grid", grid), ("--order", order),
+                                ("--target-slope", target_slope), ("--target-theta", target_theta),
+                                ("--max-trials", max_trials), ("--batch", batch)) if v is not None]  # fmt: skip
+        given += ["--adaptive"] if adaptive else []
         if given or dry_run or outcome_model:
             raise InputError(f"--resume takes the grid, order and profile from the run; drop {', '.join(given) or '--dry-run'}")
         store, prof = sweeps.open_run(resume)
     else:
+        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch)
         spec = _grid(grid, x, z, theta, repeats)
         prof = sweeps.prepare_profile(profile, dry_run, outcome_model)
         out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{prof.name}"
-        store = sweeps.create_run(out, prof, spec, order, seed, label=label, command="sweep")
+        if settings is not None:
+            store = sweeps.create_adaptive_run(out, prof, spec, settings, seed, label=label)
+        else:
+            store = sweeps.create_run(out, prof, spec, order or "random", seed, label=label, command="sweep")
         typer.echo(f"run        {store.path}", err=True)
     _run(store, prof, progress)
 
@@ -195,8 +272,18 @@ def sweep(
 def _run(store, prof, show_progress: bool) -> None:
     from flexflip_cli import sweeps
 
+    if store.manifest.get("adaptive"):
+        with sweeps.design_progress_display(enabled=show_progress) as (on_progress, on_decision):
+            planner = sweeps.planner_for(store, on_decision)
+            result = sweeps.run_stored(store, prof, on_progress=on_progress, on_pause=_ask_to_continue, planner=planner)
+        _report_result(store, result)
+        return
     with sweeps.progress_display(enabled=show_progress) as on_progress:
         result = sweeps.run_stored(store, prof, on_progress=on_progress, on_pause=_ask_to_continue)
+    _report_result(store, result)
+
+
+def _report_result(store, result) -> None:
     c = result.counts
     judged = c.get("success", 0) + c.get("failure", 0)
     rate = f"{100 * c.get('success', 0) / judged:.1f} %" if judged else "n/a"

@@ -137,7 +137,10 @@ class GridSpec:
 
 @dataclass(frozen=True)
 class PlannedTrial:
-    """One trial of the plan; `trial_index` is its position in the run order."""
+    """One trial of the plan; `trial_index` is its position in the run order.
+
+    `batch` is the adaptive design's batch number (None in a grid sweep).
+    """
 
     trial_index: int
     config_index: int
@@ -145,6 +148,7 @@ class PlannedTrial:
     x_mm: float
     z_mm: float
     theta_deg: float
+    batch: int | None = None
 
 
 def plan_order(grid: GridSpec, order: str = "random", seed: int = 0) -> list[PlannedTrial]:

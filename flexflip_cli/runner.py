@@ -12,7 +12,7 @@ import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterable, Iterator, Protocol
 
 from flexflip_cli.backends.base import Arm, Camera, Clock, Judgement, Localizer, Regulators, StripFix, SuccessJudge, TrialContext
 from flexflip_cli.errors import HardwareError, Interrupted, LocalizationError, SafetyError, SafetyStop
@@ -148,6 +148,31 @@ class StopControl:
             raise Interrupted("interrupted: rig made safe; resume with --resume")
 
 
+class PlannedBatch(Protocol):
+    """A planner's answer: trials to append to the plan (none: the sweep is done) and the
+    decision to keep with them in the journal."""
+
+    number: int
+    trials: list[PlannedTrial]
+    decision: dict[str, Any]
+
+
+class Planner(Protocol):
+    """Asked by the sweep loop for its next batch whenever the plan has run out.
+
+    The planner reads what it needs from the store (it must be able to answer from the journal
+    alone, so a resumed run asks for, and gets, the same batch); the loop appends the batch and
+    its decision in one commit and runs it like any planned trials. A batch without trials
+    records the final decision and ends the sweep; None ends it with nothing more to record.
+    `budget` is the most trials the planner will ever plan (the progress display's total).
+    """
+
+    @property
+    def budget(self) -> int: ...
+
+    def next_batch(self, store: RunStore) -> PlannedBatch | None: ...
+
+
 @dataclass(frozen=True)
 class SweepProgress:
     """What a progress display needs after each trial."""
@@ -256,8 +281,10 @@ class Sweep:
         control: StopControl | None = None,
         on_progress: Callable[[SweepProgress], None] | None = None,
         on_pause: Callable[[str], bool] | None = None,
+        planner: Planner | None = None,
     ) -> None:
         self.store = store
+        self.planner = planner
         self.profile = profile
         self.rig = rig
         self.control = control or StopControl()
@@ -374,6 +401,22 @@ class Sweep:
         remaining = store.remaining_trials(plan, done)
         n_done = len(done)
         status, message = "finished", ""
+        planned_out = [self.planner is None]
+        total = [len(plan) if self.planner is None else max(self.planner.budget, len(plan))]
+
+        def pending() -> Iterable[PlannedTrial]:
+            yield from remaining
+            while self.planner is not None and not control.stop_requested:
+                batch = self.planner.next_batch(store)
+                if batch is not None:
+                    with control.critical():
+                        store.append_batch(batch.number, batch.trials, batch.decision)
+                    plan.extend(batch.trials)
+                if batch is None or not batch.trials:
+                    planned_out[0] = True
+                    total[0] = len(plan)
+                    return
+                yield from batch.trials
 
         def rig_now() -> float:
             return rig.clock.now() + clock_offset
@@ -382,7 +425,7 @@ class Sweep:
             per = (rig_now() - rig_time0) / max(1, n_done - len(done)) if n_done > len(done) else 0.0
             self.on_progress(
                 SweepProgress(
-                    n_done, len(plan), counts.get("success", 0), counts.get("failure", 0),
+                    n_done, total[0], counts.get("success", 0), counts.get("failure", 0),
                     counts.get("fault", 0), rig_now(), per, last,
                 )
             )  # fmt: skip
@@ -392,7 +435,7 @@ class Sweep:
         self._safe_start()
         progress(None)
         try:
-            for t in remaining:
+            for t in pending():
                 if control.stop_requested:
                     status, message = "stopped", "stopped after the current trial; resume with --resume"
                     break
@@ -459,8 +502,11 @@ class Sweep:
         finally:
             rig.make_safe()
         with control.critical():
-            store.set_status("finished" if n_done == len(plan) else status, current_trial="", rig_time_s=f"{rig_now():.3f}")
-        return SweepResult(status, n_done, len(plan), counts, rig_now(), time.monotonic() - wall0, message)
+            finished = n_done == len(plan) and planned_out[0]
+            store.set_status("finished" if finished else status, current_trial="", rig_time_s=f"{rig_now():.3f}")
+        if not finished and status == "finished":
+            status, message = "stopped", "stopped before the design was done; resume with --resume"
+        return SweepResult(status, n_done, total[0], counts, rig_now(), time.monotonic() - wall0, message)
 
     def _safe_start(self) -> None:
         self.rig.regulators.vent()

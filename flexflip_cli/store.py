@@ -5,7 +5,11 @@ Tables of the journal (WAL mode, so readers never block the sweep):
 - `plan`: every planned trial in run order (`trial_index` is the position in that order);
 - `trials`: one final row per planned trial, written once and never updated;
 - `attempts`: every attempt that did not give the final row (faults, aborted, crashed);
-- `state`: `status`, `current_trial`, `rig_time_s`, `updated_at`, for live status readers.
+- `state`: `status`, `current_trial`, `rig_time_s`, `updated_at`, for live status readers;
+- `batches`: an adaptive sweep's design decisions, one row per batch (`batch`, `n_trials_before`,
+  `created_at`, `decision`: JSON with the configurations chosen, why, and the law with its 95 %
+  intervals at that point). The `batch` column of `plan` and `trials` names the batch a trial
+  belongs to (NULL in a grid sweep); a batch's plan rows and its decision commit together.
 
 One commit per trial (one fsync on a real rig): a trial's row and the mark of the trial that
 comes next in the run order (`current_trial`) are written in one transaction, so the journal
@@ -47,7 +51,7 @@ JOURNAL = "trials.sqlite"
 TRIAL_COLUMNS = (
     "trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "outcome", "failure_mode",
     "success", "reason", "started_at", "duration_s", "wall_s", "attempt", "tcp_x_mm", "tcp_y_mm",
-    "tcp_z_mm", "p1_readback_mpa", "p2_readback_mpa", "phase_s", "evidence",
+    "tcp_z_mm", "p1_readback_mpa", "p2_readback_mpa", "phase_s", "evidence", "batch",
 )  # fmt: skip
 
 # Which rig ran the trial: filled in by the store, not by the runner. Runs made before these
@@ -57,7 +61,7 @@ RIG_COLUMNS = ("rig_profile", "rig_profile_hash", "rig_host")
 _SCHEMA = """
 CREATE TABLE plan (
     trial_index INTEGER PRIMARY KEY, config_index INTEGER NOT NULL, repeat INTEGER NOT NULL,
-    x_mm REAL NOT NULL, z_mm REAL NOT NULL, theta_deg REAL NOT NULL);
+    x_mm REAL NOT NULL, z_mm REAL NOT NULL, theta_deg REAL NOT NULL, batch INTEGER);
 CREATE TABLE trials (
     trial_index INTEGER PRIMARY KEY REFERENCES plan(trial_index),
     config_index INTEGER NOT NULL, repeat INTEGER NOT NULL,
@@ -66,11 +70,15 @@ CREATE TABLE trials (
     failure_mode TEXT, success INTEGER CHECK (success IN (0, 1)), reason TEXT,
     started_at TEXT NOT NULL, duration_s REAL, wall_s REAL, attempt INTEGER NOT NULL,
     tcp_x_mm REAL, tcp_y_mm REAL, tcp_z_mm REAL, p1_readback_mpa REAL, p2_readback_mpa REAL,
-    phase_s TEXT, evidence TEXT, rig_profile TEXT, rig_profile_hash TEXT, rig_host TEXT);
+    phase_s TEXT, evidence TEXT, rig_profile TEXT, rig_profile_hash TEXT, rig_host TEXT,
+    batch INTEGER);
 CREATE TABLE attempts (
     id INTEGER PRIMARY KEY AUTOINCREMENT, trial_index INTEGER NOT NULL, attempt INTEGER NOT NULL,
     outcome TEXT NOT NULL, reason TEXT, started_at TEXT NOT NULL, duration_s REAL);
 CREATE TABLE state (key TEXT PRIMARY KEY, value TEXT) WITHOUT ROWID;
+CREATE TABLE batches (
+    batch INTEGER PRIMARY KEY, n_trials_before INTEGER NOT NULL, created_at TEXT NOT NULL,
+    decision TEXT NOT NULL);
 """
 
 
@@ -135,6 +143,7 @@ class TrialRow:
             self.attempt, *tcp, self.p1_readback_mpa, self.p2_readback_mpa,
             json.dumps(self.phase_s) if self.phase_s is not None else None,
             _EVIDENCE_JSON.encode(self.evidence) if self.evidence is not None else None,
+            t.batch,
         )  # fmt: skip
 
 
@@ -205,10 +214,7 @@ class RunStore:
             full = full_manifest(manifest, len(plan))
             conn = sqlite3.connect(tmp / JOURNAL)
             conn.executescript(_SCHEMA)
-            conn.executemany(
-                "INSERT INTO plan VALUES (?, ?, ?, ?, ?, ?)",
-                [(t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg) for t in plan],
-            )
+            conn.executemany(_INSERT_PLAN, [_plan_values(t) for t in plan])
             conn.executemany(
                 "INSERT INTO state VALUES (?, ?)",
                 [("status", "created"), ("current_trial", ""), ("rig_time_s", "0"), ("updated_at", utc_now())],
@@ -237,6 +243,7 @@ class RunStore:
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute(f"PRAGMA synchronous={'FULL' if sync == 'full' else 'NORMAL'}")
         _add_rig_columns(conn)
+        _add_batch_columns(conn)
         return cls(path, manifest, conn, fd)
 
     def close(self) -> None:
@@ -246,8 +253,21 @@ class RunStore:
     # --- reading ----------------------------------------------------------------------------
 
     def plan(self) -> list[PlannedTrial]:
-        rows = self.conn.execute("SELECT * FROM plan ORDER BY trial_index").fetchall()
-        return [PlannedTrial(int(r[0]), int(r[1]), int(r[2]), r[3], r[4], r[5]) for r in rows]
+        rows = self.conn.execute(
+            "SELECT trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch FROM plan ORDER BY trial_index"
+        ).fetchall()
+        return [PlannedTrial(int(r[0]), int(r[1]), int(r[2]), r[3], r[4], r[5], r[6]) for r in rows]
+
+    def judged_trials(self) -> list[tuple[float, float, float, int]]:
+        """(x_mm, z_mm, theta_deg, success) of every success/failure trial, in run order."""
+        return self.conn.execute(
+            "SELECT x_mm, z_mm, theta_deg, success FROM trials WHERE success IS NOT NULL ORDER BY trial_index"
+        ).fetchall()
+
+    def batches(self) -> list[dict[str, Any]]:
+        """The adaptive design's decisions, in batch order (empty for a grid sweep)."""
+        rows = self.conn.execute("SELECT decision FROM batches ORDER BY batch").fetchall()
+        return [json.loads(r[0]) for r in rows]
 
     def done_indices(self) -> set[int]:
         return {r[0] for r in self.conn.execute("SELECT trial_index FROM trials")}
@@ -306,6 +326,18 @@ class RunStore:
                 (trial_index, attempt, outcome, reason, started_at, duration_s),
             )
 
+    def append_batch(self, number: int, trials: list[PlannedTrial], decision: dict[str, Any]) -> None:
+        """Append one batch's trials to the plan together with its design decision."""
+        n_before = self.conn.execute("SELECT COUNT(*) FROM plan").fetchone()[0]
+        with self._transaction():
+            self.conn.executemany(_INSERT_PLAN, [_plan_values(t) for t in trials])
+            self.conn.execute(
+                "INSERT INTO batches (batch, n_trials_before, created_at, decision) VALUES (?, ?, ?, ?)",
+                (number, n_before, utc_now(), json.dumps(decision, default=float)),
+            )
+        # The batch runs in plan order: each commit marks the trial after it, as for planned trials.
+        self._next_trial.update({a.trial_index: b.trial_index for a, b in zip(trials, trials[1:])})
+
     def set_status(self, status: str, **extra: Any) -> None:
         with self._transaction():
             self._set_state(status=status, **extra)
@@ -328,6 +360,27 @@ def _add_rig_columns(conn: sqlite3.Connection) -> None:
     for column in RIG_COLUMNS:
         if column not in have:
             conn.execute(f"ALTER TABLE trials ADD COLUMN {column} TEXT")
+
+
+_INSERT_PLAN = (
+    "INSERT INTO plan (trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch) VALUES (?, ?, ?, ?, ?, ?, ?)"
+)
+
+
+def _plan_values(t: PlannedTrial) -> tuple:
+    return (t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, t.batch)
+
+
+def _add_batch_columns(conn: sqlite3.Connection) -> None:
+    """A run made before batches existed gets the (empty) batch columns and table on open."""
+    for table in ("plan", "trials"):
+        columns = {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}
+        if "batch" not in columns:
+            conn.execute(f"ALTER TABLE {table} ADD COLUMN batch INTEGER")
+    conn.execute(
+        "CREATE TABLE IF NOT EXISTS batches (batch INTEGER PRIMARY KEY, n_trials_before INTEGER NOT NULL,"
+        " created_at TEXT NOT NULL, decision TEXT NOT NULL)"
+    )
 
 
 class _Transaction:
@@ -393,6 +446,23 @@ def read_trials(path: Path) -> pd.DataFrame:
 def read_attempts(path: Path) -> pd.DataFrame:
     """Every attempt that did not give a trial's final row (faults, aborted), in order."""
     return _read_table(path, "SELECT * FROM attempts ORDER BY id")
+
+
+def read_batches(path: Path) -> list[dict[str, Any]]:
+    """An adaptive run's design decisions in batch order (empty for a grid sweep, an older run, or
+    anything that is not a run's journal)."""
+    from flexflip_cli.analysis.load import connect_readonly
+
+    if not (Path(path) / JOURNAL).is_file():
+        return []
+    conn = connect_readonly(Path(path) / JOURNAL)
+    try:
+        rows = conn.execute("SELECT decision FROM batches ORDER BY batch").fetchall()
+    except sqlite3.OperationalError:
+        return []
+    finally:
+        conn.close()
+    return [json.loads(r[0]) for r in rows]
 
 
 def export_run(path: Path, csv: Path | None = None, parquet: Path | None = None) -> list[Path]:

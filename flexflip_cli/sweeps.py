@@ -4,13 +4,16 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 from flexflip_cli.errors import SafetyError
 from flexflip_cli.grid import GridSpec, plan_order
 from flexflip_cli.profile import Profile, load_profile, profile_from_manifest
 from flexflip_cli.runner import Rig, StopControl, Sweep, SweepProgress, SweepResult, build_mock_rig, check_plan, estimate_rig_time
 from flexflip_cli.store import RunStore
+
+if TYPE_CHECKING:
+    from flexflip_cli.adaptive.planner import AdaptivePlanner, AdaptiveSettings
 
 
 def prepare_profile(path: Path | None, dry_run: bool, outcome_model: str | None = None) -> Profile:
@@ -85,6 +88,69 @@ def plan_run(
     return trials, manifest
 
 
+def create_adaptive_run(
+    out: Path, prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int, *, label: str = ""
+) -> RunStore:
+    """An adaptive run: every candidate configuration checked now, the plan grown batch by batch."""
+    settings.checked(spec)
+    candidates = plan_order(_one_repeat(spec), "serpentine", 0)
+    check = check_plan(prof, candidates)
+    if not check.ok:
+        raise SafetyError(f"{len(check.violations)} limit violation(s), first: {check.violations[0]} (see `flexflip plan`)")
+    per_trial = estimate_rig_time(prof, candidates) / max(1, len(candidates))
+    manifest = {
+        "command": "sweep",
+        "label": label,
+        "seed": seed,
+        "order": "adaptive",
+        "grid": spec.to_mapping(),
+        "adaptive": settings.to_mapping(),
+        "dry_run": prof.dry_run,
+        "profile_source": prof.source,
+        "profile": prof.data,
+        "n_trials": settings.max_trials,
+        "estimated_rig_time_s": round(per_trial * settings.max_trials, 1),
+    }
+    return RunStore.create(out, manifest, [], sync=journal_sync(prof))
+
+
+def estimate_adaptive(prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int) -> dict[str, Any]:
+    """Trials and rig time of an adaptive sweep, by simulating it on the profile's outcome model."""
+    from flexflip_cli.adaptive.planner import simulate
+    from flexflip_cli.grid import PlannedTrial
+    from flexflip_cli.runner import outcome_model
+
+    sim = simulate(spec, settings.checked(spec), seed, outcome_model(prof))
+    trials = [PlannedTrial(i, 0, 0, float(x), float(z), float(t)) for i, (x, z, t) in enumerate(sim.trials[:, :3])]
+    last = sim.decisions[-1]
+    return {
+        "n_trials": len(trials),
+        "n_batches": len(sim.decisions) - 1,
+        "estimated_rig_time_s": round(estimate_rig_time(prof, trials), 1),
+        "outcome_model": prof.outcome_model,
+        "reason": last.reason,
+        "law": last.summary.to_json() if last.summary else None,
+        "settings": settings.to_mapping(),
+    }
+
+
+def _one_repeat(spec: GridSpec) -> GridSpec:
+    from dataclasses import replace
+
+    return replace(spec, repeats=1)
+
+
+def planner_for(store: RunStore, on_decision: Callable[[dict[str, Any]], None] | None = None) -> AdaptivePlanner | None:
+    """The adaptive planner of a run made with --adaptive (rebuilt from its manifest); None otherwise."""
+    settings = store.manifest.get("adaptive")
+    if not settings:
+        return None
+    from flexflip_cli.adaptive.planner import AdaptivePlanner, AdaptiveSettings
+
+    spec = GridSpec.from_mapping(store.manifest["grid"])
+    return AdaptivePlanner(spec, AdaptiveSettings.from_mapping(settings), int(store.manifest.get("seed", 0)), on_decision)
+
+
 def open_run(path: Path) -> tuple[RunStore, Profile]:
     from flexflip_cli.store import read_manifest
 
@@ -110,6 +176,7 @@ def run_stored(
     on_pause: Callable[[str], bool] | None = None,
     rig: Rig | None = None,
     control: StopControl | None = None,
+    planner: Any = None,
 ) -> SweepResult:
     """Run the remaining trials of an open run; the rig is safe and closed however it ends."""
     control = control or StopControl()
@@ -117,7 +184,8 @@ def run_stored(
         rig = rig or build_rig(prof, int(store.manifest.get("seed", 0)))
         try:
             with control.installed():
-                return Sweep(store, prof, rig, control=control, on_progress=on_progress, on_pause=on_pause).run()
+                return Sweep(store, prof, rig, control=control, on_progress=on_progress, on_pause=on_pause,
+                             planner=planner).run()
         finally:
             rig.close()
     finally:
@@ -166,3 +234,54 @@ def progress_display(enabled: bool = True) -> Iterator[Callable[[SweepProgress],
 
     with bar:
         yield update
+
+
+@contextmanager
+def design_progress_display(
+    enabled: bool = True,
+) -> Iterator[tuple[Callable[[SweepProgress], None], Callable[[dict[str, Any]], None]]]:
+    """An adaptive sweep's display: each batch's decision as one line, and a bar with the current
+    95 % half-widths against their targets (the bar only on a terminal; the lines always)."""
+    import time
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from flexflip_cli.adaptive.planner import decision_line, targets_text
+
+    console = Console(stderr=True)
+    fields = {"targets": "-"}
+    if not enabled or not console.is_terminal:
+        yield (lambda p: None), (lambda d: console.print(decision_line(d), markup=False, highlight=False, soft_wrap=True))
+        return
+    bar = Progress(
+        TextColumn("[bold]adaptive"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("success {task.fields[success]}"),
+        TextColumn("faults {task.fields[faults]}"),
+        TextColumn("{task.fields[targets]}"),
+        TimeElapsedColumn(),
+        console=console,
+        refresh_per_second=4,
+        transient=False,
+    )
+    task = bar.add_task("adaptive", total=None, success="-", faults=0, targets="-")
+    last = [0.0]
+
+    def update(p: SweepProgress) -> None:
+        now = time.monotonic()
+        if now - last[0] < 0.1 and p.done < p.total:
+            return
+        last[0] = now
+        judged = p.successes + p.failures
+        rate = f"{p.successes}/{judged}" if judged else "-"
+        bar.update(task, total=p.total, completed=p.done, success=rate, faults=p.faults, targets=fields["targets"])
+
+    def decided(d: dict[str, Any]) -> None:
+        bar.console.print(decision_line(d), markup=False, highlight=False, soft_wrap=True)
+        fields["targets"] = targets_text(d)
+        bar.update(task, targets=fields["targets"])
+
+    with bar:
+        yield update, decided

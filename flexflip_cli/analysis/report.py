@@ -243,6 +243,35 @@ def _figures_section(df: pd.DataFrame, fit: LawFit | None, fig_dir: Path) -> str
     return "".join(out)
 
 
+def _adaptive_section(run_dir: Path, df: pd.DataFrame, fig_dir: Path) -> str:
+    """Each batch's decision and the law at that point, and where the trials went."""
+    from flexflip_cli.adaptive.figures import write_adaptive_figures
+    from flexflip_cli.store import read_batches
+
+    decisions = read_batches(run_dir)
+    rows = []
+    for d in decisions:
+        law = d.get("law") or {}
+        rows.append((d["batch"], d["n_trials_before"], d["n_chosen"], d["reason"],
+                     _fmt(law.get("slope_deg_per_mm", math.nan)), _fmt(law.get("slope_half_width", math.nan)),
+                     _fmt(law.get("theta_mid_deg", math.nan), 2), _fmt(law.get("theta_half_width", math.nan), 2),
+                     "–".join(f"{v:g}" for v in law["x_interval_mm"]) if law.get("x_interval_mm") else "",
+                     _fmt(law.get("p_interval", math.nan), 2)))
+    captions = {"adaptive_trials_by_batch": "Where the trials went: tested configurations coloured by batch.",
+                "adaptive_half_widths": "Posterior 95 % half-widths (slope, θ̂ at mid-z) and P(x interval)"
+                                        " against trials used, with the targets."}
+    figs = []
+    for path in write_adaptive_figures(df, decisions, fig_dir):
+        if path.suffix == ".png":
+            data = base64.b64encode(path.read_bytes()).decode("ascii")
+            caption = captions.get(path.stem, path.stem)
+            figs.append(f'<figure><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
+                        f"<figcaption>{_e(caption)}</figcaption></figure>")
+    table = _table(("batch", "trials before", "chosen", "why", "slope", "±", "θ̂(mid-z)", "±", "x (mm)",
+                    "P(x)"), rows)
+    return table + "".join(figs)
+
+
 def write_report(run_dir: Path | str, out_dir: Path | str, *,
                  threshold: float = DEFAULT_THRESHOLD, x_fraction: float = DEFAULT_X_FRACTION,
                  n_boot: int = 1000, seed: int = 0) -> Path:
@@ -268,6 +297,8 @@ def write_report(run_dir: Path | str, out_dir: Path | str, *,
         ("Figures", _figures_section(df, fits.threshold or fits.band, out_dir / "figures")),
         ("Timing per phase", _timing_section(df, manifest)),
     ]
+    if manifest.get("adaptive"):
+        sections.insert(3, ("Adaptive design", _adaptive_section(run_dir, df, out_dir / "figures")))
     body = "".join(f"<h2>{_e(name)}</h2>{content}" for name, content in sections)
     page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>flexflip report: {_e(title)}</title><style>{_CSS}</style></head>"

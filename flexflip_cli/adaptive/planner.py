@@ -1,0 +1,261 @@
+"""The adaptive planner: the runner asks it for the next batch; it answers from the journal alone.
+
+Its state is rebuilt on every call from the judged trials, the number of trials planned so far
+and the run's seed (the random numbers of batch k come from the seed and k), so a run killed at
+any moment and resumed asks for, and gets, the same next batch.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from flexflip_cli.adaptive.design import (
+    Candidates, Summary, analyse, greedy_batch, met, score, serpentine, space_filling, target_weights,
+)
+from flexflip_cli.adaptive.posterior import Observations, fit_posterior
+from flexflip_cli.errors import InputError
+from flexflip_cli.grid import GridSpec, PlannedTrial
+
+# Tags the planner's random streams, so they never coincide with the mock rig's per-trial seeds.
+_STREAM = 0xADA
+
+
+@dataclass(frozen=True)
+class AdaptiveSettings:
+    """Targets and budget of an adaptive sweep (deg/mm, deg, probability, trials)."""
+
+    target_slope: float = 0.05
+    target_theta: float = 0.5
+    target_p_interval: float = 0.9
+    max_trials: int = 1820
+    batch: int = 40
+    initial: int | None = None
+    n_particles: int = 2000
+    threshold: float = 0.6
+    x_fraction: float = 0.7
+
+    @property
+    def first_batch(self) -> int:
+        """Trials of the space-filling first batch (default: twice --batch)."""
+        return self.initial if self.initial is not None else 2 * self.batch
+
+    def checked(self, grid: GridSpec) -> AdaptiveSettings:
+        """Refuse settings and grids the design cannot work with (InputError, nothing written)."""
+        for name, value in (("--target-slope", self.target_slope), ("--target-theta", self.target_theta)):
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(f"{name} must be > 0, got {value:g}")
+        if not 0 < self.target_p_interval < 1:
+            raise InputError(f"the interval probability target must be in (0, 1), got {self.target_p_interval:g}")
+        if self.batch < 1:
+            raise InputError(f"--batch must be >= 1, got {self.batch}")
+        if self.first_batch < 1:
+            raise InputError(f"the first batch must have >= 1 trial, got {self.first_batch}")
+        if self.max_trials < self.first_batch:
+            raise InputError(f"--max-trials {self.max_trials} is smaller than the first batch ({self.first_batch} trials)")
+        for axis, values in (("z", grid.z.values()), ("theta", grid.theta.values())):
+            if values.size < 2:
+                raise InputError(f"--adaptive needs at least two {axis} values in the grid (a slope needs a spread)")
+        return self
+
+    def to_mapping(self) -> dict[str, Any]:
+        return {
+            "target_slope": self.target_slope, "target_theta": self.target_theta,
+            "target_p_interval": self.target_p_interval, "max_trials": self.max_trials,
+            "batch": self.batch, "initial": self.first_batch, "n_particles": self.n_particles,
+            "threshold": self.threshold, "x_fraction": self.x_fraction,
+        }
+
+    @classmethod
+    def from_mapping(cls, data: dict[str, Any]) -> AdaptiveSettings:
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One design step: the configurations chosen (candidate indices, run order) and why."""
+
+    batch: int
+    n_trials_before: int
+    configs: list[int]
+    stop: bool
+    reason: str
+    summary: Summary | None
+    weights: dict[str, float] = field(default_factory=dict)
+    choose_s: float = 0.0
+
+    def to_json(self, cand: Candidates, settings: AdaptiveSettings) -> dict[str, Any]:
+        return {
+            "batch": self.batch,
+            "n_trials_before": self.n_trials_before,
+            "n_chosen": len(self.configs),
+            "configs": [[float(v) for v in cand.configs[i]] for i in self.configs],
+            "stop": self.stop,
+            "reason": self.reason,
+            "weights": {k: round(v, 4) for k, v in self.weights.items()},
+            "law": self.summary.to_json() if self.summary else None,
+            "targets": {"slope": settings.target_slope, "theta": settings.target_theta,
+                        "p_interval": settings.target_p_interval},
+            "choose_s": round(self.choose_s, 3),
+        }
+
+
+def targets_text(decision: dict[str, Any]) -> str:
+    """The current 95 % half-widths and P(interval) against their targets, e.g. for a progress bar."""
+    law, t = decision.get("law"), decision.get("targets") or {}
+    if not law:
+        return "slope ±? θ̂ ±? P(x) ?"
+    return (f"slope ±{law['slope_half_width']:.3f}/{t.get('slope', float('nan')):g} "
+            f"θ̂ ±{law['theta_half_width']:.2f}/{t.get('theta', float('nan')):g}° "
+            f"P(x) {law['p_interval']:.2f}/{t.get('p_interval', float('nan')):g}")
+
+
+def decision_line(decision: dict[str, Any]) -> str:
+    """One line per design step: what was chosen, why, and the law with its 95 % intervals."""
+    head = f"batch {decision['batch']:>3}: "
+    if decision["stop"]:
+        head += f"done ({decision['reason']})"
+    else:
+        head += f"{decision['n_chosen']} trials ({decision['reason']}, chosen in {decision['choose_s']:.2f} s)"
+    law = decision.get("law")
+    if not law:
+        return head
+    lo, hi = law["slope_ci95"]
+    tlo, thi = law["theta_mid_ci95"]
+    x = law["x_interval_mm"]
+    xs = f"{x[0]:g}–{x[1]:g} mm" if x else "none"
+    return (f"{head}; after {law['n_trials']} judged: θ̂ = {law['slope_deg_per_mm']:+.3f} z {law['intercept_deg']:+.2f}"
+            f", slope [{lo:+.3f}, {hi:+.3f}], θ̂({law['z_mid_mm']:g}) {law['theta_mid_deg']:.2f} [{tlo:.2f}, {thi:.2f}]"
+            f", x {xs} (P {law['p_interval']:.2f}); {targets_text(decision)}")
+
+
+def candidates_for(grid: GridSpec) -> Candidates:
+    return Candidates.from_axes(grid.x.values(), grid.z.values(), grid.theta.values())
+
+
+def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_planned: int,
+           batch: int, seed: int) -> Decision:
+    """The next design step from the judged trials (rows x, z, θ, success) and the trials planned."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng([seed, _STREAM, batch])
+    if n_planned == 0:
+        picks = serpentine(space_filling(cand, settings.first_batch, rng), cand)
+        return Decision(batch, 0, picks, False, "space-filling first batch", None, {}, time.perf_counter() - t0)
+    judged = np.asarray(judged, float).reshape(-1, 4)
+    obs = Observations.from_trials(judged[:, 0], judged[:, 1], judged[:, 2], judged[:, 3])
+    particles = fit_posterior(cand.frame, obs, rng, settings.n_particles)
+    analysis = analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction)
+    s = analysis.summary
+    if met(s, settings.target_slope, settings.target_theta, settings.target_p_interval):
+        return Decision(batch, n_planned, [], True, "targets met", s, {}, time.perf_counter() - t0)
+    room = settings.max_trials - n_planned
+    if room <= 0:
+        return Decision(batch, n_planned, [], True, f"--max-trials {settings.max_trials} reached", s, {},
+                        time.perf_counter() - t0)
+    weights = target_weights(s, settings.target_slope, settings.target_theta, settings.target_p_interval)
+    scores = score(analysis, weights)
+    picks = serpentine(greedy_batch(scores, cand, min(settings.batch, room)), cand)
+    return Decision(batch, n_planned, picks, False, "expected information gain about the targets", s, weights,
+                    time.perf_counter() - t0)
+
+
+def plan_rows(decision: Decision, cand: Candidates, planned: list[PlannedTrial]) -> list[PlannedTrial]:
+    """The decision as plan rows: trial indices continue the plan, repeats count per configuration."""
+    seen: dict[int, int] = {}
+    for t in planned:
+        seen[t.config_index] = max(seen.get(t.config_index, -1), t.repeat)
+    rows = []
+    for offset, ci in enumerate(decision.configs):
+        rep = seen.get(ci, -1) + 1
+        seen[ci] = rep
+        x, z, th = (float(v) for v in cand.configs[ci])
+        rows.append(PlannedTrial(len(planned) + offset, ci, rep, x, z, th, decision.batch))
+    return rows
+
+
+@dataclass(frozen=True)
+class Batch:
+    """What a planner hands the runner: trials to append to the plan (none: the sweep is done)."""
+
+    number: int
+    trials: list[PlannedTrial]
+    decision: dict[str, Any]
+
+
+class JournalReader(Protocol):
+    """The part of a run store the planner reads."""
+
+    def plan(self) -> list[PlannedTrial]: ...
+    def judged_trials(self) -> list[tuple[float, float, float, int]]: ...
+    def batches(self) -> list[dict[str, Any]]: ...
+
+
+class AdaptivePlanner:
+    """Chooses each next batch of an adaptive sweep from what the journal holds."""
+
+    def __init__(self, grid: GridSpec, settings: AdaptiveSettings, seed: int,
+                 on_decision: Callable[[dict[str, Any]], None] | None = None) -> None:
+        self.grid = grid
+        self.settings = settings
+        self.seed = seed
+        self.cand = candidates_for(grid)
+        self.on_decision = on_decision or (lambda d: None)
+
+    @property
+    def budget(self) -> int:
+        return self.settings.max_trials
+
+    def next_batch(self, store: JournalReader) -> Batch | None:
+        done = store.batches()
+        planned = store.plan()
+        if done and done[-1].get("stop"):
+            return None
+        number = len(done)
+        judged = np.asarray(store.judged_trials(), float).reshape(-1, 4)
+        decision = decide(self.settings, self.cand, judged, len(planned), number, self.seed)
+        record = decision.to_json(self.cand, self.settings)
+        self.on_decision(record)
+        return Batch(number, plan_rows(decision, self.cand, planned), record)
+
+
+def summarise(grid: GridSpec, settings: AdaptiveSettings, judged: np.ndarray, seed: int = 0) -> Summary:
+    """The posterior's law and x interval for any set of judged trials (rows x, z, θ, success)."""
+    cand = candidates_for(grid)
+    judged = np.asarray(judged, float).reshape(-1, 4)
+    obs = Observations.from_trials(judged[:, 0], judged[:, 1], judged[:, 2], judged[:, 3])
+    particles = fit_posterior(cand.frame, obs, np.random.default_rng([seed, _STREAM, 1 << 20]), settings.n_particles)
+    return analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction).summary
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """An adaptive sweep run on an outcome model without a rig (plan --adaptive, benchmarks)."""
+
+    trials: np.ndarray           # (n, 5): x, z, θ, success, batch
+    decisions: list[Decision]
+
+    @property
+    def final(self) -> Summary | None:
+        return self.decisions[-1].summary
+
+
+def simulate(grid: GridSpec, settings: AdaptiveSettings, seed: int, model: Any) -> Simulation:
+    """Run the design on `model` (an outcome model with `decide(x, z, θ, rng)`), trial seeds as the
+    mock rig draws them ([seed, trial_index]), no faults."""
+    cand = candidates_for(grid)
+    rows: list[tuple[float, float, float, float, float]] = []
+    decisions = []
+    while True:
+        judged = np.array([r[:4] for r in rows], float).reshape(-1, 4)
+        d = decide(settings, cand, judged, len(rows), len(decisions), seed)
+        decisions.append(d)
+        if d.stop:
+            return Simulation(np.array(rows, float).reshape(-1, 5), decisions)
+        for ci in d.configs:
+            x, z, th = (float(v) for v in cand.configs[ci])
+            j = model.decide(x, z, th, np.random.default_rng([seed, len(rows)]))
+            rows.append((x, z, th, 1.0 if j.outcome == "success" else 0.0, float(d.batch)))

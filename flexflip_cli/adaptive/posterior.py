@@ -1,0 +1,320 @@
+"""A posterior over the robust band model, as weighted particles (Laplace + importance sampling).
+
+The model (issue 9's parametrisation):
+
+    P(success | x, z, θ) = γ + (peak(x) − γ) · exp(−½ ((θ − a (z − z_mid) − c) / w(x))²)
+
+with γ = ½ · expit(h) a chance-success floor in [0, ½), logit(peak) and log w polynomials of
+degree ≤ 2 in u = (x − x_mid) / x_half (x_mid, x_half: the grid's centre and half range), so
+peak < 1 leaves room for lapses. c is θ̂ at mid-z (deg), a the slope (deg/mm).
+
+Parameters β = [a, c, h, peak coefficients…, log-width coefficients…]. The prior is Gaussian and
+weak, scaled to the grid (the band's centre anywhere in, or a little beyond, the tested θ range;
+slopes up to a few times θ span / z span). The posterior is approximated by a Laplace fit at the
+maximum a-posteriori point whose covariance seeds a multivariate-t proposal; importance weights
+(exact posterior / proposal) correct it, so a skewed or bounded posterior is still sampled
+honestly. Everything is vectorised over particles × configurations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import optimize, special, stats
+
+_P_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Frame:
+    """The coordinates the parameters live in, fixed by the candidate grid (mm, deg)."""
+
+    x_mid_mm: float
+    x_half_mm: float
+    z_mid_mm: float
+    theta_lo_deg: float
+    theta_hi_deg: float
+    z_span_mm: float
+    degree: int
+
+    @classmethod
+    def from_axes(cls, xs: np.ndarray, zs: np.ndarray, thetas: np.ndarray) -> Frame:
+        xs, zs, thetas = (np.asarray(v, float) for v in (xs, zs, thetas))
+        return cls(
+            x_mid_mm=float(0.5 * (xs.min() + xs.max())),
+            x_half_mm=float(max(0.5 * np.ptp(xs), 1.0)),
+            z_mid_mm=float(0.5 * (zs.min() + zs.max())),
+            theta_lo_deg=float(thetas.min()),
+            theta_hi_deg=float(thetas.max()),
+            z_span_mm=float(max(np.ptp(zs), 1e-9)),
+            degree=int(min(2, np.unique(xs).size - 1)),
+        )
+
+    @property
+    def n_params(self) -> int:
+        return 3 + 2 * (self.degree + 1)
+
+    def powers(self, x_mm: np.ndarray) -> np.ndarray:
+        """(n, degree+1) powers of u = (x − x_mid)/x_half."""
+        u = (np.asarray(x_mm, float) - self.x_mid_mm) / self.x_half_mm
+        return u[:, None] ** np.arange(self.degree + 1)[None, :]
+
+    def prior(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and standard deviation of the independent Gaussian prior on β."""
+        span = max(self.theta_hi_deg - self.theta_lo_deg, 1.0)
+        d = self.degree + 1
+        mean = np.zeros(self.n_params)
+        sd = np.zeros(self.n_params)
+        mean[0], sd[0] = 0.0, max(2.0 * span / self.z_span_mm, 0.5)
+        mean[1], sd[1] = 0.5 * (self.theta_lo_deg + self.theta_hi_deg), span
+        mean[2], sd[2] = special.logit(0.08), 1.5          # floor γ ≈ 0.02 a priori, up to ~0.3
+        mean[3], sd[3] = 1.5, 1.5                          # peak ≈ 0.8, anywhere in (0.05, 0.99)
+        sd[4:3 + d] = 1.5
+        mean[3 + d], sd[3 + d] = math.log(max(span / 6.0, 0.25)), 0.8
+        sd[4 + d:] = 0.8
+        return mean, sd
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Counted trials aggregated per configuration (mm, deg, counts)."""
+
+    x_mm: np.ndarray
+    z_mm: np.ndarray
+    theta_deg: np.ndarray
+    n: np.ndarray
+    k: np.ndarray
+
+    @classmethod
+    def from_trials(cls, x_mm, z_mm, theta_deg, success) -> Observations:
+        """Aggregate one row per trial (success 1/0) into per-configuration counts."""
+        cfg = np.column_stack([np.asarray(v, float) for v in (x_mm, z_mm, theta_deg)]).reshape(-1, 3)
+        s = np.asarray(success, float).reshape(-1)
+        if cfg.shape[0] == 0:
+            empty = np.zeros(0)
+            return cls(empty, empty, empty, empty, empty)
+        uniq, inverse = np.unique(cfg, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        n = np.bincount(inverse, minlength=len(uniq)).astype(float)
+        k = np.bincount(inverse, weights=s, minlength=len(uniq))
+        return cls(uniq[:, 0], uniq[:, 1], uniq[:, 2], n, k)
+
+    @property
+    def n_trials(self) -> int:
+        return int(self.n.sum())
+
+
+def probability(beta: np.ndarray, frame: Frame, powers: np.ndarray, zc: np.ndarray, theta: np.ndarray,
+                dtype: type = np.float64) -> np.ndarray:
+    """P(success) for parameter rows β (m, p) at configurations (n,): an (m, n) array of dtype."""
+    beta = np.atleast_2d(beta).astype(dtype, copy=False)
+    zc, theta = np.asarray(zc, dtype), np.asarray(theta, dtype)
+    d = frame.degree + 1
+    # peak(x) and w(x) only vary with x, of which a grid has a handful: evaluate them once per x
+    # and fill the output x by x (configurations of one x are usually contiguous: grid order).
+    ux, inverse = np.unique(powers[:, min(1, d - 1)], return_inverse=True)
+    inverse = inverse.reshape(-1)
+    first = np.zeros(ux.size, dtype=int)
+    first[inverse[::-1]] = np.arange(inverse.size)[::-1]
+    pw = powers[first].astype(dtype)
+    floor = 0.5 * special.expit(beta[:, 2:3])
+    amp = special.expit(beta[:, 3:3 + d] @ pw.T) - floor
+    inv_w = np.exp(-(beta[:, 3 + d:] @ pw.T))
+    out = np.empty((beta.shape[0], zc.size), dtype=dtype)
+    contiguous = bool(np.all(np.diff(inverse) >= 0))
+    for j in range(ux.size):
+        cols = slice(int(np.searchsorted(inverse, j)), int(np.searchsorted(inverse, j, side="right"))) \
+            if contiguous else np.flatnonzero(inverse == j)
+        r = np.multiply(beta[:, 0:1], -zc[None, cols])
+        r += theta[None, cols]
+        r -= beta[:, 1:2]
+        r *= inv_w[:, j:j + 1]
+        np.square(r, out=r)
+        r *= -0.5
+        np.exp(r, out=r)
+        r *= amp[:, j:j + 1]
+        r += floor
+        out[:, cols] = r
+    return out
+
+
+class _Objective:
+    """Negative log posterior of β and its gradient, on aggregated counts."""
+
+    def __init__(self, frame: Frame, obs: Observations) -> None:
+        self.frame = frame
+        self.powers = frame.powers(obs.x_mm)
+        self.zc = obs.z_mm - frame.z_mid_mm
+        self.theta = obs.theta_deg
+        self.n, self.k = obs.n, obs.k
+        self.prior_mean, self.prior_sd = frame.prior()
+
+    def parts(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """P per configuration and ∂P/∂β (n_configs × n_params)."""
+        d = self.frame.degree + 1
+        a, c, h = beta[0], beta[1], beta[2]
+        g = special.expit(self.powers @ beta[3:3 + d])
+        inv_w2 = np.exp(-2.0 * (self.powers @ beta[3 + d:]))
+        s = special.expit(h)
+        floor = 0.5 * s
+        r = self.theta - a * self.zc - c
+        q = r * r * inv_w2
+        e = np.exp(-0.5 * q)
+        p = floor + (g - floor) * e
+        amp = (g - floor) * e
+        jac = np.empty((p.size, 3 + 2 * d))
+        np.multiply(amp * r, inv_w2, out=jac[:, 1])
+        np.multiply(jac[:, 1], self.zc, out=jac[:, 0])
+        np.multiply(1.0 - e, 0.5 * s * (1.0 - s), out=jac[:, 2])
+        np.multiply((e * g * (1.0 - g))[:, None], self.powers, out=jac[:, 3:3 + d])
+        np.multiply((amp * q)[:, None], self.powers, out=jac[:, 3 + d:])
+        return p, jac
+
+    def __call__(self, beta: np.ndarray) -> tuple[float, np.ndarray]:
+        z = (beta - self.prior_mean) / self.prior_sd
+        value = 0.5 * float(z @ z)
+        grad = z / self.prior_sd
+        if self.n.size:
+            p, jac = self.parts(beta)
+            p = np.clip(p, _P_EPS, 1.0 - _P_EPS)
+            value -= float(np.sum(self.k * np.log(p) + (self.n - self.k) * np.log1p(-p)))
+            grad = grad + jac.T @ (-(self.k / p - (self.n - self.k) / (1.0 - p)))
+        return value, grad
+
+    def precision(self, beta: np.ndarray) -> np.ndarray:
+        """Expected (Fisher) information of the likelihood plus the prior's precision."""
+        out = np.diag(1.0 / self.prior_sd ** 2)
+        if self.n.size:
+            p, jac = self.parts(beta)
+            p = np.clip(p, 1e-6, 1.0 - 1e-6)
+            out = out + jac.T @ (jac * (self.n / (p * (1.0 - p)))[:, None])
+        return out
+
+    def log_posterior(self, betas: np.ndarray) -> np.ndarray:
+        """Unnormalised log posterior of many β rows at once (m,)."""
+        z = (betas - self.prior_mean) / self.prior_sd
+        out = -0.5 * np.sum(z * z, axis=1)
+        if self.n.size:
+            # Single precision: the weights need log-likelihood differences to ~1e-3 nats, not 1e-12.
+            p = probability(betas, self.frame, self.powers, self.zc, self.theta, np.float32)
+            np.clip(p, 1e-7, 1.0 - 1e-7, out=p)
+            k, f = self.k.astype(np.float32), (self.n - self.k).astype(np.float32)
+            out = out + (np.log(p) @ k).astype(float) + (np.log1p(-p) @ f).astype(float)
+        return out
+
+
+def _starts(obj: _Objective) -> list[np.ndarray]:
+    """The prior mean, and lines through the successes (weighted least squares of θ on z)."""
+    starts = [obj.prior_mean.copy()]
+    if obj.n.size and obj.k.sum() > 0 and np.ptp(obj.zc[obj.k > 0]) > 0:
+        w = obj.k / obj.n
+        a, c = np.polynomial.polynomial.polyfit(obj.zc, obj.theta, 1, w=np.sqrt(w * obj.n))[::-1]
+        resid = obj.theta - a * obj.zc - c
+        sd = math.sqrt(max(float(np.average(resid ** 2, weights=w * obj.n)), 0.25))
+        for width in (sd, 0.5 * sd):
+            beta = obj.prior_mean.copy()
+            beta[0], beta[1] = a, c
+            beta[3] = special.logit(min(max(float(w.max()), 0.1), 0.95))
+            beta[3 + obj.frame.degree + 1] = math.log(width)
+            starts.append(beta)
+    return starts
+
+
+@dataclass(frozen=True)
+class Particles:
+    """Weighted draws of β (m, p) from the posterior; weights sum to 1."""
+
+    frame: Frame
+    beta: np.ndarray
+    weight: np.ndarray
+    map_beta: np.ndarray
+    ess: float
+
+    def trimmed(self, mass: float = 0.999) -> Particles:
+        """The heaviest particles that carry `mass` of the weight, renormalised: the rest change
+        no expectation by more than 1 − mass, and the design's arrays shrink with them."""
+        order = np.argsort(-self.weight, kind="stable")
+        keep = order[: int(np.searchsorted(np.cumsum(self.weight[order]), mass)) + 1]
+        keep = np.sort(keep)
+        w = self.weight[keep]
+        return Particles(self.frame, self.beta[keep], w / w.sum(), self.map_beta, self.ess)
+
+    def probability(self, x_mm: np.ndarray, z_mm: np.ndarray, theta_deg: np.ndarray,
+                    dtype: type = np.float32) -> np.ndarray:
+        """(m, n) success probabilities of every particle at configurations (mm, deg).
+
+        Single precision by default: the design needs many of them fast, not 15 digits.
+        """
+        return probability(self.beta, self.frame, self.frame.powers(x_mm),
+                           np.asarray(z_mm, float) - self.frame.z_mid_mm, np.asarray(theta_deg, float), dtype)
+
+
+def _local_optima(obj: _Objective, rng: np.random.Generator, n_random: int) -> list[optimize.OptimizeResult]:
+    """Minima of the negative log posterior from fixed and seeded random starts, best first.
+
+    The band's x-shape (peak and width polynomials) can fit nearly as well in two ways that pull
+    the centre line apart; a single Laplace fit would then report one of them with false
+    confidence, so every distinct optimum joins the proposal.
+    """
+    starts = _starts(obj)
+    base = starts[-1] if len(starts) > 1 else obj.prior_mean
+    d = obj.frame.degree + 1
+    for _ in range(n_random):
+        beta = base.copy()
+        beta[3:] = obj.prior_mean[3:] + 0.7 * obj.prior_sd[3:] * rng.standard_normal(2 * d)
+        beta[0] += 0.1 * obj.prior_sd[0] * rng.standard_normal()
+        starts.append(beta)
+    results = [optimize.minimize(obj, st, jac=True, method="BFGS", options={"gtol": 1e-5, "maxiter": 500})
+               for st in starts]
+    return sorted(results, key=lambda r: r.fun)
+
+
+def fit_posterior(frame: Frame, obs: Observations, rng: np.random.Generator, n_particles: int = 2000,
+                  n_random_starts: int = 2) -> Particles:
+    """The posterior as importance-weighted draws from a mixture of t proposals, one around the
+    Laplace fit of each distinct local optimum within 10 nats of the best."""
+    obj = _Objective(frame, obs)
+    optima = _local_optima(obj, rng, n_random_starts)
+    modes: list[tuple[np.ndarray, np.ndarray, float]] = []
+    for res in optima:
+        if res.fun > optima[0].fun + 10.0:
+            break
+        cov = np.linalg.inv(obj.precision(res.x))
+        cov = 0.5 * (cov + cov.T)
+        prec0 = np.linalg.inv(modes[0][1]) if modes else None
+        if prec0 is not None and any(float((res.x - m) @ prec0 @ (res.x - m)) < 1.0 for m, _, _ in modes):
+            continue
+        modes.append((res.x, cov, float(res.fun)))
+    logit_share = np.array([-f + 0.5 * np.linalg.slogdet(c)[1] for _, c, f in modes])
+    share = np.exp(logit_share - logit_share.max())
+    share = np.maximum(share / share.sum(), 0.1)
+    share /= share.sum()
+    chosen = None
+    # A wider proposal when the posterior is far from Gaussian (few trials, a bound nearby).
+    for inflate in (1.5, 3.0):
+        comps = [stats.multivariate_t(loc=m, shape=c * inflate ** 2, df=5, allow_singular=True) for m, c, _ in modes]
+        counts = rng.multinomial(n_particles, share)
+        draws = np.concatenate([comp.rvs(size=max(n, 1), random_state=rng).reshape(-1, obj.prior_mean.size)[:n]
+                                for comp, n in zip(comps, counts)])
+        log_q = special.logsumexp(np.stack([np.log(s) + comp.logpdf(draws) for s, comp in zip(share, comps)]), axis=0)
+        logw = obj.log_posterior(draws) - log_q
+        logw -= logw.max()
+        w = np.exp(logw)
+        w /= w.sum()
+        ess = float(1.0 / np.sum(w * w))
+        if chosen is None or ess > chosen[2]:
+            chosen = (draws, w, ess)
+        if ess >= 0.1 * n_particles:
+            break
+    draws, w, ess = chosen
+    return Particles(frame, draws, w, modes[0][0], ess)
+
+
+def weighted_quantile(values: np.ndarray, weight: np.ndarray, q: np.ndarray | float) -> np.ndarray:
+    """Quantiles of a weighted sample (the weights need not be normalised)."""
+    order = np.argsort(values)
+    v, w = values[order], weight[order]
+    cdf = (np.cumsum(w) - 0.5 * w) / w.sum()
+    return np.interp(q, cdf, v)

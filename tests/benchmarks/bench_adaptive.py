@@ -1,0 +1,228 @@
+"""Adaptive design against a random design of the same budget and against the full grid.
+
+Scenarios: the mock surrogate (truth: its own centre line), the paper rig's mechanics dry run
+(truth: the band fit of its full grid, pooled over four seeds), and a planted band whose slope,
+intercept and best x differ from the paper's (truth: its own centre line). Every design is
+scored with the same posterior (flexflip_cli.adaptive) so that only the choice of trials
+differs; the full grid is also fitted with `band_fit`.
+
+Run: python tests/benchmarks/bench_adaptive.py [--seeds 20] [--scenario NAME ...]
+ or: pytest tests/benchmarks/bench_adaptive.py -s   (20 seeds; FLEXFLIP_BENCH_SEEDS overrides)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from flexflip_cli.adaptive.planner import AdaptiveSettings, simulate, summarise
+from flexflip_cli.analysis.band import band_fit
+from flexflip_cli.backends.base import Judgement
+from flexflip_cli.grid import GridSpec
+
+ROOT = Path(__file__).resolve().parents[2]
+GOAL_TRIALS, GOAL_SLOPE, GOAL_THETA = 1100, 0.05, 0.5
+
+
+class PlantedBand:
+    """A band unlike the paper's: θ = −0.6 z + 81.3 (6.0° at z = 125.5), best x 70 mm."""
+
+    slope, intercept = -0.6, 81.3
+
+    def probability(self, x, z, theta):
+        x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
+        peak = 0.04 + 0.9 * np.exp(-(((x - 70.0) / 22.0) ** 2))
+        width = 1.3 * np.exp(-(((x - 70.0) / 45.0) ** 2))
+        d = theta - (self.slope * z + self.intercept)
+        return 0.04 + (peak - 0.04) * np.exp(-0.5 * (d / width) ** 2)
+
+    def decide(self, x_mm, z_mm, theta_deg, rng):
+        ok = rng.random() < float(self.probability(x_mm, z_mm, theta_deg))
+        return Judgement("success" if ok else "failure", None if ok else "no_contact", {})
+
+
+def threshold_rule(p_per_x: np.ndarray, xs: np.ndarray, fraction: float = 0.7) -> tuple[float, float]:
+    counts = p_per_x
+    best = int(np.argmax(counts))
+    lo = hi = best
+    while lo > 0 and counts[lo - 1] >= fraction * counts[best]:
+        lo -= 1
+    while hi < len(xs) - 1 and counts[hi + 1] >= fraction * counts[best]:
+        hi += 1
+    return float(xs[lo]), float(xs[hi])
+
+
+def run_grid(model: Any, grid: GridSpec, seed: int) -> np.ndarray:
+    """The full grid, every trial seeded [seed, trial_index] as the mock rig does: rows x, z, θ, success."""
+    configs = np.repeat(grid.configs(), grid.repeats, axis=0)
+    out = np.empty((len(configs), 4))
+    for i, (x, z, t) in enumerate(configs):
+        j = model.decide(float(x), float(z), float(t), np.random.default_rng([seed, i]))
+        out[i] = (x, z, t, 1.0 if j.outcome == "success" else 0.0)
+    return out
+
+
+def run_random(model: Any, grid: GridSpec, seed: int, n: int) -> np.ndarray:
+    """n configurations drawn uniformly from the grid (a random design of the same budget)."""
+    rng = np.random.default_rng([seed, 777])
+    configs = grid.configs()[rng.integers(0, grid.n_configs, n)]
+    out = np.empty((n, 4))
+    for i, (x, z, t) in enumerate(configs):
+        j = model.decide(float(x), float(z), float(t), np.random.default_rng([seed, 10_000_000 + i]))
+        out[i] = (x, z, t, 1.0 if j.outcome == "success" else 0.0)
+    return out
+
+
+@dataclass(frozen=True)
+class Truth:
+    slope: float
+    theta_mid: float
+    x_interval: tuple[float, float]
+    source: str
+
+
+def truth_from_model(model: Any, grid: GridSpec, slope: float, intercept: float) -> Truth:
+    z_mid = 0.5 * (grid.z.start + grid.z.values()[-1])
+    c = grid.configs()
+    p = model.success_probability(*c.T) if hasattr(model, "success_probability") else model.probability(*c.T)
+    per_x = (p >= 0.6).reshape(len(grid.x.values()), -1).sum(axis=1)
+    return Truth(slope, slope * z_mid + intercept, threshold_rule(per_x, grid.x.values()), "model centre line")
+
+
+def frame_of(rows: np.ndarray) -> pd.DataFrame:
+    """Judged trials (x, z, θ, success) as the analysis commands read them."""
+    df = pd.DataFrame(rows[:, :4], columns=["x_mm", "z_mm", "theta_deg", "success"])
+    df["outcome"] = np.where(df["success"] == 1, "success", "failure")
+    return df
+
+
+def truth_from_band_fit(model: Any, grid: GridSpec) -> Truth:
+    z_mid = 0.5 * (grid.z.start + grid.z.values()[-1])
+    rows = np.concatenate([run_grid(model, grid, 1000 + k) for k in range(4)])
+    law = band_fit(frame_of(rows), n_draws=0).law
+    return Truth(law.slope_deg_per_mm, law.slope_deg_per_mm * z_mid + law.intercept_deg,
+                 tuple(law.x_interval_mm), "band fit of 4 pooled full grids")
+
+
+def scenarios() -> dict[str, tuple[Any, GridSpec, Truth]]:
+    from flexflip_cli.runner import outcome_model
+    from flexflip_cli.sweeps import prepare_profile
+
+    grid = GridSpec.paper()
+    surrogate = outcome_model(prepare_profile(None, True))
+    mechanics = outcome_model(prepare_profile(ROOT / "hardware_profiles" / "paper_ur10.toml", True, "mechanics"))
+    planted = PlantedBand()
+    return {
+        "surrogate": (surrogate, grid, truth_from_model(surrogate, grid, surrogate.slope_deg_per_mm, surrogate.intercept_deg)),
+        "mechanics": (mechanics, grid, None),  # truth computed lazily (four full grids)
+        "planted": (planted, grid, truth_from_model(planted, grid, planted.slope, planted.intercept)),
+    }
+
+
+def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: list[int],
+          settings: AdaptiveSettings) -> tuple[list[dict[str, Any]], Truth]:
+    truth = truth or truth_from_band_fit(model, grid)
+    rows = []
+    for seed in seeds:
+        t0 = time.perf_counter()
+        sim = simulate(grid, settings, seed, model)
+        wall = time.perf_counter() - t0
+        n = len(sim.trials)
+        full = run_grid(model, grid, seed)
+        designs = {"adaptive": sim.final, "random": summarise(grid, settings, run_random(model, grid, seed, n), seed),
+                   "full grid": summarise(grid, settings, full, seed)}
+        full_interval = designs["full grid"].x_interval_mm
+        settled = next((d.n_trials_before for d in sim.decisions[1:]
+                        if d.summary.slope_half_width <= settings.target_slope
+                        and d.summary.theta_half_width <= settings.target_theta), np.nan)
+        # Baseline for the time to choose a batch, measured now: one band_fit of the same trials.
+        t_fit = time.perf_counter()
+        band_fit(frame_of(sim.trials), n_draws=0)
+        t_fit = time.perf_counter() - t_fit
+        choose = [d.choose_s for d in sim.decisions]
+        for design, s in designs.items():
+            rows.append({
+                "scenario": name, "seed": seed, "design": design,
+                "trials": n if design != "full grid" else len(full),
+                "slope_err": abs(s.slope - truth.slope), "theta_err": abs(s.theta_mid - truth.theta_mid),
+                "slope_hw": s.slope_half_width, "theta_hw": s.theta_half_width,
+                "x_vs_full": s.x_interval_mm == full_interval,
+                "x_vs_truth": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.x_interval),
+                "p_interval": s.p_interval,
+                "law_settled_at": settled if design == "adaptive" else np.nan,
+                "median_choose_s": float(np.median(choose)) if design == "adaptive" else np.nan,
+                "max_choose_s": max(choose) if design == "adaptive" else np.nan,
+                "band_fit_s": t_fit if design == "adaptive" else np.nan,
+                "reason": sim.decisions[-1].reason if design == "adaptive" else "",
+            })
+        print(f"  {name} seed {seed}: {n} trials ({sim.decisions[-1].reason}), slope {sim.final.slope:+.3f} "
+              f"θ̂ {sim.final.theta_mid:.2f} x {sim.final.x_interval_mm} [{wall:.0f} s]", file=sys.stderr, flush=True)
+    return rows, truth
+
+
+def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
+    df = pd.DataFrame(rows)
+    lines = [f"{'scenario':<10} {'design':<9} {'trials med':>10} {'p90':>6} {'|Δslope| med':>12} {'≤0.05':>6} "
+             f"{'|Δθ̂| med':>9} {'≤0.5°':>6} {'both':>6} {'x=full':>7} {'x=truth':>7} {'P(x) med':>8} "
+             f"{'law settled med':>15}"]
+    for (scen, design), g in df.groupby(["scenario", "design"], sort=False):
+        both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
+        settled = f"{g.law_settled_at.median():>15.0f}" if design == "adaptive" else f"{'':>15}"
+        lines.append(
+            f"{scen:<10} {design:<9} {g.trials.median():>10.0f} {np.percentile(g.trials, 90):>6.0f} "
+            f"{g.slope_err.median():>12.4f} {(g.slope_err <= GOAL_SLOPE).mean():>6.0%} {g.theta_err.median():>9.3f} "
+            f"{(g.theta_err <= GOAL_THETA).mean():>6.0%} {both:>6.0%} {g.x_vs_full.mean():>7.0%} {g.x_vs_truth.mean():>7.0%} "
+            f"{g.p_interval.median():>8.2f} {settled}")
+    ad_all = df[df.design == "adaptive"]
+    lines.append("")
+    lines.append(f"choosing one batch: median {ad_all.median_choose_s.median():.2f} s, slowest {ad_all.max_choose_s.max():.2f} s"
+                 f" (goal ≤ 2 s); baseline measured in the same run: one band_fit of a final adaptive run's trials,"
+                 f" median {ad_all.band_fit_s.median():.2f} s (ratio {ad_all.median_choose_s.median() / ad_all.band_fit_s.median():.1f}×)")
+    lines.append("")
+    for scen, t in truths.items():
+        lines.append(f"truth {scen}: slope {t.slope:+.4f} deg/mm, θ̂(mid-z) {t.theta_mid:.3f}°, x {t.x_interval} ({t.source})")
+    ad = df[df.design == "adaptive"]
+    for scen, g in ad.groupby("scenario", sort=False):
+        both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
+        ok = g.trials.median() <= GOAL_TRIALS and both >= 0.9 and g.x_vs_full.mean() >= 0.9
+        lines.append(f"goal {scen}: median {g.trials.median():.0f} ≤ {GOAL_TRIALS}, both errors within goal in "
+                     f"{both:.0%} ≥ 90 %, x interval = full grid's in {g.x_vs_full.mean():.0%}: {'met' if ok else 'NOT met'}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> str:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--scenario", action="append", choices=["surrogate", "mechanics", "planted"])
+    ap.add_argument("--csv", type=Path, help="Also write the per-seed rows here.")
+    args = ap.parse_args(argv)
+    settings = AdaptiveSettings()
+    rows, truths = [], {}
+    for name, (model, grid, truth) in scenarios().items():
+        if args.scenario and name not in args.scenario:
+            continue
+        r, truths[name] = bench(name, model, grid, truth, list(range(args.seeds)), settings)
+        rows += r
+    if args.csv:
+        pd.DataFrame(rows).to_csv(args.csv, index=False)
+    out = table(rows, truths)
+    print(out)
+    return out
+
+
+@pytest.mark.benchmark
+def test_adaptive_against_random_and_full_grid():
+    main(["--seeds", os.environ.get("FLEXFLIP_BENCH_SEEDS", "20")])
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,206 @@
+"""Adaptive sweeps: planted truths on the mock rig, the journal's batches, resume, bad input.
+
+The planted band below is written here, independently of flexflip_cli.adaptive: its own
+functional form (a logistic fall-off of the peak in x, a width with a bump at the best x), its
+own slope, intercept and best x (none of them the paper's), and its own x interval computed by
+the threshold rule on the grid.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+
+import numpy as np
+import pytest
+from helpers import flexflip, tree
+
+from flexflip_cli import sweeps
+from flexflip_cli.adaptive.planner import AdaptiveSettings
+from flexflip_cli.backends.base import Judgement
+from flexflip_cli.backends.mock import MockJudge
+from flexflip_cli.grid import AxisRange, GridSpec
+from flexflip_cli.runner import build_mock_rig
+from flexflip_cli.store import read_batches, read_trials
+
+GRID = GridSpec(AxisRange(40, 80, 10), AxisRange(110, 126, 1), AxisRange(0, 14, 1), 5)
+SLOPE, INTERCEPT, FLOOR = -0.7, 89.6, 0.05
+
+
+class PlantedBand:
+    """P(success) of a planted band: floor 0.05, peak ≤ 0.92 falling off above x = 73 mm."""
+
+    def probability(self, x, z, theta):
+        x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
+        peak = FLOOR + 0.87 / (1.0 + np.exp((x - 73.0) / 5.0))
+        width = 1.7 * np.exp(-(((x - 50.0) / 40.0) ** 2))
+        d = theta - (SLOPE * z + INTERCEPT)
+        return FLOOR + (peak - FLOOR) * np.exp(-0.5 * (d / width) ** 2)
+
+    def decide(self, x_mm, z_mm, theta_deg, rng):
+        if rng.random() < float(self.probability(x_mm, z_mm, theta_deg)):
+            return Judgement("success", None, {})
+        return Judgement("failure", "no_contact", {})
+
+
+def planted_interval(model, grid, threshold=0.6, fraction=0.7):
+    """The threshold rule on the planted probabilities of every grid cell, by plain loops."""
+    xs, zs, ts = grid.x.values(), grid.z.values(), grid.theta.values()
+    counts = [sum(model.probability(x, z, t) >= threshold for z in zs for t in ts) for x in xs]
+    best = int(np.argmax(counts))
+    lo = hi = best
+    while lo > 0 and counts[lo - 1] >= fraction * counts[best]:
+        lo -= 1
+    while hi < len(xs) - 1 and counts[hi + 1] >= fraction * counts[best]:
+        hi += 1
+    return [float(xs[lo]), float(xs[hi])]
+
+
+def run_planted(path, settings, seed=3, model=None, fault_rates=None):
+    prof = sweeps.prepare_profile(None, dry_run=True)
+    store = sweeps.create_adaptive_run(path, prof, GRID, settings, seed)
+    rig = build_mock_rig(prof, seed, fault_rates=fault_rates)
+    rig.judge = MockJudge(model or PlantedBand(), rig.clock, seed=seed, judge_s=1.0)
+    decisions = []
+    result = sweeps.run_stored(store, prof, rig=rig, planner=sweeps.planner_for(store, decisions.append))
+    return result, decisions
+
+
+@pytest.mark.slow
+def test_adaptive_sweep_finds_a_planted_band(tmp_path):
+    settings = AdaptiveSettings(max_trials=1500, batch=40)
+    result, decisions = run_planted(tmp_path / "run", settings)
+    assert result.status == "finished"
+    final = decisions[-1]
+    assert final["stop"] and final["reason"] == "targets met", final["reason"]
+    law = final["law"]
+    z_mid = 0.5 * (110 + 126)
+    assert abs(law["slope_deg_per_mm"] - SLOPE) <= 0.05
+    assert abs(law["theta_mid_deg"] - (SLOPE * z_mid + INTERCEPT)) <= 0.5
+    lo, hi = law["slope_ci95"]
+    assert lo <= SLOPE <= hi
+    assert law["x_interval_mm"] == planted_interval(PlantedBand(), GRID) == [40.0, 60.0]
+    assert law["slope_half_width"] <= 0.05 and law["theta_half_width"] <= 0.5 and law["p_interval"] >= 0.9
+    # Far fewer trials than the grid, all of them on grid configurations, numbered by batch.
+    df = read_trials(tmp_path / "run")
+    assert len(df) == result.done < GRID.n_configs
+    configs = {tuple(c) for c in GRID.configs()}
+    assert all(tuple(r) in configs for r in df[["x_mm", "z_mm", "theta_deg"]].to_numpy())
+    batches = read_batches(tmp_path / "run")
+    assert [b["batch"] for b in batches] == list(range(len(batches)))
+    sizes = df.groupby("batch").size()
+    assert sizes.iloc[0] == settings.first_batch and (sizes.iloc[1:] <= settings.batch).all()
+    assert list(sizes) == [b["n_chosen"] for b in batches[:-1]]
+    # The design aims at the band's edges: trials concentrate near the planted centre line.
+    d = np.abs(df["theta_deg"] - (SLOPE * df["z_mm"] + INTERCEPT))
+    assert np.median(d[df["batch"] > 0]) < np.median(np.abs(GRID.configs()[:, 2] - (SLOPE * GRID.configs()[:, 1] + INTERCEPT)))
+
+
+@pytest.mark.slow
+def test_the_budget_stops_the_design_and_faults_never_count(tmp_path):
+    settings = AdaptiveSettings(max_trials=200, batch=30, target_slope=0.001)
+    clean, d_clean = run_planted(tmp_path / "clean", settings)
+    faulty, d_faulty = run_planted(tmp_path / "faulty", settings, fault_rates={"rtde_drop": 0.01, "serial_timeout": 0.01})
+    assert clean.status == faulty.status == "finished"
+    assert d_clean[-1]["reason"] == "--max-trials 200 reached" and clean.done == 200
+    a, b = read_trials(tmp_path / "clean"), read_trials(tmp_path / "faulty")
+    attempts = sqlite3.connect(tmp_path / "faulty" / "trials.sqlite").execute(
+        "SELECT COUNT(*) FROM attempts WHERE outcome = 'fault'").fetchone()[0]
+    assert attempts > 0
+    # Retried faults change nothing: the same trials, the same outcomes, the same decisions.
+    cols = ["trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "outcome", "batch"]
+    assert (b["outcome"] != "fault").all()
+    assert a[cols].equals(b[cols])
+    strip = lambda ds: [{k: v for k, v in d.items() if k != "choose_s"} for d in ds]  # noqa: E731
+    assert strip(d_clean) == strip(d_faulty)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--target-slope", "0"], "--target-slope must be > 0"),
+        (["--target-slope", "-0.1"], "--target-slope must be > 0"),
+        (["--target-theta", "0"], "--target-theta must be > 0"),
+        (["--target-theta", "nan"], "--target-theta must be > 0"),
+        (["--max-trials", "50", "--batch", "40"], "smaller than the first batch (80 trials)"),
+        (["--batch", "0"], "--batch must be >= 1"),
+        (["--order", "serpentine"], "drop --order"),
+        (["--order", "random"], "drop --order"),
+        (["--z", "120"], "at least two z values"),
+        (["--theta", "5:5:1"], "at least two theta values"),
+    ],
+)
+@pytest.mark.parametrize("command", ["sweep", "plan"])
+def test_adaptive_bad_input_is_one_line_exit_2_nothing_written(tmp_path, command, args, message):
+    argv = [command, "--adaptive", *args] + (["--out", str(tmp_path / "run")] if command == "sweep" else [])
+    before = tree(tmp_path)
+    r = flexflip(*argv, cwd=tmp_path)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    err = [line for line in r.stderr.splitlines() if line.startswith("flexflip: error")]
+    assert len(err) == 1 and message in err[0], r.stderr
+    assert "Traceback" not in r.stderr and r.stdout == ""
+    assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("args", [["--target-slope", "0.1"], ["--max-trials", "300"], ["--batch", "10"]])
+def test_adaptive_options_need_adaptive(tmp_path, args):
+    r = flexflip("sweep", *args, "--out", tmp_path / "run")
+    assert r.returncode == 2 and "needs --adaptive" in r.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_resume_of_an_adaptive_run_refuses_new_adaptive_options(tmp_path):
+    run = tmp_path / "run"
+    r = flexflip("sweep", "--adaptive", "--x", "50:70:10", "--z", "120:130:1", "--theta", "0:12:2",
+                 "--batch", "10", "--max-trials", "20", "--out", run, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    manifest = json.loads((run / "manifest.json").read_text())
+    assert manifest["order"] == "adaptive" and manifest["adaptive"]["max_trials"] == 20
+    before = (run / "trials.sqlite").read_bytes()
+    r = flexflip("sweep", "--resume", run, "--max-trials", "40")
+    assert r.returncode == 2 and "--resume takes" in r.stderr
+    assert (run / "trials.sqlite").read_bytes() == before
+
+
+@pytest.mark.slow
+def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
+    """The README's benchmark command (here with one seed of one scenario) prints the table."""
+    import subprocess
+    import sys
+
+    from helpers import ROOT
+
+    r = subprocess.run([sys.executable, str(ROOT / "tests" / "benchmarks" / "bench_adaptive.py"), "--seeds", "1",
+                        "--scenario", "planted", "--csv", str(tmp_path / "rows.csv")],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=900)
+    assert r.returncode == 0, r.stderr
+    rows = {line.split()[1] if not line.startswith("planted    full") else "full": line.split()
+            for line in r.stdout.splitlines() if line.startswith("planted ")}
+    assert set(rows) == {"adaptive", "random", "full"}
+    assert int(rows["full"][3]) == 9100 and int(rows["adaptive"][2]) == int(rows["random"][2]) < 9100
+    assert "truth planted: slope -0.6000" in r.stdout and "goal planted:" in r.stdout
+    import pandas as pd
+
+    df = pd.read_csv(tmp_path / "rows.csv")
+    assert set(df["design"]) == {"adaptive", "random", "full grid"} and (df["seed"] == 0).all()
+
+
+@pytest.mark.slow
+def test_plan_adaptive_predicts_the_mock_sweep_it_simulates(tmp_path):
+    """plan --adaptive simulates the design on the profile's outcome model: on the mock rig (no
+    faults) the real sweep with the same seed takes exactly the trials and rig time it predicts."""
+    grid = ["--x", "40:80:10", "--z", "116:135:1", "--theta", "0:12:1", "--repeats", "5"]
+    opts = ["--adaptive", "--batch", "20", "--max-trials", "400", "--seed", "2"]
+    r = flexflip("plan", *grid, *opts, "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    plan = json.loads(r.stdout)
+    est = plan["adaptive"]
+    assert est["outcome_model"] == "surrogate" and 0 < est["n_trials"] <= 400
+    assert est["estimated_rig_time_s"] < plan["estimated_rig_time_s"]
+    r = flexflip("sweep", *grid, *opts, "--out", tmp_path / "run", "--no-progress", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    df = read_trials(tmp_path / "run")
+    assert len(df) == est["n_trials"]
+    assert df["duration_s"].sum() == pytest.approx(est["estimated_rig_time_s"], rel=0.02)
+    final = read_batches(tmp_path / "run")[-1]
+    assert final["reason"] == est["reason"] and final["law"] == est["law"]

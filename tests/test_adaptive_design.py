@@ -1,0 +1,108 @@
+"""The adaptive design's parts against independent references: the x-interval rule by loops,
+mutual information by its definition, the posterior on data drawn from a planted band."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import special
+
+from flexflip_cli.adaptive.design import Candidates, greedy_batch, mutual_information, serpentine, space_filling, x_intervals
+from flexflip_cli.adaptive.posterior import Frame, Observations, fit_posterior, weighted_quantile
+
+XS, ZS, TS = np.arange(30.0, 91.0, 10.0), np.arange(116.0, 136.0, 1.0), np.arange(0.0, 13.0, 1.0)
+CAND = Candidates.from_axes(XS, ZS, TS)
+
+
+def interval_by_loops(p_row, nx, threshold, fraction):
+    counts = [int(np.sum(p_row.reshape(nx, -1)[i] >= threshold)) for i in range(nx)]
+    if max(counts) == 0:
+        return -1, -1
+    best = counts.index(max(counts))
+    lo = hi = best
+    while lo > 0 and counts[lo - 1] >= fraction * counts[best]:
+        lo -= 1
+    while hi < nx - 1 and counts[hi + 1] >= fraction * counts[best]:
+        hi += 1
+    return lo, hi
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0.05, 0.95), st.floats(0.1, 1.0))
+def test_x_intervals_follow_the_threshold_rule(seed, threshold, fraction):
+    cand = Candidates.from_axes(np.arange(5.0), np.arange(3.0), np.arange(4.0))
+    rng = np.random.default_rng(seed)
+    p = rng.random((8, len(cand))) ** rng.uniform(0.3, 3.0)
+    lo, hi = x_intervals(p, cand, threshold, fraction)
+    for m in range(p.shape[0]):
+        assert (lo[m], hi[m]) == interval_by_loops(p[m], 5, threshold, fraction)
+
+
+def entropy(q):
+    return -(q * np.log(q) + (1 - q) * np.log(1 - q))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_mutual_information_is_the_definition_and_bounded(seed):
+    rng = np.random.default_rng(seed)
+    m, n, k = 30, 6, 3
+    p = rng.uniform(0.01, 0.99, (m, n))
+    w = rng.random(m)
+    w /= w.sum()
+    label = rng.integers(0, k, m)
+    # I(y; T) = Σ_t Σ_y P(t) P(y|t) log(P(y|t) / P(y)), summed by loops.
+    ref = np.zeros(n)
+    for j in range(n):
+        py1 = float(w @ p[:, j])
+        for t in range(k):
+            pt = w[label == t].sum()
+            if pt == 0:
+                continue
+            py1_t = float(w[label == t] @ p[label == t, j]) / pt
+            for a, b in ((py1_t, py1), (1 - py1_t, 1 - py1)):
+                ref[j] += pt * a * np.log(a / b)
+    got = mutual_information(p, w, label)
+    assert np.allclose(got, ref, atol=1e-9)
+    assert np.all(got >= -1e-12) and np.all(got <= entropy(w @ p) + 1e-12)
+    # A target every particle agrees on carries no information.
+    assert np.allclose(mutual_information(p, w, np.zeros(m, dtype=int)), 0.0, atol=1e-12)
+
+
+def test_batches_stay_on_the_grid_spread_out_and_run_serpentine():
+    rng = np.random.default_rng(0)
+    first = space_filling(CAND, 70, rng)
+    assert len(first) == 70 and {CAND.index[i, 0] for i in first} == set(range(XS.size))
+    scores = np.zeros(len(CAND))
+    scores[100] = 1.0
+    scores[101] = 0.99  # a neighbour of the best: damped after the best is picked
+    scores[1500] = 0.7
+    picks = greedy_batch(scores, CAND, 3)
+    assert picks[:2] == [100, 1500]
+    ordered = serpentine(first, CAND)
+    assert sorted(ordered) == sorted(first)
+    assert list(CAND.index[ordered, 0]) == sorted(CAND.index[ordered, 0])
+
+
+def test_posterior_covers_a_planted_band():
+    """Data drawn from a band of the model's own form, with floor and lapses: the 95 % intervals
+    of the slope and of θ̂ at mid-z contain the planted values, and the floor is found."""
+    a, b, floor = -0.8, 108.0, 0.08
+    frame = Frame.from_axes(XS, ZS, TS)
+    rng = np.random.default_rng(42)
+    c = CAND.configs[rng.integers(0, len(CAND), 2500)]
+    u = (c[:, 0] - 60.0) / 30.0
+    peak = special.expit(2.0 - 1.5 * u ** 2)
+    width = np.exp(np.log(1.6) - 0.4 * u ** 2)
+    p = floor + (peak - floor) * np.exp(-0.5 * ((c[:, 2] - a * c[:, 1] - b) / width) ** 2)
+    y = (rng.random(len(c)) < p).astype(float)
+    post = fit_posterior(frame, Observations.from_trials(c[:, 0], c[:, 1], c[:, 2], y), np.random.default_rng(1))
+    slope_lo, slope_hi = weighted_quantile(post.beta[:, 0], post.weight, np.array([0.025, 0.975]))
+    mid_lo, mid_hi = weighted_quantile(post.beta[:, 1], post.weight, np.array([0.025, 0.975]))
+    assert slope_lo <= a <= slope_hi and slope_hi - slope_lo < 0.2
+    theta_mid = a * frame.z_mid_mm + b
+    assert mid_lo <= theta_mid <= mid_hi
+    gamma = 0.5 * special.expit(post.beta[:, 2])
+    assert abs(float(post.weight @ gamma) - floor) < 0.03
+    assert post.ess > 100
