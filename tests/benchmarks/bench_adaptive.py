@@ -186,7 +186,7 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
     lines.append("")
     lines.append(f"choosing one batch: median {ad_all.median_choose_s.median():.2f} s, slowest {ad_all.max_choose_s.max():.2f} s"
                  f" (goal ≤ 2 s); baseline measured in the same run: one band_fit of a final adaptive run's trials,"
-                 f" median {ad_all.band_fit_s.median():.2f} s (ratio {ad_all.median_choose_s.median() / ad_all.band_fit_s.median():.1f}×)")
+                 f" median {ad_all.band_fit_s.median():.2f} s (ratio {ad_all.median_choose_s.median() / ad_all.band_fit_s.median():.2f}×)")
     lines.append("")
     for scen, t in truths.items():
         lines.append(f"truth {scen}: slope {t.slope:+.4f} deg/mm, θ̂(mid-z) {t.theta_mid:.3f}°, x {t.x_interval} ({t.source})")
