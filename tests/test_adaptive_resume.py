@@ -69,10 +69,10 @@ def test_kill_9_and_ctrl_c_then_resume_give_the_uninterrupted_run(tmp_path):
     kills, seen = 0, {}
     while True:
         proc = start("--resume", run)
-        target = len(query(run, "SELECT 1 FROM trials")) + rng.randint(3, 45)
+        target = len(query(run, "SELECT 1 FROM trials")) + rng.randint(3, 20)
         while proc.poll() is None and len(query(run, "SELECT 1 FROM trials")) < target:
             time.sleep(0.01)
-        time.sleep(rng.uniform(0.0, 0.6))  # anywhere: mid-trial, mid-decision, mid-commit
+        time.sleep(rng.uniform(0.0, 0.3))  # anywhere: mid-trial, mid-decision, mid-commit
         if proc.poll() is not None:
             break
         proc.send_signal(signal.SIGKILL)
