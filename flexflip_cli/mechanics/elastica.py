@@ -72,6 +72,9 @@ _LN4 = float(np.log(4.0))
 # the limit's error is O(e^(−2 × margin)), below double precision.
 _TAUT_MARGIN = 20.0
 _ACCEPT = 1e-10
+# Near-flat starts (`_near_flat`) for targets with 1 − X below _FLAT_EPS (Z ~ √(1 − X) there),
+# scaled from shapes at ν = _NU_FLAT (θ0 ≈ 3e-5 rad), where the leading-order scaling holds to ~1e-9.
+_FLAT_EPS, _NU_FLAT = 0.02, -11.0
 
 
 @dataclass(frozen=True)
@@ -343,6 +346,51 @@ def _solve_family(fam: _Family, xt: np.ndarray, zt: np.ndarray, nearest: bool = 
             nu[todo], q[todo], ok[todo] = _newton(fam, fam.nu[start], fam.q[start], xt[todo], zt[todo],
                                                   16 if nearest else 6)
         out.append((nu, q, ok))
+    return out
+
+
+@lru_cache(maxsize=None)
+def _flat_table(q_lo: float, q_hi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """q, 1 − X and Z / √(1 − X) of the family's shapes at `_NU_FLAT` (nearly flat)."""
+    q = np.linspace(q_lo, q_hi, 4001)[1:-1]
+    u = _unit(np.full_like(q, _NU_FLAT), q)
+    eps = 1.0 - u.x
+    keep = eps > 0.0
+    return q[keep], eps[keep], u.z[keep] / np.sqrt(eps[keep])
+
+
+def _near_flat(fam: _Family, xt: np.ndarray, zt: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Newton from the small-deflection scaling near (1, 0); (ν, q, ok) per root, up to 3.
+
+    As θ0 → 0 a family's tip is 1 − X = c(q) e^(2ν), Z = r(q) √(1 − X) to leading order, so a
+    target fixes q by r(q) = Z / √(1 − X) (one root per branch through the flat point) and then
+    ν. The sampled starts miss these shapes: their (X, Z) crowd into a sliver near (1, 0) where
+    the nearest samples in energy or distance lie on other rays of r and Newton leaves them.
+    """
+    n = xt.size
+    out = [(np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=bool)) for _ in range(3)]
+    eps_t = 1.0 - xt
+    near = np.flatnonzero((eps_t > 0.0) & (eps_t < _FLAT_EPS))
+    if near.size == 0:
+        return out
+    q, eps, r = _flat_table(fam.q_lo, fam.q_hi)
+    rt = zt[near] / np.sqrt(eps_t[near])
+    d = r[None, :] - rt[:, None]
+    cross = np.sign(d[:, :-1]) != np.sign(d[:, 1:])
+    for nu_f, q_f, ok_f in out:
+        has = cross.any(axis=1)
+        if not has.any():
+            break
+        rows = np.flatnonzero(has)
+        first = np.argmax(cross[rows], axis=1)
+        cross[rows, first] = False
+        w = d[rows, first] / (d[rows, first] - d[rows, first + 1])
+        q0 = q[first] + w * (q[first + 1] - q[first])
+        e0 = eps[first] + w * (eps[first + 1] - eps[first])
+        sel = near[rows]
+        nu0 = _NU_FLAT + 0.5 * np.log(eps_t[sel] / e0)
+        nu_n, q_n, ok_n = _newton(fam, nu0, q0, xt[sel], zt[sel], 16)
+        nu_f[sel], q_f[sel], ok_f[sel] = nu_n, q_n, ok_n
     return out
 
 
@@ -622,14 +670,16 @@ def _search_families(pick: _Pick, s_flat: _Pick, xt: np.ndarray, zt: np.ndarray,
                      nearest: bool, starts: int) -> None:
     """Offer the free C and the upward S at targets `at`; keep the S followed from flat in s_flat."""
     x, z = xt[at], zt[at]
-    for nu_c, q_c, ok_c in _solve_family(_sample_family(-1.0, 1.0), x, z, nearest, starts):
+    fam_c = _sample_family(-1.0, 1.0)
+    for nu_c, q_c, ok_c in _solve_family(fam_c, x, z, nearest, starts) + _near_flat(fam_c, x, z):
         pick.offer(_energy(nu_c, q_c, ok_c), _CF, nu_c, q_c, 1.0, at)
 
     # Upward S: the downward-starting S family at the mirrored target. The sheet that holds the
     # flat state is the orientation of that family near k → 0 between the fold and Z = 0.
     probe_nu, probe_q = np.array([-7.0]), np.array([-2.3])
     flat_sign = np.sign(_jacobian_det(probe_nu, probe_q, _unit(probe_nu, probe_q)))[0]
-    for nu_s, q_s, ok_s in _solve_family(_sample_family(-3.0, -1.0, _NU_MAX_S), x, -z, nearest, starts):
+    fam_s = _sample_family(-3.0, -1.0, _NU_MAX_S)
+    for nu_s, q_s, ok_s in _solve_family(fam_s, x, -z, nearest, starts) + _near_flat(fam_s, x, -z):
         u = _unit(np.where(ok_s, nu_s, 0.0), np.where(ok_s, q_s, -2.0))
         e = np.where(ok_s, u.energy, np.inf)
         # Only candidates that could win or that lie on the branch from flat need the z ≥ 0 check.
@@ -679,12 +729,17 @@ def solve_grid(x: np.ndarray | float, z: np.ndarray | float) -> ElasticaGrid:
 
     fx, fz = u.fx / ell**2, sign_z * u.fz / ell**2
     sfx, sfz = us.fx, -us.fz
+    # Newton leaves the tip up to ~1e-13 off the target; near flat U ∝ 1 − X, so that is a large
+    # relative error in U. U is corrected to the target to first order along ∇U = (fx, fz).
+    tip_x, tip_z = 1.0 - ell + ell * u.x, sign_z * ell * u.z
+    energy = u.energy / ell + fx * (xt - tip_x) + fz * (zt - tip_z)
+    s_energy = us.energy + sfx * (xt - us.x) + sfz * (zt + us.z)
     out = {
-        "energy": put(u.energy / ell, found), "fx": put(fx, found), "fz": put(fz, found),
+        "energy": put(energy, found), "fx": put(fx, found), "fz": put(fz, found),
         "force": put(np.hypot(fx, fz), found), "mu_min": put(_mu(pick.nu), found),
         "tip_angle_deg": put(np.degrees(sign_z * u.tip_angle), found),
         "lift_off": put(1.0 - ell, found), "nu": put(pick.nu, found), "q": put(pick.q, found),
-        "s_energy": put(us.energy, has_s), "s_fx": put(sfx, has_s), "s_fz": put(sfz, has_s),
+        "s_energy": put(s_energy, has_s), "s_fx": put(sfx, has_s), "s_fz": put(sfz, has_s),
         "s_force": put(np.hypot(sfx, sfz), has_s), "s_mu_min": put(_mu(s_nu), has_s),
         "s_tip_angle_deg": put(-np.degrees(us.tip_angle), has_s), "s_nu": put(s_nu, has_s),
         "s_q": put(s_q, has_s),
