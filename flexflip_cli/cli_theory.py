@@ -140,22 +140,34 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
                      images: Optional[Path] = typer.Option(None, "--images", help="directory of finger images"),
                      pressures: Optional[str] = typer.Option(None, "--pressures", help="comma-separated MPa, one per image (sorted by name)"),
                      mm_per_px: float = typer.Option(1.0, "--mm-per-px", help="image scale"),
-                     out: Optional[Path] = typer.Option(None, "--out", help="write k_per_mpa and r2 as JSON")) -> None:
+                     out: Optional[Path] = typer.Option(None, "--out", help="write k_per_mpa and r2 as JSON"),
+                     plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 4: writes PLOT's .png and .svg"),
+                     width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
     """Fit finger curvature against pressure (Fig. 4): prints k_per_mpa and R²."""
-    from flexflip_cli.mechanics.finger import curvature_from_image, fit_curvature, read_curvature_csv
+    from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
+    from flexflip_cli.mechanics.finger import curvature_from_image, fit_curvature, plot_curvature_fit, read_curvature_csv
 
     try:
         if (csv is None) == (images is None):
             raise InputError("give exactly one of --csv or --images")
+        if not (math.isfinite(mm_per_px) and mm_per_px > 0):
+            raise InputError("--mm-per-px: must be a positive number")
+        if width not in WIDTHS_IN:
+            raise InputError("--width: single or double")
         if out is not None:
             _check_out(out)
+        if plot is not None:
+            for f in figure_paths(plot):
+                _check_out(f)
         if csv is not None:
             try:
                 p, k = read_curvature_csv(csv)
             except (OSError, ValueError) as err:
-                raise InputError(str(err)) from None
+                raise InputError(str(err).splitlines()[0] if str(err) else f"{csv}: unreadable") from None
         else:
-            files = sorted(f for f in images.iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp")) if images.is_dir() else []
+            if not images.is_dir():
+                raise InputError(f"--images: {images} is not a directory")
+            files = sorted(f for f in images.iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"))
             try:
                 p = np.array([float(v) for v in (pressures or "").split(",") if v.strip()])
             except ValueError:
@@ -164,7 +176,16 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
                 raise InputError(f"--images: {len(files)} image(s) for {p.size} pressure(s)")
             import cv2
 
-            k = np.array([curvature_from_image(cv2.imread(str(f)), mm_per_px) for f in files])
+            k = []
+            for f in files:
+                img = cv2.imread(str(f))
+                if img is None:
+                    raise InputError(f"{f}: not a readable image")
+                try:
+                    k.append(curvature_from_image(img, mm_per_px))
+                except ValueError as err:
+                    raise InputError(f"{f}: {err}") from None
+            k = np.array(k)
         try:
             fit = fit_curvature(p, k)
         except ValueError as err:
@@ -174,3 +195,6 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
     typer.echo(f"k_per_mpa = {fit.k_per_mpa:.6g} 1/(mm·MPa)   R² = {fit.r2:.5f}   n = {fit.n}")
     if out is not None:
         out.write_text(json.dumps({"k_per_mpa": fit.k_per_mpa, "r2": fit.r2, "n": fit.n}) + "\n")
+    if plot is not None:
+        png, svg = plot_curvature_fit(p, k, fit, plot, width)
+        typer.echo(f"wrote {png} and {svg}")

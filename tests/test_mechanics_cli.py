@@ -148,3 +148,100 @@ def test_outcomes_cover_the_failure_modes_and_rise_with_stiffness() -> None:
         rates.append(np.mean([m.decide(60, 127, 6.2, rng).outcome == "success" for _ in range(400)]))
     assert rates[0] < rates[1] + 0.02 and rates[0] + 0.05 < rates[2]
     assert 0.7 < rates[0] and rates[2] < 0.99  # near the paper's 78.5 % and 93.8 %, not saturated
+
+
+def _render_finger(cv2, radius_mm: float, length_mm: float, thickness_mm: float, mm_per_px: float,
+                   round_ends: bool, seed: int) -> np.ndarray:
+    """A thick finger bent to a circular arc (centreline radius, length) on a grey background, drawn
+    with OpenCV as an anti-aliased filled annular sector (flat ends) or a thick polyline (round ends)."""
+    rng = np.random.default_rng(seed)
+    sweep = length_mm / radius_mm
+    start = rng.uniform(0.0, 2 * np.pi)
+    t = np.linspace(start, start + sweep, 600)
+    r_px, half_px = radius_mm / mm_per_px, thickness_mm / 2 / mm_per_px
+    # Centre the arc in a canvas just big enough for it.
+    cx_rel, cz_rel = r_px * np.cos(t), r_px * np.sin(t)
+    margin = 3 * half_px + 20
+    w = int(np.ptp(cx_rel) + 2 * margin)
+    h = int(np.ptp(cz_rel) + 2 * margin)
+    ox, oy = margin - cx_rel.min(), margin - cz_rel.min()
+    img = np.full((h, w), 205, np.uint8)
+    shift = 4  # sub-pixel vertices (1/16 px)
+    if round_ends:
+        line = np.column_stack([ox + cx_rel, oy + cz_rel]) * 2**shift
+        cv2.polylines(img, [line.round().astype(np.int32)], False, 55, int(round(2 * half_px)), cv2.LINE_AA, shift)
+    else:
+        outer = np.column_stack([ox + (r_px + half_px) * np.cos(t), oy + (r_px + half_px) * np.sin(t)])
+        inner = np.column_stack([ox + (r_px - half_px) * np.cos(t), oy + (r_px - half_px) * np.sin(t)])[::-1]
+        poly = np.vstack([outer, inner]) * 2**shift
+        cv2.fillPoly(img, [poly.round().astype(np.int32)], 55, cv2.LINE_AA, shift)
+    img = cv2.GaussianBlur(img, (5, 5), 1.0)
+    noisy = img.astype(float) + rng.normal(0.0, 6.0, img.shape)
+    return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
+FINGER_K_PER_MPA = 0.117  # the paper rig's estimate: R = 85 mm at 0.1 MPa (a 67° arc of 100 mm)
+FINGER_PRESSURES = (0.05, 0.1, 0.15, 0.2, 0.3)
+
+
+@pytest.mark.parametrize("round_ends", [False, True])
+@pytest.mark.parametrize("p", FINGER_PRESSURES)
+def test_centreline_curvature_of_a_thick_finger(p: float, round_ends: bool) -> None:
+    cv2 = pytest.importorskip("cv2")
+    radius = 1.0 / (FINGER_K_PER_MPA * p)
+    img = _render_finger(cv2, radius, 100.0, 10.0, 0.25, round_ends, seed=int(p * 100))
+    assert curvature_from_image(img, mm_per_px=0.25) == pytest.approx(1.0 / radius, rel=0.02)
+
+
+@pytest.mark.parametrize(("thickness_mm", "mm_per_px"), [(10.0, 0.25), (14.0, 0.4), (6.0, 0.2)])
+def test_calibrate_finger_images_recovers_k_through_the_cli(tmp_path: Path, thickness_mm: float, mm_per_px: float) -> None:
+    cv2 = pytest.importorskip("cv2")
+    images = tmp_path / "fingers"
+    images.mkdir()
+    for i, p in enumerate(FINGER_PRESSURES):
+        img = _render_finger(cv2, 1.0 / (FINGER_K_PER_MPA * p), 100.0, thickness_mm, mm_per_px, i % 2 == 1, seed=i)
+        cv2.imwrite(str(images / f"p{i}.png"), img)
+    out = tmp_path / "k.json"
+    r = CliRunner().invoke(_app(), ["calibrate-finger", "--images", str(images), "--mm-per-px", str(mm_per_px),
+                                    "--pressures", ",".join(map(str, FINGER_PRESSURES)), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    d = json.loads(out.read_text())
+    assert d["k_per_mpa"] == pytest.approx(FINGER_K_PER_MPA, rel=0.02) and d["r2"] > 0.99 and d["n"] == 5
+
+
+@pytest.mark.parametrize(("width", "inches"), [("single", 3.5), ("double", 7.2)])
+def test_calibrate_finger_plot_writes_fig4_at_print_width(tmp_path: Path, width: str, inches: float) -> None:
+    from tests.figure_checks import png_size_px, svg_font_sizes_pt, svg_texts, svg_width_in
+
+    csv = tmp_path / "c.csv"
+    p = np.array([0.05, 0.1, 0.15, 0.2, 0.3])
+    csv.write_text("p_mpa,curvature_per_mm\n" + "".join(f"{a},{0.117 * a * (1 + 0.01 * (-1) ** i)}\n" for i, a in enumerate(p)))
+    r = CliRunner().invoke(_app(), ["calibrate-finger", "--csv", str(csv), "--plot", str(tmp_path / "fig4.png"), "--width", width])
+    assert r.exit_code == 0, r.output
+    png, svg = tmp_path / "fig4.png", tmp_path / "fig4.svg"
+    assert svg_width_in(svg) == pytest.approx(inches, abs=0.01)
+    assert png_size_px(png)[0] == pytest.approx(inches * 300, abs=2)
+    sizes = svg_font_sizes_pt(svg)
+    assert sizes and min(sizes) >= 7.0
+    assert any("R²" in t for t in svg_texts(svg))
+
+
+@pytest.mark.parametrize("args", [
+    ["--csv", "missing.csv"],
+    ["--images", "nodir", "--pressures", "0.1"],
+    ["--csv", "c.csv", "--mm-per-px", "0"],
+    ["--csv", "c.csv", "--width", "wide", "--plot", "f.png"],
+    ["--csv", "c.csv", "--plot", "no/such/dir/f.png"],
+    ["--images", "imgs", "--pressures", "0.1,0.2"],
+    ["--images", "imgs", "--pressures", "0.1"],
+])
+def test_calibrate_finger_bad_input_is_one_line_and_writes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, args: list[str]) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "c.csv").write_text("p_mpa,curvature_per_mm\n0.1,0.0117\n0.2,0.0234\n")
+    (tmp_path / "imgs").mkdir()
+    (tmp_path / "imgs" / "a.png").write_bytes(b"not a png")
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    r = CliRunner().invoke(_app(), ["calibrate-finger", *args, "--out", "k.json"])
+    assert r.exit_code == 2
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith("flexflip: error: ")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before

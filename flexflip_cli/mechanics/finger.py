@@ -103,31 +103,49 @@ def fit_curvature(pressures_mpa: np.ndarray, curvatures_per_mm: np.ndarray) -> C
 
 
 def curvature_from_image(image: np.ndarray, mm_per_px: float) -> float:
-    """Curvature (1/mm) of the dark finger arc in an image (scale mm_per_px).
+    """Curvature (1/mm) of the centreline of the dark finger arc in an image (scale mm_per_px).
 
-    Otsu segmentation, an algebraic (Kåsa) circle fit to the outline for the centre, and the
-    centre-line radius as the mean of the inner and outer edge radii around it.
+    Otsu segmentation and the largest dark region; its distance transform peaks on the centreline
+    (the medial axis of a band of constant thickness), so the pixels deeper than 0.7 of the
+    half-thickness form a thin band centred on it. A geometric circle fit (least squares of the
+    radial residuals, from an algebraic Kåsa start) to that band gives the centreline radius. The
+    ridge band's own width (0.3 of the thickness) biases the radius by only w² / (12 R). A flat or
+    round end cap keeps its ridge on the centreline or cuts it short (the 45° branches of a
+    square end fall below the depth cut). Fitting the outline instead mixes the inner and outer
+    edges and the end caps, which on a thick, gently bent finger overstates the curvature.
     """
     import cv2  # lazily: analysis code must import without OpenCV
+    from scipy.optimize import least_squares
 
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     gray = np.ascontiguousarray(gray, dtype=np.uint8)
     _, mask = cv2.threshold(gray, 0, 255, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
+    count, labels, stats_cc, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if count < 2:
         raise ValueError("no finger found in the image")
-    pts = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(float)
-    # Kåsa fits: the whole outline splits into the inner and outer edge around its circle; each
-    # edge is then fitted on its own and the centre line lies at the mean of the two radii.
-    def kasa(q: np.ndarray) -> tuple[float, float, float]:
-        a = np.column_stack([2 * q[:, 0], 2 * q[:, 1], np.ones(len(q))])
-        cx, cy, c = np.linalg.lstsq(a, (q**2).sum(axis=1), rcond=None)[0]
-        return float(cx), float(cy), float(np.sqrt(c + cx * cx + cy * cy))
+    biggest = 1 + int(np.argmax(stats_cc[1:, cv2.CC_STAT_AREA]))
+    finger = np.where(labels == biggest, 255, 0).astype(np.uint8)
+    # Pad so that a finger touching the border still has a boundary there.
+    finger = cv2.copyMakeBorder(finger, 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=0)
+    depth = cv2.distanceTransform(finger, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    half = float(np.percentile(depth[finger > 0], 99.5))
+    rows, cols = np.nonzero(depth >= 0.7 * half)
+    if rows.size < 10:
+        raise ValueError("finger too thin to find its centreline")
+    pts = np.column_stack([cols, rows]).astype(float)
+    pts -= pts.mean(axis=0)
+    a = np.column_stack([2 * pts[:, 0], 2 * pts[:, 1], np.ones(len(pts))])
+    (cx, cy, c), *_ = np.linalg.lstsq(a, (pts**2).sum(axis=1), rcond=None)
+    r0 = float(np.sqrt(max(c + cx * cx + cy * cy, 0.0)))
+    extent = float(np.ptp(pts, axis=0).max())
+    if not np.isfinite(r0) or r0 > 1e4 * max(extent, 1.0):
+        return 0.0  # a straight finger (no pressure): the circle is a line
 
-    cx, cy, r0 = kasa(pts)
-    r = np.hypot(pts[:, 0] - cx, pts[:, 1] - cy)
-    inner, outer = kasa(pts[r < r0])[2], kasa(pts[r >= r0])[2]
-    return 1.0 / (0.5 * (inner + outer) * mm_per_px)
+    def residual(v: np.ndarray) -> np.ndarray:
+        return np.hypot(pts[:, 0] - v[0], pts[:, 1] - v[1]) - v[2]
+
+    cx, cy, r = least_squares(residual, [cx, cy, r0], x_scale="jac").x
+    return 1.0 / (abs(float(r)) * mm_per_px)
 
 
 def read_curvature_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -139,3 +157,24 @@ def read_curvature_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if missing:
         raise ValueError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
     return df["p_mpa"].to_numpy(float), df["curvature_per_mm"].to_numpy(float)
+
+
+def plot_curvature_fit(pressures_mpa: np.ndarray, curvatures_per_mm: np.ndarray, fit: CurvatureFit,
+                       path: Path, width: str = "single") -> tuple[Path, Path]:
+    """Fig. 4: curvature against pressure with the fitted line through the origin and its R²."""
+    from flexflip_cli.mechanics.figstyle import new_figure, save
+
+    fig = new_figure(width, 0.75)
+    ax = fig.add_subplot()
+    p = np.asarray(pressures_mpa, dtype=float)
+    ax.plot(p, curvatures_per_mm, "o", ms=3.5, color="tab:blue", label="measured")
+    line = np.linspace(0.0, float(p.max()) * 1.05, 50)
+    ax.plot(line, fit.k_per_mpa * line, color="tab:red",
+            label=f"κ = {fit.k_per_mpa:.4g} p   (R² = {fit.r2:.4f}, n = {fit.n})")
+    ax.set_xlabel("Pressure p (MPa)")
+    ax.set_ylabel("Curvature κ (1/mm)")
+    ax.set_xlim(0.0, line[-1])
+    ax.set_ylim(bottom=0.0)
+    ax.legend(loc="upper left", frameon=False)
+    return save(fig, path)
+
