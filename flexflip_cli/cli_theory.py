@@ -82,36 +82,52 @@ def point(x: float = typer.Option(..., "--x", help="X / L of finger #2"),
 def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [-1, 1]"),
                nz: int = typer.Option(101, "--nz", help="grid points in Z over [0, 1]"),
                out: Path = typer.Option(..., "--out", help="CSV to write"),
-               plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 3a / 3b")) -> None:
+               plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 3a / 3b: writes PLOT's .png and .svg"),
+               view: str = typer.Option("least", "--view", help="least (least-energy shape) or s-from-flat (the paper's Fig. 3a)"),
+               width: str = typer.Option("double", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
     """Energy and friction maps over the reachable region (the paper's Fig. 3a and 3b)."""
-    from flexflip_cli.mechanics.maps import compute_map, plot_map, write_map_csv
+    from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
+    from flexflip_cli.mechanics.maps import VIEWS, compute_map, plot_map, write_map_csv
 
     try:
         if nx < 2 or nz < 2:
             raise InputError("--nx and --nz must be >= 2")
+        if view not in VIEWS:
+            raise InputError(f"--view: one of {', '.join(VIEWS)}")
+        if width not in WIDTHS_IN:
+            raise InputError("--width: single or double")
         _check_out(out)
         if plot is not None:
-            _check_out(plot)
+            for f in figure_paths(plot):
+                _check_out(f)
     except FlexflipError as err:
         _fail(err)
     grid = compute_map(nx, nz)
     write_map_csv(grid, out)
+    written = [out]
     if plot is not None:
-        plot_map(grid, plot)
-    typer.echo(f"wrote {out}" + (f" and {plot}" if plot else ""))
+        written += list(plot_map(grid, plot, view, width))
+    typer.echo("wrote " + ", ".join(map(str, written)))
 
 
 @theory_app.command("paths")
 def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand], [mechanics], [strip], [regulators]"),
           plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 6"),
-          x_mm: float = typer.Option(60.0, "--x-mm", help="hand x on the law (paper: 60)")) -> None:
+          x_mm: float = typer.Option(60.0, "--x-mm", help="hand x on the law (paper: 60)"),
+          width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
     """Finger #2 tip paths for configurations on θ = −0.90 z + 120.5 (Fig. 6)."""
+    from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
     from flexflip_cli.mechanics.maps import law_paths, plot_paths
 
     try:
+        if not math.isfinite(x_mm):
+            raise InputError("--x-mm: must be a finite number")
+        if width not in WIDTHS_IN:
+            raise InputError("--width: single or double")
         cfg = load_mechanics_config(profile)
         if plot is not None:
-            _check_out(plot)
+            for f in figure_paths(plot):
+                _check_out(f)
     except FlexflipError as err:
         _fail(err)
     result = law_paths(cfg, x_mm)
@@ -119,8 +135,8 @@ def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand],
         typer.echo(f"x={cfg_row.x_mm:.0f} z={cfg_row.z_mm:.0f} θ={cfg_row.theta_deg:.1f}  "
                    f"table contact {cfg_row.table_mm:.1f} mm  min z {cfg_row.min_z_nominal_mm:.1f} mm")
     if plot is not None:
-        plot_paths(cfg, result, plot)
-        typer.echo(f"wrote {plot}")
+        png, svg = plot_paths(cfg, result, plot, width)
+        typer.echo(f"wrote {png} and {svg}")
 
 
 def load_mechanics_config(profile: Path):  # -> MechanicsConfig
