@@ -33,6 +33,19 @@ def _law_label(fit: LawFit) -> str:
             f"  (R² {fit.r2:.2f})")
 
 
+def _law_z_inside(fit: LawFit) -> np.ndarray | None:
+    """The z range (mm) of the tested box over which θ̂(z) stays inside the tested θ range."""
+    z_lo, z_hi = fit.z_range_mm
+    t_lo, t_hi = fit.theta_range_deg
+    a = fit.slope_deg_per_mm
+    if a != 0.0 and math.isfinite(a):
+        ends = sorted(((t_lo - fit.intercept_deg) / a, (t_hi - fit.intercept_deg) / a))
+        z_lo, z_hi = max(z_lo, ends[0]), min(z_hi, ends[1])
+    elif not t_lo <= fit.intercept_deg <= t_hi:
+        return None
+    return np.array([z_lo, z_hi]) if z_lo < z_hi else None
+
+
 def figure_feasible_3d(rates: pd.DataFrame, fit: LawFit) -> Figure:
     """The paper's Fig. 5: configurations with rate ≥ threshold, with the law as a plane."""
     fig = Figure(figsize=(7.0, 5.5), layout="constrained")
@@ -42,17 +55,27 @@ def figure_feasible_3d(rates: pd.DataFrame, fit: LawFit) -> Figure:
                          c=feasible["rate"], cmap="viridis", vmin=fit.threshold, vmax=1.0,
                          s=14, depthshade=False)
     xs = np.linspace(rates["x_mm"].min(), rates["x_mm"].max(), 2)
-    zs = np.linspace(*fit.z_range_mm, 2)
-    xx, zz = np.meshgrid(xs, zs)
-    ax.plot_surface(xx, zz, fit.theta_hat_deg(zz), color="tab:red", alpha=0.25, linewidth=0)
-    for x in (fit.x_interval_mm if math.isfinite(fit.x_interval_mm[0]) else ()):
-        ax.plot([x, x], list(zs), list(fit.theta_hat_deg(zs)), color="tab:red", lw=1.5)
+    zs = _law_z_inside(fit)
+    if zs is not None:
+        # The law plane only where it lies inside the tested (z, θ) box.
+        xx, zz = np.meshgrid(xs, zs)
+        ax.plot_surface(xx, zz, fit.theta_hat_deg(zz), color="tab:red", alpha=0.25, linewidth=0)
+        lo, hi = fit.x_interval_mm
+        if math.isfinite(lo):
+            for i, x in enumerate((lo, hi)):
+                ax.plot([x, x], list(zs), list(fit.theta_hat_deg(zs)), color="tab:red", lw=1.5,
+                        label=f"optimal x interval {lo:g}–{hi:g} mm" if i == 0 else None)
+            ax.legend(loc="upper left", fontsize=8)
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("z (mm)")
     ax.set_zlabel("θ (deg)")
+    if xs[0] < xs[1]:
+        ax.set_xlim(*xs)
+    if fit.z_range_mm[0] < fit.z_range_mm[1]:
+        ax.set_ylim(*fit.z_range_mm)
     ax.set_zlim(*fit.theta_range_deg)
-    ax.set_title(f"Feasible configurations (rate ≥ {fit.threshold:g}), n = {len(feasible)}\n"
-                 + _law_label(fit), fontsize=9)
+    ax.set_title(f"Feasible configurations (rate ≥ {fit.threshold:g}): {len(feasible)} of {len(rates)}, "
+                 f"n = {fit.n_trials} trials\n" + _law_label(fit), fontsize=9)
     fig.colorbar(scatter, ax=ax, shrink=0.6, label="success rate")
     return fig
 
