@@ -378,14 +378,24 @@ def export(
     parquet: Optional[Path] = typer.Option(None, "--parquet", help="Write it as Parquet (needs pyarrow)."),
     store: Optional[str] = typer.Option(None, "--store", help="Shared run store postgresql://USER@HOST:PORT/DB."),
     run_name: Optional[str] = typer.Option(None, "--run", help="Shared run name (with --store)."),
+    package: Optional[Path] = typer.Option(None, "--package", help="Write a Frictionless data package into this new directory."),
 ) -> None:
-    """Export a run's trial table."""
+    """Export a run's trial table, or the whole run as a publishable data package."""
     from flexflip_cli.cli_shared import pulled_copy, source_of
     from flexflip_cli.store import export_run
 
     source = source_of(run, store, run_name)
+    if package is not None:
+        from flexflip_cli.datapackage import write_package
+
+        if csv is not None or parquet is not None:
+            raise InputError("--package writes its own CSV and Parquet; give it alone")
+        with pulled_copy(source) as run_dir:
+            write_package(run_dir, package)
+        typer.echo(str(package / "datapackage.json"))
+        return
     if csv is None and parquet is None:
-        raise InputError("give --csv PATH and/or --parquet PATH")
+        raise InputError("give --csv PATH and/or --parquet PATH, or --package DIR")
     with pulled_copy(source) as run_dir:
         written_paths = export_run(run_dir, csv=csv, parquet=parquet)
     for written in written_paths:
