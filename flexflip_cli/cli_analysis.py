@@ -148,6 +148,7 @@ def table(
     as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
     store: StoreOpt = None,
     run_names: Annotated[Optional[list[str]], typer.Option("--run", help="Shared run name(s) in --store.")] = None,
+    paper: Annotated[bool, typer.Option("--paper", help="Beside each run, the paper's Table II row for the same paper (by strip.gsm).")] = False,
 ) -> None:
     """Print the paper's Table II (successes/trials, rate, Wilson 95 % CI) for the runs given."""
     from flexflip_cli.analysis.load import load_trials, read_manifest
@@ -162,18 +163,40 @@ def table(
         if not sources:
             raise InputError("give validation runs (directories or CSVs), or --store URL --run NAME")
         labelled = []
+        grammages: list[float | None] = []
         for run in sources:
             df = load_trials(run)
+            manifest = read_manifest(run) if not isinstance(run, Path) or run.is_dir() else {}
             if not isinstance(run, Path):
-                label = read_manifest(run).get("label") or run.name
+                label = manifest.get("label") or run.name
             else:
-                label = read_manifest(run).get("label") if run.is_dir() else None
+                label = manifest.get("label") if run.is_dir() else None
                 label = label or (run.name if run.is_dir() else run.stem)
             labelled.append((str(label), df, source_of_trials(run, df)))
+            grammages.append(_run_gsm(manifest))
         rows = table_rows(labelled)
     except FlexflipError as exc:
         raise _fail(exc) from None
-    typer.echo(json.dumps(table_records(rows), indent=2) if as_json else format_table(rows))
+    if not paper:
+        typer.echo(json.dumps(table_records(rows), indent=2) if as_json else format_table(rows))
+        return
+    from flexflip_cli.analysis.table import format_table_with_paper, paper_row
+
+    papers = [paper_row(g) for g in grammages]
+    if as_json:
+        records = [{**r, "gsm": g, "paper": None if p is None else p.to_json()}
+                   for r, g, p in zip(table_records(rows), grammages, papers)]
+        typer.echo(json.dumps(records, indent=2))
+    else:
+        typer.echo(format_table_with_paper(rows, papers))
+
+
+def _run_gsm(manifest: dict) -> float | None:
+    """The strip's grammage a run was made with (its profile's strip.gsm), if recorded."""
+    profile = manifest.get("profile")
+    strip = profile.get("strip") if isinstance(profile, dict) else None
+    gsm = strip.get("gsm") if isinstance(strip, dict) else None
+    return float(gsm) if isinstance(gsm, (int, float)) and not isinstance(gsm, bool) else None
 
 
 def status(

@@ -1,3 +1,4 @@
+import pytest
 import numpy as np
 import pandas as pd
 
@@ -47,3 +48,35 @@ def test_empty_run_row() -> None:
     rows = table_rows([("nothing", empty)])
     assert rows[0].cells()[1:] == ("0/0", "–", "–")
     assert table_records(rows)[0]["rate"] is None
+
+
+def _wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval, written out here (the reference for the table's paper column)."""
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * (p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5
+    return centre - half, centre + half
+
+
+@pytest.mark.parametrize(("gsm", "paper"), [(80.0, (56, 65)), (200.0, (61, 65)), (90.0, None)])
+def test_table_paper_puts_the_papers_row_beside_each_run(tmp_path, gsm, paper) -> None:
+    import json as _json
+
+    from helpers import PAPER_PROFILE, invoke
+
+    run = tmp_path / "v"
+    r = invoke("trials", "--at", "60,127,6.2", "--repeats", "12", "--gsm", gsm, "--label", f"{gsm:g} gsm",
+               "--profile", PAPER_PROFILE, "--dry-run", "--outcome-model", "mechanics", "--out", run)
+    assert r.exit_code == 0, r.output
+    r = invoke("table", run, "--paper", "--json")
+    assert r.exit_code == 0, r.output
+    (rec,) = _json.loads(r.stdout)
+    assert rec["gsm"] == gsm and rec["trials"] == 12
+    if paper is None:
+        assert rec["paper"] is None
+    else:
+        k, n = paper
+        assert (rec["paper"]["successes"], rec["paper"]["trials"]) == (k, n)
+        assert rec["paper"]["rate_ci95"] == pytest.approx(list(_wilson(k, n)), abs=1e-12)
+    text = invoke("table", run, "--paper").stdout
+    assert "Paper's Table II" in text and ((f"{paper[0]}/{paper[1]}" in text) if paper else "–" in text)

@@ -73,3 +73,39 @@ def format_table(rows: Sequence[TableRow]) -> str:
 def table_records(rows: Sequence[TableRow]) -> list[dict[str, object]]:
     """The table as JSON records."""
     return [row.to_json() for row in rows]
+
+
+# The paper's Table II: (type of paper, successes, trials) by grammage (gsm).
+PAPER_TABLE_II: dict[int, tuple[str, int, int]] = {
+    70: ("Writing Paper (70 gsm)", 51, 65), 80: ("Printing paper (80 gsm)", 56, 65),
+    100: ("Laid Paper (100 gsm)", 58, 65), 140: ("Texture Paper (140 gsm)", 62, 65),
+    160: ("Kraft Paper (160 gsm)", 59, 65), 200: ("Color Cardboard (200 gsm)", 61, 65),
+}
+PAPER_HEADER = ("Paper's Table II", "Paper 95 % CI (Wilson)")
+
+
+def paper_row(gsm: float | None) -> TableRow | None:
+    """The paper's Table II row for this grammage (None if the paper tested no such paper)."""
+    if gsm is None or int(round(gsm)) != gsm or int(gsm) not in PAPER_TABLE_II:
+        return None
+    label, k, n = PAPER_TABLE_II[int(gsm)]
+    return TableRow(label=label, successes=k, trials=n, rate=k / n, ci95=wilson_interval(k, n),
+                    source="Jiang et al., Table II")
+
+
+def format_table_with_paper(rows: Sequence[TableRow], papers: Sequence[TableRow | None]) -> str:
+    """Table II of the runs with the paper's rate and Wilson interval for the same paper beside each row."""
+    head = HEADER + PAPER_HEADER
+    lines = [head]
+    for row, paper in zip(rows, papers):
+        extra = ("–", "–") if paper is None else (f"{paper.successes}/{paper.trials} = {paper.cells()[2]}", paper.cells()[3])
+        lines.append(row.cells() + extra)
+    widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+    out = []
+    for i, line in enumerate(lines):
+        cells = [line[0].ljust(widths[0])] + [c.rjust(w) if i else c.ljust(w) for c, w in zip(line[1:], widths[1:])]
+        out.append("  ".join(cells).rstrip())
+        if i == 0:
+            out.append("-" * len(out[0]))
+    return "\n".join(out)
+
