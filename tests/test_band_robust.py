@@ -172,3 +172,18 @@ def test_fit_refuses_csvs_no_law_can_be_fitted_to(tmp_path, body: str, match: st
     for method in ("threshold", "band", "both"):
         with pytest.raises(InputError, match=match):
             fit_report(load_trials(path), method, n_boot=10)
+
+
+def test_the_band_counts_predicted_feasible_cells_over_the_whole_grid_it_spans() -> None:
+    # A quarter of the grid tested at random (as an adaptive sweep tests it): the band model's
+    # per-x counts are over every grid cell, so they match the full sweep's, not a quarter of it.
+    truth = _paper_truth(floor=0.02)
+    df = truth.trials(np.random.default_rng(8))
+    full = band_fit(df, n_draws=0)
+    part = band_fit(df.sample(frac=0.3, random_state=1), n_draws=0)
+    full_counts = np.array([c for _, c in full.law.feasible_per_x], float)
+    part_counts = np.array([c for _, c in part.law.feasible_per_x], float)
+    # Counting only the tested cells would give about 30 % of the full sweep's counts.
+    assert 0.75 * full_counts.sum() <= part_counts.sum() <= 1.25 * full_counts.sum()
+    assert np.abs(part_counts - full_counts).max() <= 0.25 * full_counts.max()
+    assert part.law.n_feasible == int(part_counts.sum())

@@ -537,8 +537,15 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
     cov = _covariance(design, beta, not floor_identified)
     grid_x = configs.grid_x_mm
     p_hat = design.probability(beta)
-    onehot = onehot_x(configs)
-    per_x = (p_hat >= threshold).astype(float) @ onehot
+    # The model predicts every cell of the grid the trials span, tested or not (an adaptive
+    # sweep tests few of them): the x interval counts predicted-feasible cells over that grid.
+    cells = _prediction_cells(configs)
+    cell_design = _Design.build(*cells, np.ones(cells[0].size), np.zeros(cells[0].size),
+                                design.basis, design.z_pivot_mm)
+    onehot = onehot_x(ConfigCounts(cells[0], cells[1], cells[2], np.ones(cells[0].size, np.int64),
+                                   np.zeros(cells[0].size, np.int64)))
+    p_cells = cell_design.probability(beta)
+    per_x = (p_cells >= threshold).astype(float) @ onehot
     lo, hi = x_interval_from_counts(per_x, x_fraction)
     x_interval = (float(grid_x[lo]), float(grid_x[hi])) if lo >= 0 else NAN_PAIR
 
@@ -558,7 +565,7 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
             floor_ci, _ = _profile_ci(design, beta, nll, 2, math.sqrt(max(cov[2, 2], 0.0)))
         rng = np.random.default_rng(seed)
         draws = _laplace_draws(design, beta, cov, n_draws, rng)
-        p_draws = np.stack([design.probability(b) for b in draws])
+        p_draws = np.stack([cell_design.probability(b) for b in draws])
         lo_d, hi_d = x_interval_from_counts((p_draws >= threshold).astype(float) @ onehot,
                                             x_fraction)
         x_lo_d = np.where(lo_d >= 0, grid_x[np.clip(lo_d, 0, None)], np.nan)
@@ -571,7 +578,7 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
                                  model.slope_deg_per_mm, model.intercept_deg)
     law = LawFit(
         method="band",
-        n_feasible=int((p_hat >= threshold).sum()),
+        n_feasible=int((p_cells >= threshold).sum()),
         slope_deg_per_mm=model.slope_deg_per_mm,
         intercept_deg=model.intercept_deg,
         r2=r2,
@@ -591,6 +598,20 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
                    converged=converged, configs=configs, floor_identified=floor_identified,
                    floor_note=floor_note, floor_ci95=floor_ci, off_band_trials=off_band,
                    draws=draws, design=design)
+
+
+MAX_PREDICTION_CELLS = 50_000
+
+
+def _prediction_cells(configs: ConfigCounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (x, z, θ) of the grid spanned by the tested values; the tested cells alone where
+    that grid would be far larger than what was tested (scattered values from a CSV)."""
+    axes = [np.unique(v) for v in (configs.x_mm, configs.z_mm, configs.theta_deg)]
+    size = int(np.prod([a.size for a in axes]))
+    if size == configs.n.size or size > max(MAX_PREDICTION_CELLS, 4 * configs.n.size):
+        return configs.x_mm, configs.z_mm, configs.theta_deg
+    x, z, t = np.meshgrid(*axes, indexing="ij")
+    return x.ravel(), z.ravel(), t.ravel()
 
 
 def _laplace_draws(design: _Design, beta: np.ndarray, cov: np.ndarray, n: int,
