@@ -17,7 +17,7 @@ from typing import Any, Callable, Optional
 
 import typer
 
-from flexflip_cli.errors import FlexflipError, InputError, SafetyError
+from flexflip_cli.errors import FlexflipError, InputError, Interrupted, SafetyError
 
 # The fits multiply small matrices; on a busy 2-core machine OpenBLAS threads only contend with
 # each other (a band fit took twice as long with them). Set before numpy is first imported;
@@ -47,7 +47,7 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
-        except FlexflipError as exc:
+        except (FlexflipError, Interrupted) as exc:
             fail(str(exc), exc.exit_code)
 
     return wrapper
@@ -422,9 +422,20 @@ def _register() -> None:
 _register()
 
 
+def _terminate(signum: int, frame: Any) -> None:
+    raise Interrupted("terminated (SIGTERM)")
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: usage errors become one line and exit 2, like every other bad input."""
+    """Entry point: usage errors become one line and exit 2, like every other bad input.
+
+    SIGTERM unwinds like Ctrl-C (exit 130): clean-up runs, so no child process (the UR
+    connection check) or temporary file outlives the command. A sweep installs its own policy.
+    """
+    import signal
+
     command = typer.main.get_command(app)
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         rv = command.main(args=argv, prog_name="flexflip", standalone_mode=False)
     except typer.Exit as exc:
@@ -434,7 +445,7 @@ def main(argv: list[str] | None = None) -> None:
     except typer.TyperException as exc:  # usage errors: unknown option, bad value, missing argument
         typer.echo(f"flexflip: error: {exc.format_message()}", err=True)
         sys.exit(EXIT_INPUT if exc.exit_code in (1, 2) else exc.exit_code)
-    except FlexflipError as exc:
+    except (FlexflipError, Interrupted) as exc:
         typer.echo(f"flexflip: error: {exc}", err=True)
         sys.exit(exc.exit_code)
     sys.exit(rv if isinstance(rv, int) else EXIT_OK)

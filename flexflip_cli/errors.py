@@ -56,7 +56,12 @@ class LocalizationError(HardwareError):
     """The strip's tag was not found or its pose is implausible (a trial fault)."""
 
 
-class Interrupted(FlexflipError):
-    """The sweep was interrupted by a signal; the run is resumable."""
+class Interrupted(BaseException):
+    """A stop signal (SIGTERM, a second Ctrl-C): stop now; the run is resumable. Exit 130.
+
+    Not an `Exception`, like KeyboardInterrupt: a driver's `except Exception` (which turns a
+    library's own errors into HardwareError) must never take a stop for a device fault and let
+    the trial be retried. Only the runner (to make the rig safe and record) and the CLI catch it.
+    """
 
     exit_code = 130

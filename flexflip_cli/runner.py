@@ -103,7 +103,7 @@ class StopControl:
             return
         self.abort_requested = True
         if self._critical == 0:
-            raise Interrupted("interrupted: rig made safe, trial recorded as aborted; resume with --resume")
+            raise Interrupted("interrupted: stopping now, rig made safe; resume with --resume")
         self._pending = True
 
     def _on_sigint(self, signum: int, frame: Any) -> None:
@@ -321,7 +321,14 @@ class Sweep:
             # The plan passed with the nominal strip: the strip must have moved. Never move.
             raise LocalizationError("; ".join(problems))
 
+    def _may_command(self, what: str) -> None:
+        """After a stop signal only stopping and venting may reach the rig, even if a driver
+        somewhere took the signal for an error and carried on."""
+        if self.control.abort_requested:
+            raise Interrupted(f"interrupted: {what} refused after a stop signal; resume with --resume")
+
     def _set(self, channel: int, p_mpa: float) -> None:
+        self._may_command(f"pressure on channel {channel}")
         self.pressures.check(p_mpa, f"channel {channel}")
         self.rig.regulators.set_pressure(channel, p_mpa)
 
@@ -356,6 +363,7 @@ class Sweep:
 
         pre, target = self.profile.target_poses(self._strip.base_strip, t.x_mm, t.z_mm, t.theta_deg)
         self._check_targets(pre, target)
+        self._may_command("the approach")
         _approach(rig.arm, pre, target, self.arm_cfg)
         tcp = rig.arm.read_pose().t_mm
         lap("move")
@@ -375,10 +383,11 @@ class Sweep:
         lap("judge")
 
         # Vent finger #2 first so the strip, still held by finger #1, does not fly off.
-        rig.regulators.set_pressure(2, 0.0)
-        rig.regulators.set_pressure(1, 0.0)
+        self._set(2, 0.0)
+        self._set(1, 0.0)
         rig.regulators.vent()
         clock.sleep(timing["reset_s"])
+        self._may_command("the retreat")
         _retreat(rig.arm, pre, self.observe, self.arm_cfg)
         lap("reset")
         return _TrialOutcome(judgement, (round(tcp[0], 3), round(tcp[1], 3), round(tcp[2], 3)), p1, p2, phases)
@@ -442,17 +451,18 @@ class Sweep:
                 while True:
                     attempt = fault_attempts.get(t.trial_index, 0)
                     started_at, t0, w0 = utc_now(), rig_now(), time.monotonic()
-                    with control.critical():
-                        store.begin_trial(t.trial_index, t0)
                     try:
+                        with control.critical():
+                            store.begin_trial(t.trial_index, t0)
                         out = self.run_trial(t)
                     except Interrupted:
-                        rig.make_safe()
-                        with control.critical():
-                            store.record_attempt(t.trial_index, attempt + 1, "aborted", "interrupted", started_at, rig_now() - t0)
-                            store.set_status("interrupted", current_trial="")
+                        self._record_interrupted(t, attempt, started_at, rig_now() - t0)
                         raise
                     except HardwareError as exc:
+                        if control.abort_requested:
+                            # A stop signal that reached a device as an error is still a stop.
+                            self._record_interrupted(t, attempt, started_at, rig_now() - t0)
+                            raise Interrupted("interrupted: rig made safe, trial recorded as aborted; resume with --resume") from exc
                         problems = rig.make_safe()
                         self._strip = None
                         consecutive += 1
@@ -484,6 +494,8 @@ class Sweep:
                                 raise HardwareError(f"sweep aborted after {why}; resume with --resume") from exc
                         if final:
                             break
+                        if control.stop_requested:
+                            break  # no retry after a stop: --resume runs this trial again
                         continue
                     consecutive = 0
                     j = out.judgement
@@ -508,11 +520,19 @@ class Sweep:
             status, message = "stopped", "stopped before the design was done; resume with --resume"
         return SweepResult(status, n_done, total[0], counts, rig_now(), time.monotonic() - wall0, message)
 
+    def _record_interrupted(self, t: PlannedTrial, attempt: int, started_at: str, duration_s: float) -> None:
+        """Safe first, then the attempt as `aborted`: the trial runs again on resume."""
+        self.rig.make_safe()
+        with self.control.critical():
+            self.store.record_attempt(t.trial_index, attempt + 1, "aborted", "interrupted", started_at, duration_s)
+            self.store.set_status("interrupted", current_trial="")
+
     def _safe_start(self) -> None:
         self.rig.regulators.vent()
         problems = self.profile.pose_violations(self.observe, "observe pose")
         if problems:
             raise SafetyError(problems[0])
+        self._may_command("the move to the observe pose")
         self.rig.arm.move_to(self.observe, speed_mm_s=self.arm_cfg["speed_mm_s"], accel_mm_s2=self.arm_cfg["accel_mm_s2"])
 
     def _recover_crashed_trial(self, done: set[int]) -> None:

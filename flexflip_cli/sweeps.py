@@ -181,13 +181,15 @@ def run_stored(
     """Run the remaining trials of an open run; the rig is safe and closed however it ends."""
     control = control or StopControl()
     try:
-        rig = rig or build_rig(prof, int(store.manifest.get("seed", 0)))
-        try:
-            with control.installed():
+        # The stop signals are handled from before the devices come up, so a SIGTERM while the
+        # rig connects (the UR connection check's child included) unwinds through their clean-up.
+        with control.installed():
+            rig = rig or build_rig(prof, int(store.manifest.get("seed", 0)))
+            try:
                 return Sweep(store, prof, rig, control=control, on_progress=on_progress, on_pause=on_pause,
                              planner=planner).run()
-        finally:
-            rig.close()
+            finally:
+                rig.close()
     finally:
         store.close()
 

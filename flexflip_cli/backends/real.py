@@ -96,6 +96,9 @@ def build_real_rig(prof: Profile):
     except Exception as exc:  # a backend library failing in its own way is still a hardware error
         _close_all(opened)
         raise HardwareError(f"could not bring up the rig: {exc}") from exc
+    except BaseException:  # a stop signal (Interrupted) while devices come up
+        _close_all(opened)
+        raise
 
 
 def _build_arm(prof: Profile):

@@ -165,13 +165,16 @@ def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -
     package_root = str(Path(__file__).resolve().parents[2])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
     code = "from flexflip_cli.backends.ur import rehearsal_main; rehearsal_main()"
-    # The last argument only names the process in `ps`.
+    # The child dies with this process even if it is killed outright (SIGKILL: no clean-up
+    # here runs); it is told our pid to check. The last argument only names it in `ps`.
     try:
         child = subprocess.Popen(
-            [sys.executable, "-c", code, kind, host, repr(float(frequency)), "flexflip-rehearsal"],
+            [sys.executable, "-c", code, kind, host, repr(float(frequency)), str(os.getpid()), "flexflip-rehearsal"],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
     except OSError as e:
         raise HardwareError(f"{where}: cannot start the connection check: {e}") from e
+    # Killed and reaped on every way out: an answer, a timeout, an error, or a stop signal
+    # (SIGTERM, Ctrl-C) raised while we wait for it.
     try:
         # "ready" once ur_rtde is imported; the connect timeout runs from there.
         lines = _ChildLines(child)
@@ -195,7 +198,7 @@ _TAG = "flexflip-rehearsal: "
 
 
 def rehearsal_main() -> None:
-    """The checking child (`python -c` ... `rehearsal_main()` kind host frequency): say "ready"
+    """The checking child (`python -c` ... `rehearsal_main()` kind host frequency parent-pid): say "ready"
     once ur_rtde is imported, then "ok" or "error <text>" after one connect and disconnect."""
     import sys
 
@@ -203,7 +206,8 @@ def rehearsal_main() -> None:
         sys.stdout.write(_TAG + text.replace("\n", " ") + "\n")
         sys.stdout.flush()
 
-    kind, host, frequency = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    kind, host, frequency, parent = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+    _die_with_parent(parent)
     try:
         import rtde_control  # noqa: F401 - imported before "ready", so start-up is not timed
         import rtde_io  # noqa: F401
@@ -216,6 +220,21 @@ def rehearsal_main() -> None:
         say("ok")
     except BaseException as e:  # noqa: BLE001 - reported to the parent as text
         say("error " + (str(e) or type(e).__name__))
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Ask Linux to SIGKILL this process when its parent dies; exit now if it already has."""
+    import ctypes
+    import os
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: the parent's own clean-up is the only guard
+    if os.getppid() != parent_pid:
+        os._exit(1)
 
 
 class _ChildLines:

@@ -6,6 +6,7 @@ import os
 import re
 import select
 import threading
+import time
 import tty
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -64,7 +65,8 @@ class PtyBridge:
 
     mode: "ok" answers the protocol; "err" answers `ERR <reason>` to the commands in `err_on`
     (all by default); "silent" reads and never answers; "partial" answers without the newline.
-    Pressures are quantised to `step_kpa` (a 12-bit DAC over 500 kPa by default).
+    Pressures are quantised to `step_kpa` (a 12-bit DAC over 500 kPa by default). A command
+    whose first word is in `hold_on` is answered only after `hold_s` (a slow bridge).
     """
 
     mode: str = "ok"
@@ -74,12 +76,16 @@ class PtyBridge:
     ident: str = "ID itvbridge 1.2 2"
     kpa: dict[int, float] = field(default_factory=lambda: {1: 0.0, 2: 0.0})
     received: list[str] = field(default_factory=list)
+    hold_s: float = 0.0
+    hold_on: tuple[str, ...] = ()
 
     def answer(self, line: str) -> str | None:
         self.received.append(line)
         word = line.split(" ", 1)[0]
         if self.mode == "silent":
             return None
+        if word in self.hold_on:
+            time.sleep(self.hold_s)
         if self.mode == "err" and word in self.err_on:
             return "ERR overpressure alarm\n"
         reply = self._protocol(line)
