@@ -71,6 +71,7 @@ def plan_run(
     check = check_plan(prof, trials)
     if not check.ok:
         raise SafetyError(f"{len(check.violations)} limit violation(s), first: {check.violations[0]} (see `flexflip plan`)")
+    check_preconditions(prof)
     manifest = {
         "command": command,
         "label": label,
@@ -156,7 +157,18 @@ def open_run(path: Path) -> tuple[RunStore, Profile]:
 
     manifest = read_manifest(path)
     prof = profile_from_manifest(manifest["profile"], f"{path}/manifest.json", bool(manifest.get("dry_run")))
+    check_preconditions(prof)
     return RunStore.open(path, sync=journal_sync(prof)), prof
+
+
+def check_preconditions(prof: Profile) -> None:
+    """Each real device's preconditions (a terminal for the operator judge, the serial port,
+    the UR answering), before a run is created or reopened and before anything moves."""
+    if prof.is_mock:
+        return
+    from flexflip_cli.backends.real import check_preconditions as check_devices
+
+    check_devices(prof)
 
 
 def build_rig(prof: Profile, seed: int) -> Rig:

@@ -33,9 +33,15 @@ class OperatorJudge:
         """The process's own terminal: `input`, stdout, and whether stdin is a tty."""
         return cls(input, sys.stdout, lambda: sys.stdin.isatty())
 
+    @staticmethod
+    def check_terminal(is_tty: Callable[[], bool]) -> None:
+        """InputError unless there is a terminal to ask at (checked before a sweep starts)."""
+        if not is_tty():
+            raise InputError("the operator judge needs a terminal (stdin is not a tty); "
+                             "run the sweep at one, or choose another judge")
+
     def judge(self, ctx: TrialContext) -> Judgement:
-        if not self._is_tty():
-            raise InputError("the operator judge needs a terminal (stdin is not a tty)")
+        self.check_terminal(self._is_tty)
         prompt = (
             f"trial {ctx.trial_index} (x {ctx.x_mm:g} mm, z {ctx.z_mm:g} mm, "
             f"θ {ctx.theta_deg:g}°): success [s] / failure [f {'|'.join(FAILURE_MODES)}] / "

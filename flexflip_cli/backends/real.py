@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from flexflip_cli.backends.hw_config import ArmConfig, DigitalInputConfig, RegulatorConfig, SafetyConfig
-from flexflip_cli.errors import FlexflipError, HardwareError
+from flexflip_cli.errors import FlexflipError, HardwareError, InputError
 from flexflip_cli.profile import Profile
 
 _ARM_KEYS = ("host", "connect_timeout_s", "speed_mm_s", "accel_mm_s2", "approach_speed_mm_s", "tcp_offset", "rtde_frequency_hz")
@@ -56,6 +56,46 @@ def validate_device_tables(prof: Profile) -> None:
             vision_configs(prof)
     if devices["judge"] == "digital_input":
         DigitalInputConfig.from_mapping(prof.section("judge").get("digital_input", {}), "judge.digital_input")
+
+
+def check_preconditions(prof: Profile) -> None:
+    """What each device the profile names needs, checked before a run is created or opened and
+    before anything moves: InputError (exit 2) when this set-up cannot work (the operator judge
+    without a terminal), HardwareError (exit 3) when a device is not there (no serial port, no
+    UR answering RTDE). Nothing here moves the arm or commands a pressure."""
+    import os
+    import sys
+    from pathlib import Path
+
+    devices = prof.devices
+    if devices["judge"] == "operator":
+        from flexflip_cli.backends.judges import OperatorJudge
+
+        OperatorJudge.check_terminal(lambda: sys.stdin is not None and sys.stdin.isatty())
+    if devices["judge"] == "digital_input" and devices["arm"] != "ur_rtde":
+        raise InputError("the digital_input judge reads a UR input: it needs devices.arm = \"ur_rtde\"")
+    if devices["regulators"] == "serial":
+        port = regulator_config(prof).serial.port
+        if port.startswith("/"):  # a device path (pyserial also takes URLs and COM names)
+            if not Path(port).exists():
+                raise HardwareError(f"regulators: serial port {port} does not exist (is the bridge plugged in?)")
+            if not os.access(port, os.R_OK | os.W_OK):
+                raise HardwareError(f"regulators: no permission to open {port}")
+    if devices["camera"] == "opencv" and sys.platform.startswith("linux"):
+        device = vision_configs(prof)[0].device
+        path = Path(f"/dev/video{device}") if isinstance(device, int) else Path(device)
+        if (isinstance(device, int) or device.startswith("/")) and not path.exists():
+            raise HardwareError(f"camera: {path} does not exist (is the camera plugged in?)")
+    hosts = []
+    if devices["arm"] == "ur_rtde":
+        hosts.append(arm_config(prof).host)
+    if devices["regulators"] == "ur_analog":
+        hosts.append(regulator_config(prof).ur_analog.host)
+    if hosts:
+        from flexflip_cli.backends.ur import probe_rtde
+
+        for host in dict.fromkeys(hosts):
+            probe_rtde(host, prof.section("arm")["connect_timeout_s"])
 
 
 def build_real_rig(prof: Profile):
