@@ -17,13 +17,17 @@ names the trial in progress at every moment and `begin_trial` of that next trial
 write. A process that dies during a trial is thus known on resume (the mark may also name a trial
 that was about to start: it is run again either way).
 
-A run is created in a sibling temporary directory and renamed into place, so a failed start
-leaves nothing behind; an existing run is never overwritten.
+A run is created in a sibling temporary directory (`.NAME.*.partial`, locked by its creator)
+and renamed into place, so a failed start leaves nothing behind; an existing run is never
+overwritten, and of several sweeps creating the same run at once exactly one wins. A partial
+directory left by a creator that was killed is removed by the next creation beside it.
 """
 
 from __future__ import annotations
 
+import errno
 import fcntl
+import glob
 import json
 import os
 import platform
@@ -47,6 +51,7 @@ if TYPE_CHECKING:
 FORMAT = "flexflip-run/1"
 MANIFEST = "manifest.json"
 JOURNAL = "trials.sqlite"
+LOCK = ".lock"
 
 TRIAL_COLUMNS = (
     "trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "outcome", "failure_mode",
@@ -207,10 +212,18 @@ class RunStore:
         parent = path.resolve().parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
+            _remove_abandoned_partials(parent, path.name)
             tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=parent))
         except OSError as exc:
             raise StoreError(f"cannot create {path}: {exc.strerror}") from None
+        lock_fd = -1
         try:
+            # Held from now until the run is closed: the partial directory is visibly ours while
+            # we build it, and the finished run is ours before anyone else can open it. Locked
+            # before it takes its name, so no one can find the lock file and take it first.
+            lock_fd = os.open(tmp / f"{LOCK}.new", os.O_RDWR | os.O_CREAT, 0o644)
+            fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            os.rename(tmp / f"{LOCK}.new", tmp / LOCK)
             full = full_manifest(manifest, len(plan))
             conn = sqlite3.connect(tmp / JOURNAL)
             conn.executescript(_SCHEMA)
@@ -222,28 +235,44 @@ class RunStore:
             conn.commit()
             conn.close()
             _write_json_atomic(tmp / MANIFEST, full)
-            os.rename(tmp, path)
+            try:
+                os.rename(tmp, path)
+            except OSError as exc:
+                if exc.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
+                    raise StoreError(f"{path} already holds a run (another sweep created it at the same time)") from None
+                raise StoreError(f"cannot create {path}: {exc.strerror}") from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
+            if lock_fd >= 0:
+                os.close(lock_fd)
             raise
-        return cls.open(path, sync=sync)
+        return cls._open_locked(path, lock_fd, sync)
 
     @classmethod
     def open(cls, path: Path, *, sync: str = "full") -> RunStore:
         """Open an existing run for writing, taking its lock (one sweep per run at a time)."""
         path = Path(path)
-        manifest = read_manifest(path)
-        fd = os.open(path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        read_manifest(path)
+        fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
             raise StoreError(f"{path} is in use by another sweep") from None
-        conn = sqlite3.connect(path / JOURNAL, isolation_level=None)
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute(f"PRAGMA synchronous={'FULL' if sync == 'full' else 'NORMAL'}")
-        _add_rig_columns(conn)
-        _add_batch_columns(conn)
+        return cls._open_locked(path, fd, sync)
+
+    @classmethod
+    def _open_locked(cls, path: Path, fd: int, sync: str) -> RunStore:
+        try:
+            manifest = read_manifest(path)
+            conn = sqlite3.connect(path / JOURNAL, isolation_level=None)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute(f"PRAGMA synchronous={'FULL' if sync == 'full' else 'NORMAL'}")
+            _add_rig_columns(conn)
+            _add_batch_columns(conn)
+        except BaseException:
+            os.close(fd)
+            raise
         return cls(path, manifest, conn, fd)
 
     def close(self) -> None:
@@ -395,6 +424,40 @@ class _Transaction:
             self.conn.execute("COMMIT")
         else:
             self.conn.execute("ROLLBACK")
+
+
+def _remove_abandoned_partials(parent: Path, name: str, min_age_s: float = 60.0) -> None:
+    """Remove `.NAME.*.partial` directories beside a new run whose creator is gone.
+
+    A creator holds the lock file in its partial directory until it is renamed into place, so a
+    lock we can take means the creator was killed. One without a lock file (killed between
+    mkdtemp and taking the lock, or made by an older flexflip) must be older than `min_age_s`.
+    """
+    import time
+
+    for partial in parent.glob(f".{glob.escape(name)}.*.partial"):
+        if not partial.is_dir() or partial.is_symlink():
+            continue
+        try:
+            fd = os.open(partial / LOCK, os.O_RDWR)
+        except FileNotFoundError:
+            try:
+                if time.time() - partial.stat().st_mtime > min_age_s:
+                    shutil.rmtree(partial, ignore_errors=True)
+            except OSError:
+                pass
+            continue
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue  # its creator is still at work
+        try:
+            shutil.rmtree(partial, ignore_errors=True)
+        finally:
+            os.close(fd)
 
 
 def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
