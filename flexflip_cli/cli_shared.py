@@ -56,6 +56,7 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> 
     from flexflip_cli.cli import EXIT_INTERRUPTED, _ask_to_continue, _hms
     from flexflip_cli.shared_worker import open_worker, run_worker, worker_seed
 
+    sweeps.check_preconditions(prof)  # before joining the run and before anything moves
     store = open_worker(ref, prof)
     typer.echo(f"worker     {store.worker} ({prof.name}) on {ref}, lease {store.lease_s:g} s", err=True)
     try:
