@@ -1,6 +1,7 @@
 """The `flexflip` command line: parses, builds library objects, calls one function, prints.
 
-Exit codes: 0 ok; 2 bad input (one line on stderr, nothing written); 3 hardware error;
+Exit codes: 0 ok; 2 bad input (one line on stderr, nothing written); 3 hardware error; 4 storage
+error (disk full or read-only: nothing half-written, committed trials kept);
 130 interrupted (the run is resumable).
 """
 
@@ -32,7 +33,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_STORAGE, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
 
 def fail(message: str, code: int = EXIT_INPUT) -> None:

@@ -47,12 +47,14 @@ def fit(
     run_name: RunNameOpt = None,
 ) -> None:
     """Fit the z–θ law and the x interval, with the band model's checks. Exit 2 on bad input."""
-    from flexflip_cli.analysis.load import load_trials
-    from flexflip_cli.analysis.methods import fit_report, format_report
+    from flexflip_cli.analysis.load import check_fit_options, load_trials
+    from flexflip_cli.analysis.methods import fit_report, format_report, validate_fit_options
     from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.cli_shared import source_of
 
     try:
+        validate_fit_options(threshold, x_fraction, n_boot)  # before anything is read
+        check_fit_options(seed=seed, plot=plot)
         if by not in (None, "rig"):
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
         source = source_of(run, store, run_name, "a run directory or CSV")
@@ -128,11 +130,15 @@ def report(
 ) -> None:
     """Write one self-contained HTML report of a run. Exit 2 on bad input."""
     from flexflip_cli.analysis.methods import validate_fit_options
+    from flexflip_cli.analysis.load import check_fit_options
     from flexflip_cli.analysis.report import write_report
     from flexflip_cli.cli_shared import pulled_copy, source_of
 
     try:
         validate_fit_options(DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, n_boot)
+        check_fit_options(n_boot=n_boot, seed=seed)
+        if out.exists() and not out.is_dir():
+            raise InputError(f"--out {out} is an existing file; give a directory for report.html")
         source = source_of(run, store, run_name)
         if isinstance(source, Path) and not source.is_dir():
             raise InputError(f"{run} is not a run directory")

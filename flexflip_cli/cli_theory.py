@@ -15,6 +15,7 @@ import numpy as np
 import typer
 
 from flexflip_cli.errors import FlexflipError, InputError, ProfileError
+from flexflip_cli.files import atomic_outputs
 
 theory_app = typer.Typer(help="The paper's mechanics: elastica energy and friction maps, finger tip paths.")
 
@@ -24,7 +25,13 @@ def _fail(err: FlexflipError) -> None:
     raise typer.Exit(err.exit_code)
 
 
+# The largest map grid: 2001 × 2001 points (about 4 million solves, minutes and ~1 GB).
+MAX_MAP_POINTS_PER_AXIS = 2001
+
+
 def _check_out(path: Path) -> None:
+    if path.is_dir():
+        raise InputError(f"{path} is a directory; give a file name")
     parent = path.resolve().parent
     if not parent.is_dir():
         raise InputError(f"{path}: directory does not exist")
@@ -90,8 +97,9 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
     from flexflip_cli.mechanics.maps import VIEWS, compute_map, plot_map, write_map_csv
 
     try:
-        if nx < 2 or nz < 2:
-            raise InputError("--nx and --nz must be >= 2")
+        for name, n in (("--nx", nx), ("--nz", nz)):
+            if not 2 <= n <= MAX_MAP_POINTS_PER_AXIS:
+                raise InputError(f"{name} must be between 2 and {MAX_MAP_POINTS_PER_AXIS}, got {n}")
         if view not in VIEWS:
             raise InputError(f"--view: one of {', '.join(VIEWS)}")
         if width not in WIDTHS_IN:
@@ -103,7 +111,8 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
     except FlexflipError as err:
         _fail(err)
     grid = compute_map(nx, nz)
-    write_map_csv(grid, out)
+    with atomic_outputs(out) as (tmp,):  # whole or not at all (a full disk leaves no partial CSV)
+        write_map_csv(grid, tmp)
     written = [out]
     if plot is not None:
         written += list(plot_map(grid, plot, view, width))
@@ -144,12 +153,25 @@ def load_mechanics_config(profile: Path):  # -> MechanicsConfig
     from flexflip_cli.mechanics.simulator import MechanicsConfig
 
     try:
-        data = tomllib.loads(profile.read_text())
+        data = tomllib.loads(profile.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ProfileError(f"profile not found: {profile}") from None
+    except UnicodeDecodeError:
+        raise ProfileError(f"{profile}: not a TOML text file (not UTF-8)") from None
     except (OSError, tomllib.TOMLDecodeError) as err:
         raise ProfileError(f"{profile}: {err}") from None
+    for table in ("hand", "mechanics", "strip", "regulators"):
+        if not isinstance(data.get(table, {}), dict):
+            raise ProfileError(f"{profile}: [{table}] must be a table, got {data[table]!r}")
     reg = data.get("regulators", {})
+    pressures = []
+    for key, default in (("p1_mpa", 0.15), ("p2_mpa", 0.3)):
+        value = reg.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise ProfileError(f"{profile}: regulators.{key} must be a pressure >= 0 (MPa), got {value!r}")
+        pressures.append(float(value))
     return MechanicsConfig.from_mapping(data.get("hand", {}), data.get("mechanics", {}), data.get("strip", {}),
-                                        reg.get("p1_mpa", 0.15), reg.get("p2_mpa", 0.3))
+                                        *pressures)
 
 
 def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV with p_mpa, curvature_per_mm"),
@@ -178,7 +200,7 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
         if csv is not None:
             try:
                 p, k = read_curvature_csv(csv)
-            except (OSError, ValueError) as err:
+            except (OSError, ValueError, UnicodeDecodeError) as err:
                 raise InputError(str(err).splitlines()[0] if str(err) else f"{csv}: unreadable") from None
         else:
             if not images.is_dir():
@@ -190,8 +212,12 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
                 raise InputError("--pressures: comma-separated numbers") from None
             if not files or len(files) != p.size:
                 raise InputError(f"--images: {len(files)} image(s) for {p.size} pressure(s)")
+            if not np.all(np.isfinite(p)):
+                raise InputError("--pressures: every pressure must be a finite number")
             import cv2
 
+            # An unreadable file is reported once, below, not also in OpenCV's own log lines.
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
             k = []
             for f in files:
                 img = cv2.imread(str(f))

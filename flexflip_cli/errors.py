@@ -39,6 +39,16 @@ class SafetyError(InputError):
     """A planned pose or pressure outside the profile's limits."""
 
 
+class StorageError(FlexflipError):
+    """The disk failed a write: full, read-only, over quota, an I/O error. Exit 4.
+
+    Nothing is left half-written (partial files are removed) and committed trials are kept; a
+    sweep stopped by it is resumable once the disk is fixed.
+    """
+
+    exit_code = 4
+
+
 class HardwareError(FlexflipError):
     """A device failed. Recoverable ones make the trial a `fault` and are retried."""
 

@@ -12,6 +12,9 @@ import numpy as np
 from flexflip_cli.errors import GridError
 
 ORDERS = ("random", "serpentine", "blocked")
+# The largest run: 200 000 trials, 22 × the paper's 9100 (about three weeks of rig time at
+# 9 s a trial); the plan of such a run takes some 100 MB to build. Above it, refused.
+MAX_TRIALS = 200_000
 
 
 @dataclass(frozen=True)
@@ -44,10 +47,18 @@ class AxisRange:
             raise GridError(f"{name}: step must be > 0, got {step:g}")
         if stop < start:
             raise GridError(f"{name}: range is reversed ({start:g} > {stop:g})")
+        n = (stop - start) / step + 1
+        if not n <= MAX_TRIALS:  # also an overflow to inf
+            raise GridError(f"{name}: {start:g}:{stop:g}:{step:g} has {n:.3g} values, above the bound of {MAX_TRIALS:,} trials per run")
         return cls(float(start), float(stop), float(step))
 
+    @property
+    def count(self) -> int:
+        """How many values the range holds (computed, not enumerated)."""
+        return int(math.floor((self.stop - self.start) / self.step + 1e-9)) + 1
+
     def values(self) -> np.ndarray:
-        n = int(math.floor((self.stop - self.start) / self.step + 1e-9)) + 1
+        n = self.count
         # Rounding keeps 0.1-steps from drifting to 0.30000000000000004.
         return np.round(self.start + self.step * np.arange(n), 9)
 
@@ -67,6 +78,11 @@ class GridSpec:
     def __post_init__(self) -> None:
         if self.repeats < 1:
             raise GridError(f"repeats must be >= 1, got {self.repeats}")
+        n = self.n_trials
+        if n > MAX_TRIALS:
+            raise GridError(
+                f"the grid has {n:,} trials (x {self.x.count:,} × z {self.z.count:,} × θ {self.theta.count:,} "
+                f"× {self.repeats:,} repeats), above the bound of {MAX_TRIALS:,} trials per run")
 
     @classmethod
     def paper(cls) -> GridSpec:
@@ -128,7 +144,7 @@ class GridSpec:
 
     @property
     def n_configs(self) -> int:
-        return len(self.x.values()) * len(self.z.values()) * len(self.theta.values())
+        return self.x.count * self.z.count * self.theta.count
 
     @property
     def n_trials(self) -> int:
@@ -151,6 +167,15 @@ class PlannedTrial:
     batch: int | None = None
 
 
+MAX_SEED = 2**63 - 1  # a seed is stored as an SQLite integer
+
+
+def check_seed(seed: int, name: str = "--seed") -> None:
+    """GridError unless `seed` is an integer in 0..2**63 - 1 (what numpy and the journal take)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise GridError(f"{name} must be an integer from 0 to {MAX_SEED}, got {seed!r}")
+
+
 def plan_order(grid: GridSpec, order: str = "random", seed: int = 0) -> list[PlannedTrial]:
     """The trials in the order they will run.
 
@@ -161,6 +186,7 @@ def plan_order(grid: GridSpec, order: str = "random", seed: int = 0) -> list[Pla
     """
     if order not in ORDERS:
         raise GridError(f"--order must be one of {', '.join(ORDERS)}, got {order!r}")
+    check_seed(seed)
     configs = grid.configs()
     nx, nz, nt = len(grid.x.values()), len(grid.z.values()), len(grid.theta.values())
     reps = grid.repeats

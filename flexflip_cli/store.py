@@ -42,8 +42,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from flexflip_cli import __version__
-from flexflip_cli.errors import StoreError
-from flexflip_cli.grid import PlannedTrial
+from flexflip_cli.errors import FlexflipError, StorageError, StoreError
+from flexflip_cli.files import atomic_outputs, storage_error
+from flexflip_cli.grid import ORDERS, GridSpec, PlannedTrial
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -85,6 +86,35 @@ CREATE TABLE batches (
     batch INTEGER PRIMARY KEY, n_trials_before INTEGER NOT NULL, created_at TEXT NOT NULL,
     decision TEXT NOT NULL);
 """
+
+
+# The manifest fields that define the plan; their hash (with the plan table's rows) is recorded
+# at creation, and a run whose manifest no longer matches it is not resumed.
+PLAN_FIELDS = ("grid", "order", "seed", "n_trials")
+
+
+def plan_digest(manifest: dict[str, Any], plan_rows: list[tuple]) -> str:
+    """sha256 of the plan-defining manifest fields and every row of the plan table."""
+    import hashlib
+
+    ident = {k: manifest.get(k) for k in PLAN_FIELDS}
+    h = hashlib.sha256(json.dumps(ident, sort_keys=True, separators=(",", ":")).encode())
+    for row in plan_rows:
+        h.update(repr(tuple(row)).encode())
+    return h.hexdigest()
+
+
+def journal_error(exc: sqlite3.Error, db: Path) -> FlexflipError:
+    """A damaged journal is bad input (exit 2); a write the disk refused is a StorageError."""
+    text = " ".join(str(exc).split())
+    low = text.lower()
+    if any(k in low for k in ("malformed", "not a database", "no such table", "encrypted", "corrupt")):
+        return StoreError(f"{db} is damaged ({text}); its committed rows may be saved with `sqlite3 {db} .recover`")
+    if "readonly" in low or "read-only" in low:
+        return StorageError(f"cannot write {db}: the file or its directory is read-only")
+    if "full" in low:
+        return StorageError(f"cannot write {db}: the disk is full (committed trials are kept; free space, then --resume)")
+    return StorageError(f"cannot write {db}: {text} (committed trials are kept)")
 
 
 def utc_now() -> str:
@@ -215,8 +245,9 @@ class RunStore:
             _remove_abandoned_partials(parent, path.name)
             tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=parent))
         except OSError as exc:
-            raise StoreError(f"cannot create {path}: {exc.strerror}") from None
+            raise storage_error(exc, str(path)) from None
         lock_fd = -1
+        conn = None
         try:
             # Held from now until the run is closed: the partial directory is visibly ours while
             # we build it, and the finished run is ours before anyone else can open it. Locked
@@ -225,26 +256,37 @@ class RunStore:
             fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             os.rename(tmp / f"{LOCK}.new", tmp / LOCK)
             full = full_manifest(manifest, len(plan))
+            rows = [(t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg) for t in plan]
+            full["plan_sha256"] = plan_digest(full, rows)
+            ident = json.dumps({k: full.get(k) for k in PLAN_FIELDS}, sort_keys=True)
             conn = sqlite3.connect(tmp / JOURNAL)
             conn.executescript(_SCHEMA)
             conn.executemany(_INSERT_PLAN, [_plan_values(t) for t in plan])
             conn.executemany(
                 "INSERT INTO state VALUES (?, ?)",
-                [("status", "created"), ("current_trial", ""), ("rig_time_s", "0"), ("updated_at", utc_now())],
+                [("status", "created"), ("current_trial", ""), ("rig_time_s", "0"), ("updated_at", utc_now()),
+                 ("plan_fields", ident), ("plan_sha256", full["plan_sha256"]), ("plan_rows", str(len(rows)))],
             )
             conn.commit()
             conn.close()
+            conn = None
             _write_json_atomic(tmp / MANIFEST, full)
             try:
                 os.rename(tmp, path)
             except OSError as exc:
                 if exc.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
                     raise StoreError(f"{path} already holds a run (another sweep created it at the same time)") from None
-                raise StoreError(f"cannot create {path}: {exc.strerror}") from None
-        except BaseException:
+                raise storage_error(exc, str(path)) from None
+        except BaseException as exc:
+            if conn is not None:
+                conn.close()
             shutil.rmtree(tmp, ignore_errors=True)
             if lock_fd >= 0:
                 os.close(lock_fd)
+            if isinstance(exc, sqlite3.Error):
+                raise StorageError(f"cannot create {path}: {exc} (nothing was written)") from None
+            if isinstance(exc, OSError):
+                raise storage_error(exc, str(path)) from None
             raise
         return cls._open_locked(path, lock_fd, sync)
 
@@ -253,7 +295,10 @@ class RunStore:
         """Open an existing run for writing, taking its lock (one sweep per run at a time)."""
         path = Path(path)
         read_manifest(path)
-        fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise storage_error(exc, f"{path} (to continue the run)") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -263,17 +308,53 @@ class RunStore:
 
     @classmethod
     def _open_locked(cls, path: Path, fd: int, sync: str) -> RunStore:
+        conn = None
         try:
             manifest = read_manifest(path)
+            validate_manifest(manifest, path / MANIFEST)
             conn = sqlite3.connect(path / JOURNAL, isolation_level=None)
+            check_journal(conn, path / JOURNAL)
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute(f"PRAGMA synchronous={'FULL' if sync == 'full' else 'NORMAL'}")
             _add_rig_columns(conn)
             _add_batch_columns(conn)
-        except BaseException:
+            store = cls(path, manifest, conn, fd)
+            store._check_plan_identity()
+        except BaseException as exc:
+            if conn is not None:
+                conn.close()
             os.close(fd)
+            if isinstance(exc, sqlite3.Error):
+                raise journal_error(exc, path / JOURNAL) from None
             raise
-        return cls(path, manifest, conn, fd)
+        return store
+
+    def _check_plan_identity(self) -> None:
+        """Refuse a run whose manifest no longer matches the plan it was created with."""
+        state = self.state()
+        recorded = self.manifest.get("plan_sha256")
+        created_digest = state.get("plan_sha256")
+        if recorded is None and created_digest is None:
+            return  # a run from before the hash was recorded: nothing to compare
+        # The rows planned at creation (an adaptive sweep appends batches after them).
+        n_rows = int(state.get("plan_rows") or self.manifest.get("n_trials") or 0)
+        rows = self.conn.execute(
+            "SELECT trial_index, config_index, repeat, x_mm, z_mm, theta_deg FROM plan WHERE trial_index < ?"
+            " ORDER BY trial_index", (n_rows,)).fetchall()
+        now = plan_digest(self.manifest, rows)
+        expected = created_digest or recorded
+        if now == expected and recorded in (None, expected):
+            return
+        try:
+            created = json.loads(state.get("plan_fields") or "{}")
+        except json.JSONDecodeError:
+            created = {}
+        changed = [f"{k} {json.dumps(created[k])} → {json.dumps(self.manifest.get(k))}"
+                   for k in PLAN_FIELDS if k in created and created[k] != self.manifest.get(k)]
+        if not changed:
+            changed = ["plan_sha256 edited" if now == expected else "the journal's plan table changed"]
+        raise StoreError(f"{self.path / MANIFEST} no longer matches the plan this run was created with "
+                         f"({'; '.join(changed)}); refusing to resume: undo the edit or start a new run")
 
     def close(self) -> None:
         self.conn.close()
@@ -282,9 +363,8 @@ class RunStore:
     # --- reading ----------------------------------------------------------------------------
 
     def plan(self) -> list[PlannedTrial]:
-        rows = self.conn.execute(
-            "SELECT trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch FROM plan ORDER BY trial_index"
-        ).fetchall()
+        rows = self._query(
+            "SELECT trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch FROM plan ORDER BY trial_index")
         return [PlannedTrial(int(r[0]), int(r[1]), int(r[2]), r[3], r[4], r[5], r[6]) for r in rows]
 
     def judged_trials(self) -> list[tuple[float, float, float, int]]:
@@ -299,13 +379,19 @@ class RunStore:
         return [json.loads(r[0]) for r in rows]
 
     def done_indices(self) -> set[int]:
-        return {r[0] for r in self.conn.execute("SELECT trial_index FROM trials")}
+        return {r[0] for r in self._query("SELECT trial_index FROM trials")}
 
     def state(self) -> dict[str, str]:
-        return dict(self.conn.execute("SELECT key, value FROM state").fetchall())
+        return dict(self._query("SELECT key, value FROM state"))
 
     def counts(self) -> dict[str, int]:
-        return dict(self.conn.execute("SELECT outcome, COUNT(*) FROM trials GROUP BY outcome").fetchall())
+        return dict(self._query("SELECT outcome, COUNT(*) FROM trials GROUP BY outcome"))
+
+    def _query(self, sql: str) -> list[tuple]:
+        try:
+            return self.conn.execute(sql).fetchall()
+        except sqlite3.Error as exc:
+            raise journal_error(exc, self.path / JOURNAL) from None
 
     def remaining_trials(self, plan: list[PlannedTrial], done: set[int]) -> list[PlannedTrial]:
         """The trials this sweep still has to run, in run order (a shared store claims them one by one)."""
@@ -374,7 +460,7 @@ class RunStore:
             self._marked = extra["current_trial"] if extra["current_trial"] != "" else None
 
     def _transaction(self) -> _Transaction:
-        return _Transaction(self.conn)
+        return _Transaction(self.conn, self.path / JOURNAL)
 
 
 _INSERT_TRIAL = (
@@ -413,17 +499,33 @@ def _add_batch_columns(conn: sqlite3.Connection) -> None:
 
 
 class _Transaction:
-    def __init__(self, conn: sqlite3.Connection) -> None:
+    """One committed transaction; a write the disk refuses (full, I/O, read-only) is rolled back
+    and raised as one clear error, the rows committed before it untouched."""
+
+    def __init__(self, conn: sqlite3.Connection, db: Path) -> None:
         self.conn = conn
+        self.db = db
 
     def __enter__(self) -> None:
-        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            self.conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.Error as exc:
+            raise journal_error(exc, self.db) from None
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            self.conn.execute("COMMIT")
-        else:
-            self.conn.execute("ROLLBACK")
+            try:
+                self.conn.execute("COMMIT")
+                return
+            except sqlite3.Error as commit_exc:
+                exc = commit_exc
+        try:
+            if self.conn.in_transaction:
+                self.conn.execute("ROLLBACK")
+        except sqlite3.Error:
+            pass  # the transaction is gone with the failed write; nothing was committed
+        if isinstance(exc, sqlite3.Error):
+            raise journal_error(exc, self.db) from None
 
 
 def _remove_abandoned_partials(parent: Path, name: str, min_age_s: float = 60.0) -> None:
@@ -478,13 +580,65 @@ def read_manifest(path: Path) -> dict[str, Any]:
         raise StoreError(f"not a run directory: {path}")
     if not is_run(path):
         raise StoreError(f"{path} is not a flexflip run (no {MANIFEST} and {JOURNAL})")
+    where = path / MANIFEST
     try:
-        manifest = json.loads((path / MANIFEST).read_text())
+        manifest = json.loads((where).read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise StoreError(f"{where}: unreadable manifest: not UTF-8 text") from None
     except (OSError, json.JSONDecodeError) as exc:
-        raise StoreError(f"{path / MANIFEST}: unreadable manifest: {exc}") from None
+        raise StoreError(f"{where}: unreadable manifest: {exc}") from None
+    if not isinstance(manifest, dict):
+        raise StoreError(f"{where}: unreadable manifest: a JSON {type(manifest).__name__}, not an object")
     if manifest.get("format") != FORMAT:
         raise StoreError(f"{path}: unknown run format {manifest.get('format')!r}")
     return manifest
+
+
+def validate_manifest(manifest: dict[str, Any], where: Path) -> None:
+    """What resuming relies on: each field present and of its type (StoreError names it)."""
+
+    def bad(key: str, what: str) -> StoreError:
+        value = manifest.get(key, None)
+        got = "missing" if key not in manifest else f"got {json.dumps(value)[:60]}"
+        return StoreError(f"{where}: field {key!r} must be {what} ({got})")
+
+    def is_int(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    if not isinstance(manifest.get("profile"), dict):
+        raise bad("profile", "the profile as a JSON object")
+    if not isinstance(manifest.get("grid"), dict):
+        raise bad("grid", "an object with x, z, theta, repeats")
+    try:
+        GridSpec.from_mapping(manifest["grid"], where="grid")
+    except FlexflipError as exc:
+        raise StoreError(f"{where}: field 'grid': {exc}") from None
+    if manifest.get("order") not in (*ORDERS, "adaptive"):
+        raise bad("order", f"one of {', '.join(ORDERS)}, adaptive")
+    if not (is_int(manifest.get("seed")) and manifest["seed"] >= 0):
+        raise bad("seed", "an integer >= 0")
+    if not (is_int(manifest.get("n_trials")) and manifest["n_trials"] >= 0):
+        raise bad("n_trials", "an integer >= 0")
+    for key, kind, what in (("dry_run", bool, "true or false"), ("label", str, "a string"),
+                            ("command", str, "a string"), ("plan_sha256", str, "a string")):
+        if key in manifest and not isinstance(manifest[key], kind):
+            raise bad(key, what)
+
+
+def check_journal(conn: sqlite3.Connection, db: Path) -> None:
+    """A damaged journal (truncated, overwritten pages, not SQLite) is refused before any write."""
+    try:
+        problems = [r[0] for r in conn.execute("PRAGMA quick_check").fetchall()]
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    except sqlite3.Error as exc:
+        raise journal_error(exc, db) from None
+    if problems != ["ok"]:
+        first = " ".join(" ".join(problems).replace("*** in database main ***", "").split())
+        first = first if len(first) <= 100 else first[:97] + "..."
+        raise StoreError(f"{db} is damaged ({first}); its committed rows may be saved with `sqlite3 {db} .recover`")
+    missing = {"plan", "trials", "attempts", "state"} - tables
+    if missing:
+        raise StoreError(f"{db} is damaged (no {', '.join(sorted(missing))} table)")
 
 
 def _read_table(path: Path, query: str) -> pd.DataFrame:
@@ -494,9 +648,16 @@ def _read_table(path: Path, query: str) -> pd.DataFrame:
     from flexflip_cli.analysis.load import connect_readonly
 
     read_manifest(path)
-    conn = connect_readonly(Path(path) / JOURNAL)
+    db = Path(path) / JOURNAL
     try:
+        conn = connect_readonly(db)
+    except sqlite3.Error as exc:
+        raise journal_error(exc, db) from None
+    try:
+        check_journal(conn, db)
         return pd.read_sql_query(query, conn)
+    except (sqlite3.Error, pd.errors.DatabaseError) as exc:
+        raise StoreError(f"{db} is damaged or unreadable ({exc})") from None
     finally:
         conn.close()
 
@@ -529,33 +690,34 @@ def read_batches(path: Path) -> list[dict[str, Any]]:
 
 
 def export_run(path: Path, csv: Path | None = None, parquet: Path | None = None) -> list[Path]:
-    """Write the trial table as CSV and/or Parquet (Parquet needs pyarrow)."""
+    """Write the trial table as CSV and/or Parquet (Parquet needs pyarrow); both or neither."""
+    for target in (csv, parquet):
+        if target is None:
+            continue
+        target = Path(target)
+        if target.is_dir():
+            raise StoreError(f"{target} is a directory; give a file name")
+        if target.exists():
+            raise StoreError(f"{target} already exists; not overwriting it")
+        if not target.resolve().parent.is_dir():
+            raise StoreError(f"{target}: directory {target.parent} does not exist")
+    if parquet is not None:
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            raise StoreError("Parquet export needs pyarrow (pip install pyarrow)") from None
     from flexflip_cli.analysis.provenance import source_of_manifest
 
     df = read_trials(path)
     # Every exported row says where its outcome came from, so a CSV cannot lose it.
     df.insert(len(df.columns), "outcome_source", source_of_manifest(read_manifest(path)))
     written = []
-    for target in (csv, parquet):
-        if target is not None and Path(target).exists():
-            raise StoreError(f"{target} already exists; not overwriting it")
-    if parquet is not None:
-        try:
-            import pyarrow  # noqa: F401
-        except ImportError:
-            raise StoreError("Parquet export needs pyarrow (pip install pyarrow)") from None
-    for target, write in ((csv, lambda p: df.to_csv(p, index=False)), (parquet, lambda p: df.to_parquet(p, index=False))):
-        if target is None:
-            continue
-        target = Path(target)
-        tmp = target.with_name(f".{target.name}.tmp")
-        try:
+    jobs = [(Path(t), w) for t, w in ((csv, lambda p: df.to_csv(p, index=False)),
+                                      (parquet, lambda p: df.to_parquet(p, index=False))) if t is not None]
+    with atomic_outputs(*(t for t, _ in jobs)) as temps:
+        for tmp, (target, write) in zip(temps, jobs):
             write(tmp)
-            os.replace(tmp, target)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise StoreError(f"cannot write {target}: {exc.strerror}") from None
-        written.append(target)
+            written.append(target)
     return written
 
 

@@ -153,9 +153,10 @@ def planner_for(store: RunStore, on_decision: Callable[[dict[str, Any]], None] |
 
 
 def open_run(path: Path) -> tuple[RunStore, Profile]:
-    from flexflip_cli.store import read_manifest
+    from flexflip_cli.store import MANIFEST, read_manifest, validate_manifest
 
     manifest = read_manifest(path)
+    validate_manifest(manifest, Path(path) / MANIFEST)
     prof = profile_from_manifest(manifest["profile"], f"{path}/manifest.json", bool(manifest.get("dry_run")))
     check_preconditions(prof)
     return RunStore.open(path, sync=journal_sync(prof)), prof

@@ -17,15 +17,11 @@ from flexflip_cli.analysis.law import LawFit
 FORMATS: tuple[str, ...] = ("png", "svg")
 
 
-def _save(fig: Figure, out_dir: Path, stem: str) -> list[Path]:
-    paths = []
-    for fmt in FORMATS:
-        path = out_dir / f"{stem}.{fmt}"
+def _save(fig: Figure, paths: list[Path]) -> None:
+    for path in paths:
         # No timestamp in the SVG so the same data gives the same file.
-        metadata = {"Date": None} if fmt == "svg" else None
+        metadata = {"Date": None} if path.suffix == ".svg" else None
         fig.savefig(path, dpi=120, metadata=metadata)
-        paths.append(path)
-    return paths
 
 
 def _law_label(fit: LawFit) -> str:
@@ -144,12 +140,31 @@ def _edges(centres: np.ndarray) -> np.ndarray:
 
 
 def write_figures(df: pd.DataFrame, fit: LawFit, out_dir: Path) -> list[Path]:
-    """Write the three figures as PNG and SVG into out_dir (created); returns the paths."""
+    """Write the three figures as PNG and SVG into out_dir (created); returns the paths.
+
+    All six files appear together or none do (a full disk leaves no partial figure)."""
+    from flexflip_cli.files import atomic_outputs, storage_error
+
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    made = not out_dir.exists()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise storage_error(exc, str(out_dir)) from None
     rates = config_rates(df)
-    paths: list[Path] = []
-    paths += _save(figure_feasible_3d(rates, fit), out_dir, "fig5_feasible_3d")
-    paths += _save(figure_rate_per_x(rates, fit), out_dir, "rate_per_x")
-    paths += _save(figure_feasible_per_x(fit), out_dir, "feasible_per_x")
+    figures = (("fig5_feasible_3d", lambda: figure_feasible_3d(rates, fit)),
+               ("rate_per_x", lambda: figure_rate_per_x(rates, fit)),
+               ("feasible_per_x", lambda: figure_feasible_per_x(fit)))
+    paths = [out_dir / f"{stem}.{fmt}" for stem, _ in figures for fmt in FORMATS]
+    try:
+        with atomic_outputs(*paths) as temps:
+            for i, (_, build) in enumerate(figures):
+                _save(build(), temps[i * len(FORMATS):(i + 1) * len(FORMATS)])
+    except BaseException:
+        if made:
+            try:
+                out_dir.rmdir()
+            except OSError:
+                pass
+        raise
     return paths

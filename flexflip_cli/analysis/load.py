@@ -92,11 +92,34 @@ def load_trials(path: Path | str | object) -> pd.DataFrame:
     df["success"] = _success_column(df["success"], path)
     for column in ("x_mm", "z_mm", "theta_deg"):
         df[column] = pd.to_numeric(df[column], errors="coerce")
+    _check_finite_coordinates(df, path)
     if "outcome" not in df.columns:
         # A bare CSV of (x, z, θ, success): every row with a success value is a counted trial.
         df["outcome"] = np.where(df["success"] == 1.0, "success",
                                  np.where(df["success"] == 0.0, "failure", "excluded"))
     return df
+
+
+def check_fit_options(seed: int | None = None, plot: Path | None = None) -> None:
+    """InputError (one line, before anything is read or written) for a seed out of range or
+    figures asked onto an existing file; the rule and n_boot are methods.validate_fit_options'."""
+    if seed is not None:
+        from flexflip_cli.grid import check_seed
+
+        check_seed(seed)
+    if plot is not None and Path(plot).exists() and not Path(plot).is_dir():
+        raise InputError(f"--plot {plot} is an existing file; give a directory for the figures")
+
+
+def _check_finite_coordinates(df: pd.DataFrame, path: Path) -> None:
+    """Infinite coordinates are refused (blank ones are missing values and are left out)."""
+    coords = df[["x_mm", "z_mm", "theta_deg"]].to_numpy(dtype=float)
+    bad = np.isinf(coords)
+    if bad.any():
+        row, col = map(int, np.argwhere(bad)[0])
+        where = f"line {row + 2}" if path.is_file() else f"trial row {row + 1}"
+        name = ("x_mm", "z_mm", "theta_deg")[col]
+        raise InputError(f"{path}: {where}: {name} is {coords[row, col]}; coordinates must be finite")
 
 
 def counted_trials(df: pd.DataFrame) -> pd.DataFrame:

@@ -45,6 +45,11 @@ class TagSheet:
                 f"print at 100 % ({self.dpi:.2f} dpi)")
 
 
+# A tag one can print and a camera can see: from 1 mm (a few printer dots per cell) to 1 m
+# (at the 2400 dpi limit below, about 94 000 pixels square, the largest sheet made).
+MIN_TAG_MM, MAX_TAG_MM = 1.0, 1000.0
+
+
 def check_tag(family: str, tag_id: int, size_mm: float) -> None:
     """InputError unless the family is known, the id exists in it and the size is positive."""
     if family not in TAG_FAMILIES:
@@ -54,6 +59,8 @@ def check_tag(family: str, tag_id: int, size_mm: float) -> None:
         raise InputError(f"tag id {tag_id} does not exist in {family} (0..{n - 1})")
     if not size_mm > 0:
         raise InputError(f"tag size must be > 0 mm, got {size_mm:g}")
+    if not MIN_TAG_MM <= size_mm <= MAX_TAG_MM:  # also refuses inf
+        raise InputError(f"tag size must be between {MIN_TAG_MM:g} and {MAX_TAG_MM:g} mm, got {size_mm:g}")
 
 
 def tag_bitmap(family: str, tag_id: int) -> np.ndarray:
@@ -119,12 +126,14 @@ def write_tag_sheet(sheet: TagSheet, out: Path) -> Path:
     suffix = out.suffix.lower()
     if suffix not in (".png", ".pdf"):
         raise InputError(f"{out}: the tag is written as .png or .pdf, not {suffix or 'no suffix'!r}")
+    from flexflip_cli.files import atomic_outputs
+
+    if out.is_dir() or not out.resolve().parent.is_dir():
+        raise InputError(f"{out}: not a file in an existing directory")
     img = Image.fromarray(sheet.image)
-    try:
+    with atomic_outputs(out) as (tmp,):
         if suffix == ".png":
-            img.save(out, format="PNG", dpi=(sheet.dpi, sheet.dpi))
+            img.save(tmp, format="PNG", dpi=(sheet.dpi, sheet.dpi))
         else:
-            img.save(out, format="PDF", resolution=sheet.dpi)
-    except OSError as exc:
-        raise InputError(f"cannot write {out}: {exc.strerror or exc}") from None
+            img.save(tmp, format="PDF", resolution=sheet.dpi)
     return out
