@@ -7,7 +7,6 @@ directory whose every file (name, size, mtime) is compared before and after.
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 
 import pytest
@@ -116,8 +115,14 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(work, args):
 
 
 def test_the_bounds_are_said_with_the_count(work):
-    r = flexflip("plan", "--x", "30:90:0.01", "--z", "116:135:0.1", cwd=work)
-    assert "74,502,415 trials" in r.stderr and "200,000" in r.stderr
-    r = flexflip("fit", "run", "--n-boot", "50000", cwd=work)
-    assert "20,000" in r.stderr and "50,000" in r.stderr
-    assert shutil.which  # (the bounds are documented in README: MAX_TRIALS, MAX_N_BOOT, tag size, map points)
+    """The bounds README's exit-code table quotes, each in the message with the count refused."""
+    said = {
+        ("plan", "--x", "30:90:0.01", "--z", "116:135:0.1"): ("74,502,415 trials", "200,000 trials per run"),
+        ("fit", "run", "--n-boot", "50000"): ("50,000", "between 0 and 20,000"),
+        ("tag", "--id", "0", "--size-mm", "2000", "--out", "t.png"): ("2000", "between 1 and 1000 mm"),
+        ("theory", "map", "--nx", "3000", "--out", "m.csv"): ("3000", "between 2 and 2001"),
+        ("plan", "--seed", "-1"): ("-1", "from 0 to 9223372036854775807"),
+    }
+    for args, parts in said.items():
+        r = flexflip(*args, cwd=work)
+        assert r.returncode == 2 and all(part in r.stderr for part in parts), (args, r.stderr)

@@ -19,6 +19,8 @@ import pytest
 from helpers import MOCK_PROFILE, ROOT
 from tests.fakes.listeners import tcp_listener
 
+pytestmark = pytest.mark.slow
+
 
 def ur_profile(tmp_path: Path, host: str) -> Path:
     """The mock rig with a real UR arm at `host` and a connect timeout far longer than the test."""

@@ -13,9 +13,13 @@ import sys
 import tty
 from pathlib import Path
 
+import pytest
+
 from helpers import MOCK_PROFILE, ROOT, flexflip, tree
 from tests.fakes.listeners import unused_loopback_host
 from tests.fakes.serial_fakes import PtyBridge, pty_bridge
+
+pytestmark = pytest.mark.slow
 
 ONE = ["--x", "60", "--z", "127", "--theta", "6", "--repeats", "1", "--no-progress"]
 

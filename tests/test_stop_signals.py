@@ -22,6 +22,8 @@ import pytest
 from helpers import MOCK_PROFILE, ROOT
 from tests.fakes.serial_fakes import PtyBridge, pty_bridge
 
+pytestmark = pytest.mark.slow
+
 GRID = ["--x", "60:70:10", "--z", "127", "--theta", "6", "--repeats", "1", "--no-progress"]
 
 

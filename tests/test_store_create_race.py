@@ -16,7 +16,9 @@ from flexflip_cli import sweeps
 from flexflip_cli.errors import StoreError
 from flexflip_cli.profile import load_profile
 from flexflip_cli.store import RunStore, read_trials
-from helpers import ROOT, small_grid, tree
+from helpers import ROOT, small_grid
+
+pytestmark = pytest.mark.slow
 
 SMALL = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:4", "--repeats", "1", "--no-progress"]
 
