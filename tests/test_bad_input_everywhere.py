@@ -118,7 +118,7 @@ def test_the_bounds_are_said_with_the_count(work):
     """The bounds README's exit-code table quotes, each in the message with the count refused."""
     said = {
         ("plan", "--x", "30:90:0.01", "--z", "116:135:0.1"): ("74,502,415 trials", "200,000 trials per run"),
-        ("fit", "run", "--n-boot", "50000"): ("50,000", "between 0 and 20,000"),
+        ("fit", "run", "--n-boot", "50000"): ("50000", "between 0 and 10000"),
         ("tag", "--id", "0", "--size-mm", "2000", "--out", "t.png"): ("2000", "between 1 and 1000 mm"),
         ("theory", "map", "--nx", "3000", "--out", "m.csv"): ("3000", "between 2 and 2001"),
         ("plan", "--seed", "-1"): ("-1", "from 0 to 9223372036854775807"),
