@@ -136,7 +136,7 @@ def report(
 
     try:
         validate_fit_options(DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, n_boot)
-        check_fit_options(n_boot=n_boot, seed=seed)
+        check_fit_options(seed=seed)
         if out.exists() and not out.is_dir():
             raise InputError(f"--out {out} is an existing file; give a directory for report.html")
         source = source_of(run, store, run_name)
