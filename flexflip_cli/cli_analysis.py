@@ -48,12 +48,11 @@ def fit(
 ) -> None:
     """Fit the z–θ law and the x interval, with the band model's checks. Exit 2 on bad input."""
     from flexflip_cli.analysis.load import check_fit_options, load_trials
-    from flexflip_cli.analysis.methods import fit_report, format_report, validate_fit_options
+    from flexflip_cli.analysis.methods import fit_report, format_report
     from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.cli_shared import source_of
 
     try:
-        validate_fit_options(threshold, x_fraction, n_boot)  # before anything is read
         check_fit_options(seed=seed, plot=plot)
         if by not in (None, "rig"):
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
