@@ -91,7 +91,7 @@ def test_a_signal_during_the_connection_check_leaves_no_child(tmp_path, command,
             time.sleep(0.02)
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=30)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30  # room for a loaded machine: it dies at once when it can
         while any(alive(c) for c in children) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not any(alive(c) for c in children), "the connection check's child outlived the command"

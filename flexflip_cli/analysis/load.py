@@ -119,7 +119,7 @@ def _check_finite_coordinates(df: pd.DataFrame, path: Path) -> None:
         row, col = map(int, np.argwhere(bad)[0])
         where = f"line {row + 2}" if path.is_file() else f"trial row {row + 1}"
         name = ("x_mm", "z_mm", "theta_deg")[col]
-        raise InputError(f"{path}: {where}: {name} is {coords[row, col]}; coordinates must be finite")
+        raise InputError(f"{path}: {where}: {name} is {coords[row, col]}, an infinite coordinate (they must be finite)")
 
 
 def counted_trials(df: pd.DataFrame) -> pd.DataFrame:
