@@ -110,6 +110,40 @@ def _grid(grid_file: Path | None, x: str | None, z: str | None, theta: str | Non
     return replace(spec, **changes)
 
 
+SentinelOpt = typer.Option(
+    None, "--sentinel", help="Watch for drift: a known-good configuration X,Z,THETA run every --sentinel-every trials."
+)
+SentinelEveryOpt = typer.Option(None, "--sentinel-every", help="Grid trials between sentinel trials (default 50).")
+SentinelBaselineOpt = typer.Option(
+    None, "--sentinel-baseline", help="The sentinel's known success rate (default: estimated from its first trials)."
+)
+SentinelDropOpt = typer.Option(None, "--sentinel-drop", help="The fall of that rate to detect (default 0.15).")
+SentinelArlOpt = typer.Option(
+    None, "--sentinel-arl", help="In-control average run length: sentinel trials per false alarm (default 5000)."
+)
+SentinelWarmupOpt = typer.Option(
+    None, "--sentinel-warmup", help="Sentinel trials that estimate the baseline when it is not given (default 20)."
+)
+
+
+NotifyOpt = typer.Option(
+    None, "--notify", help="Shell command run for pause, alarm, stop, abort and finish, the event as JSON on stdin "
+    "(overrides the profile's runner.on_event).",
+)
+
+
+def _sentinel(text: str | None, options: dict[str, Any]):
+    """The SentinelSpec of --sentinel and its options; None without --sentinel."""
+    given = [f"--sentinel-{k}" for k, v in options.items() if v is not None]
+    if text is None:
+        if given:
+            raise InputError(f"{given[0]} needs --sentinel X,Z,THETA")
+        return None
+    from flexflip_cli.sentinel import SentinelSpec
+
+    return SentinelSpec.parse(text, **{k: v for k, v in options.items() if v is not None})
+
+
 def _hms(seconds: float) -> str:
     seconds = max(0, int(round(seconds)))
     d, rem = divmod(seconds, 86400)
@@ -140,6 +174,12 @@ def plan(
     batch: Optional[int] = BatchOpt,
     dry_run: bool = typer.Option(False, "--dry-run", help="Adaptive: simulate on the profile's mock outcome model."),
     outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Adaptive: simulate on surrogate | mechanics."),
+    sentinel: Optional[str] = SentinelOpt,
+    sentinel_every: Optional[int] = SentinelEveryOpt,
+    sentinel_baseline: Optional[float] = SentinelBaselineOpt,
+    sentinel_drop: Optional[float] = SentinelDropOpt,
+    sentinel_arl: Optional[float] = SentinelArlOpt,
+    sentinel_warmup: Optional[int] = SentinelWarmupOpt,
 ) -> None:
     """Trial count, order, estimated rig time, and every pose checked against the profile's limits.
 
@@ -150,6 +190,8 @@ def plan(
     from flexflip_cli.profile import load_profile
     from flexflip_cli.runner import check_plan, estimate_rig_time
 
+    watch = _sentinel(sentinel, {"every": sentinel_every, "baseline": sentinel_baseline, "drop": sentinel_drop,
+                                 "arl": sentinel_arl, "warmup": sentinel_warmup})  # fmt: skip
     settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch)
     order = order or "random"
     if settings is None and (dry_run or outcome_model):
@@ -164,6 +206,10 @@ def plan(
     if settings is not None:
         settings.checked(spec)
     trials = plan_order(spec, order, seed)
+    if watch is not None:
+        from flexflip_cli.sentinel import insert_sentinels
+
+        trials = insert_sentinels(trials, watch)
     check = check_plan(prof, trials)
     rig_s = estimate_rig_time(prof, trials)
     summary = {
@@ -181,6 +227,10 @@ def plan(
         from flexflip_cli.sweeps import estimate_adaptive
 
         summary["adaptive"] = estimate_adaptive(prof, spec, settings, seed)
+    if watch is not None:
+        from flexflip_cli.sentinel import plan_summary
+
+        summary["sentinel"] = plan_summary(watch, sum(t.sentinel for t in trials))
     if json_out:
         typer.echo(json.dumps(summary, indent=2))
     else:
@@ -198,6 +248,10 @@ def plan(
             if law:
                 typer.echo(f"           slope ±{law['slope_half_width']:.3f} deg/mm, θ̂({law['z_mid_mm']:g}) "
                            f"±{law['theta_half_width']:.2f}°, x {law['x_interval_mm']} (P {law['p_interval']:.2f})")
+        if watch is not None:
+            from flexflip_cli.sentinel import format_plan_summary
+
+            typer.echo(format_plan_summary(summary["sentinel"]))
     if not check.ok:
         for v in check.violations[:20]:
             typer.echo(f"flexflip: violation: {v}", err=True)
@@ -232,10 +286,20 @@ def sweep(
     target_theta: Optional[float] = TargetThetaOpt,
     max_trials: Optional[int] = MaxTrialsOpt,
     batch: Optional[int] = BatchOpt,
+    sentinel: Optional[str] = SentinelOpt,
+    sentinel_every: Optional[int] = SentinelEveryOpt,
+    sentinel_baseline: Optional[float] = SentinelBaselineOpt,
+    sentinel_drop: Optional[float] = SentinelDropOpt,
+    sentinel_arl: Optional[float] = SentinelArlOpt,
+    sentinel_warmup: Optional[int] = SentinelWarmupOpt,
+    notify: Optional[str] = NotifyOpt,
 ) -> None:
     """Run a sweep (or resume one), journalling every trial."""
     from flexflip_cli import sweeps
 
+    sentinel_options = {"every": sentinel_every, "baseline": sentinel_baseline, "drop": sentinel_drop,
+                        "arl": sentinel_arl, "warmup": sentinel_warmup}  # fmt: skip
+    given_sentinel = [f"--sentinel-{k}" for k, v in sentinel_options.items() if v is not None]
     if store is not None or run_name is not None:
         from flexflip_cli.cli_shared import shared_ref, sweep_shared
 
@@ -244,6 +308,8 @@ def sweep(
             raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
         if adaptive:
             raise InputError("--adaptive runs on one rig's journal for now; drop --store/--run")
+        if sentinel is not None or given_sentinel:
+            raise InputError("--sentinel works with a run directory (--out), not a shared --store run")
         spec = _grid(grid, x, z, theta, repeats)
         sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
                      progress)
@@ -252,35 +318,46 @@ def sweep(
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
                                 ("--repeats", repeats), ("--grid", grid), ("--order", order),
                                 ("--target-slope", target_slope), ("--target-theta", target_theta),
-                                ("--max-trials", max_trials), ("--batch", batch)) if v is not None]  # fmt: skip
+                                ("--max-trials", max_trials), ("--batch", batch), ("--sentinel", sentinel)) if v is not None]  # fmt: skip
         given += ["--adaptive"] if adaptive else []
+        given += given_sentinel
         if given or dry_run or outcome_model:
             raise InputError(f"--resume takes the grid, order and profile from the run; drop {', '.join(given) or '--dry-run'}")
         store, prof = sweeps.open_run(resume)
     else:
         settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch)
+        watch = _sentinel(sentinel, sentinel_options)
+        if settings is not None and watch is not None:
+            raise InputError("--sentinel goes with a grid sweep, not --adaptive (yet)")
         spec = _grid(grid, x, z, theta, repeats)
         prof = sweeps.prepare_profile(profile, dry_run, outcome_model)
         out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{prof.name}"
         if settings is not None:
             store = sweeps.create_adaptive_run(out, prof, spec, settings, seed, label=label)
         else:
-            store = sweeps.create_run(out, prof, spec, order or "random", seed, label=label, command="sweep")
+            store = sweeps.create_run(out, prof, spec, order or "random", seed, label=label, command="sweep", sentinel=watch)
         typer.echo(f"run        {store.path}", err=True)
-    _run(store, prof, progress)
+    _run(store, prof, progress, notify)
 
 
-def _run(store, prof, show_progress: bool) -> None:
+def _run(store, prof, show_progress: bool, notify: str | None = None) -> None:
     from flexflip_cli import sweeps
+    from flexflip_cli.progress import progress_display
 
     if store.manifest.get("adaptive"):
         with sweeps.design_progress_display(enabled=show_progress) as (on_progress, on_decision):
             planner = sweeps.planner_for(store, on_decision)
-            result = sweeps.run_stored(store, prof, on_progress=on_progress, on_pause=_ask_to_continue, planner=planner)
+            result = sweeps.run_stored(
+                store, prof, on_progress=on_progress, on_pause=_ask_to_continue if sys.stdin.isatty() else None,
+                planner=planner, notify=notify,
+            )
         _report_result(store, result)
         return
-    with sweeps.progress_display(enabled=show_progress) as on_progress:
-        result = sweeps.run_stored(store, prof, on_progress=on_progress, on_pause=_ask_to_continue)
+    with progress_display(enabled=show_progress) as on_progress:
+        result = sweeps.run_stored(
+            store, prof, on_progress=on_progress, on_pause=_ask_to_continue if sys.stdin.isatty() else None,
+            notify=notify,
+        )
     _report_result(store, result)
 
 
@@ -294,6 +371,9 @@ def _report_result(store, result) -> None:
         err=True,
     )
     typer.echo(str(store.path))
+    if result.status == "alarm":
+        typer.echo(f"flexflip: {result.message}", err=True)
+        raise typer.Exit(EXIT_HARDWARE)
     if result.status != "finished":
         typer.echo(f"flexflip: {result.message or 'not finished'}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED)
@@ -320,6 +400,7 @@ def trials(
     dry_run: bool = typer.Option(False, "--dry-run", help="Mock every device but keep the profile's limits."),
     outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Mock rig only: surrogate | mechanics."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+    notify: Optional[str] = NotifyOpt,
 ) -> None:
     """Validation trials: one configuration repeated, as a run of its own (the paper's Table II)."""
     from dataclasses import replace
@@ -348,7 +429,7 @@ def trials(
     out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-trials"
     store = sweeps.create_run(out, prof, spec, "blocked", seed, label=label, command="trials")
     typer.echo(f"run        {store.path}", err=True)
-    _run(store, prof, progress)
+    _run(store, prof, progress, notify)
 
 
 @app.command()

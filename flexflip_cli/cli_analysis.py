@@ -206,15 +206,18 @@ def _run_gsm(manifest: dict) -> float | None:
 
 def status(
     run: Annotated[Optional[Path], typer.Argument(help="Run directory, possibly being written.")] = None,
-    watch: Annotated[bool, typer.Option(help="Refresh until the run stops.")] = False,
+    watch: Annotated[bool, typer.Option(help="Refresh until the run reaches a final state.")] = False,
     interval_s: Annotated[float, typer.Option(help="Refresh period with --watch (s).")] = 2.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the status as one JSON object (a run directory).")]
+    = False,
     max_updates: Annotated[int, typer.Option(hidden=True)] = 0,
     store: StoreOpt = None,
     run_name: RunNameOpt = None,
 ) -> None:
-    """Show a run's progress, successes, faults, ETA and current configuration (per rig on a shared run)."""
-    from flexflip_cli.analysis.status import format_status, read_status
+    """Show a run's state (running, finished, stopped, ..., or stopped because its process is gone),
+    progress, successes, faults, ETA and current configuration (per rig on a shared run)."""
     from flexflip_cli.cli_shared import source_of
+    from flexflip_cli.cli_status import directory_status
 
     try:
         source = source_of(run, store, run_name, "a run directory")
@@ -223,18 +226,7 @@ def status(
     if not isinstance(source, Path):
         _shared_status(source, watch, interval_s, max_updates)
         return
-    updates = 0
-    while True:
-        try:
-            st = read_status(run)
-        except FlexflipError as exc:
-            raise _fail(exc) from None
-        typer.echo(format_status(st))
-        updates += 1
-        if not watch or st.status != "running" or (max_updates and updates >= max_updates):
-            return
-        typer.echo("")
-        time.sleep(interval_s)
+    directory_status(source, watch=watch, interval_s=interval_s, as_json=as_json, max_updates=max_updates)
 
 
 def _shared_status(ref, watch: bool, interval_s: float, max_updates: int) -> None:

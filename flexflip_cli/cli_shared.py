@@ -64,7 +64,9 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> 
     except BaseException:
         store.close()
         raise
-    with sweeps.progress_display(enabled=progress) as on_progress:
+    from flexflip_cli.progress import progress_display
+
+    with progress_display(enabled=progress) as on_progress:
         result = run_worker(store, prof, rig, on_progress=on_progress, on_pause=_ask_to_continue,
                             real_time_factor=real_time_factor)
     c = result.counts

@@ -156,6 +156,7 @@ class PlannedTrial:
     """One trial of the plan; `trial_index` is its position in the run order.
 
     `batch` is the adaptive design's batch number (None in a grid sweep).
+    A sentinel trial (sentinel.py) has `sentinel` set, `config_index` −1 and its ordinal as `repeat`.
     """
 
     trial_index: int
@@ -165,6 +166,7 @@ class PlannedTrial:
     z_mm: float
     theta_deg: float
     batch: int | None = None
+    sentinel: bool = False
 
 
 MAX_SEED = 2**63 - 1  # a seed is stored as an SQLite integer

@@ -91,7 +91,8 @@ def validate_table(data: Any, schema: dict[str, Key], where: str) -> dict[str, A
     out: dict[str, Any] = {}
     for key, spec in schema.items():
         name = f"{where}.{key}"
-        if key not in data:
+        # An optional key without a default is stored as null in a run's manifest (TOML has none).
+        if key not in data or (data[key] is None and spec.default is None and not spec.required):
             if spec.required:
                 raise ProfileError(f"{name}: missing")
             out[key] = spec.default
@@ -190,6 +191,10 @@ _RUNNER = {
     "max_consecutive_faults": Key("int", 5, positive),
     "on_consecutive_faults": Key("str", "abort", one_of("abort", "pause")),
     "journal_sync": Key("str", "auto", one_of("auto", "full", "normal")),
+    # A shell command run for pause, alarm, stop, abort and finish, the event as JSON on stdin
+    # (events.py); "" runs nothing. `--notify` overrides it for one sweep.
+    "on_event": Key("str", ""),
+    "on_event_timeout_s": Key("float", 10.0, positive),
     # Shared runs: a claimed trial returns to the queue when its lease is not renewed for this
     # long (wall seconds); 0 = a few times the trial time (see shared_store.lease_seconds).
     "lease_s": Key("float", 0.0, non_negative),
@@ -204,8 +209,15 @@ _SURROGATE_CHECKS = {
     "x_falloff_mm": positive,
     "pocket_falloff_mm": positive,
     "position_noise_mm": non_negative,
+    "drift_after_trials": non_negative,
+    "drift_peak_success": probability,
+    "drift_over_trials": non_negative,
 }
-_SURROGATE = {f.name: Key("float", f.default, _SURROGATE_CHECKS.get(f.name)) for f in fields(SurrogateOutcome)}
+_SURROGATE_INTS = {"drift_after_trials", "drift_over_trials"}
+_SURROGATE = {
+    f.name: Key("int" if f.name in _SURROGATE_INTS else "float", f.default, _SURROGATE_CHECKS.get(f.name))
+    for f in fields(SurrogateOutcome)
+}
 
 _FAULTS = {
     "serial_timeout": Key("float", 0.0, probability),

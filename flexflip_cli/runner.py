@@ -16,6 +16,7 @@ from typing import Any, Callable, Iterable, Iterator, Protocol
 
 from flexflip_cli.backends.base import Arm, Camera, Clock, Judgement, Localizer, Regulators, StripFix, SuccessJudge, TrialContext
 from flexflip_cli.errors import HardwareError, Interrupted, LocalizationError, SafetyError, SafetyStop
+from flexflip_cli.events import Event
 from flexflip_cli.geometry import Pose
 from flexflip_cli.grid import PlannedTrial
 from flexflip_cli.profile import PlanCheck, Profile
@@ -189,7 +190,7 @@ class SweepProgress:
 
 @dataclass(frozen=True)
 class SweepResult:
-    """How a sweep ended: `finished`, `stopped` (first Ctrl-C) or `aborted` (a fault limit)."""
+    """How a sweep ended: `finished`, `stopped` (first Ctrl-C), `alarm` (the sentinel) or `aborted`."""
 
     status: str
     done: int
@@ -282,6 +283,8 @@ class Sweep:
         on_progress: Callable[[SweepProgress], None] | None = None,
         on_pause: Callable[[str], bool] | None = None,
         planner: Planner | None = None,
+        on_event: Callable[[Event], None] | None = None,
+        monitor: Any = None,
     ) -> None:
         self.store = store
         self.planner = planner
@@ -289,7 +292,11 @@ class Sweep:
         self.rig = rig
         self.control = control or StopControl()
         self.on_progress = on_progress or (lambda p: None)
-        self.on_pause = on_pause or (lambda reason: False)
+        self.on_pause = on_pause  # None: nobody to ask (no terminal), so a pause stops
+        self.on_event = on_event or (lambda e: None)
+        # The sentinel's monitor (sentinel.py): told each judged sentinel trial, it may alarm.
+        self.monitor = monitor
+        self._progress: tuple[int, int] = (0, 0)
         self.arm_cfg = profile.section("arm")
         self.timing = profile.section("timing")
         self.runner_cfg = profile.section("runner")
@@ -394,7 +401,37 @@ class Sweep:
 
     # --- the loop --------------------------------------------------------------------------
 
+    def _emit(self, kind: str, reason: str = "", **details: Any) -> None:
+        done, total = self._progress
+        self.on_event(Event(kind, utc_now(), reason, {"done": done, "total": total, **details}))
+
     def run(self) -> SweepResult:
+        """Run the remaining trials; however it ends, the journal's status says how, with a reason."""
+        try:
+            return self._run()
+        except BaseException as exc:
+            self._record_end(exc)
+            raise
+
+    def _record_end(self, exc: BaseException) -> None:
+        """After an error: a final status and its reason in the journal, and an `abort` event."""
+        from flexflip_cli.run_state import FINAL_STATES
+
+        interrupted = isinstance(exc, (Interrupted, KeyboardInterrupt))
+        reason = str(exc) or type(exc).__name__
+        try:
+            status = self.store.state().get("status", "")
+            if status not in FINAL_STATES:
+                status = "interrupted" if interrupted else "aborted"
+            with self.control.critical():
+                self.store.set_status(status, current_trial="", reason=reason)
+        except Exception:  # noqa: BLE001 - a journal that cannot be written must not hide the error
+            pass
+        self._emit("abort", reason, status="interrupted" if interrupted else "aborted")
+
+    def _run(self) -> SweepResult:
+        from flexflip_cli.run_state import this_process
+
         store, rig, control = self.store, self.rig, self.control
         wall0 = time.monotonic()
         plan = store.plan()
@@ -426,6 +463,8 @@ class Sweep:
                     total[0] = len(plan)
                     return
                 yield from batch.trials
+        self._progress = (n_done, total[0])
+        resuming = bool(done) or bool(fault_attempts) or store.state().get("status", "created") != "created"
 
         def rig_now() -> float:
             return rig.clock.now() + clock_offset
@@ -440,7 +479,8 @@ class Sweep:
             )  # fmt: skip
 
         with control.critical():
-            store.set_status("running")
+            store.set_status("running", reason="", **this_process().state_values())
+        self._emit("resume" if resuming else "start", "", remaining=total[0] - n_done)
         self._safe_start()
         progress(None)
         try:
@@ -448,6 +488,7 @@ class Sweep:
                 if control.stop_requested:
                     status, message = "stopped", "stopped after the current trial; resume with --resume"
                     break
+                outcome = ""  # stays empty if the trial ends as a fault
                 while True:
                     attempt = fault_attempts.get(t.trial_index, 0)
                     started_at, t0, w0 = utc_now(), rig_now(), time.monotonic()
@@ -469,6 +510,7 @@ class Sweep:
                         reason = str(exc) + (f" (and: {'; '.join(problems)})" if problems else "")
                         fault_attempts[t.trial_index] = attempt + 1
                         final = exc.recoverable and attempt + 1 > max_retries
+                        self._emit("fault", reason, trial_index=t.trial_index, attempt=attempt + 1, final=final)
                         with control.critical():
                             if final:
                                 row = TrialRow(t, "fault", None, reason, started_at, rig_now() - t0,
@@ -486,7 +528,7 @@ class Sweep:
                             raise
                         if consecutive >= limit:
                             why = f"{consecutive} consecutive faults, last: {reason}"
-                            if self.runner_cfg["on_consecutive_faults"] == "pause" and self.on_pause(why):
+                            if self.runner_cfg["on_consecutive_faults"] == "pause" and self._pause(why):
                                 consecutive = 0
                             else:
                                 with control.critical():
@@ -496,6 +538,7 @@ class Sweep:
                             break
                         if control.stop_requested:
                             break  # no retry after a stop: --resume runs this trial again
+                        self._emit("retry", reason, trial_index=t.trial_index, attempt=attempt + 2)
                         continue
                     consecutive = 0
                     j = out.judgement
@@ -510,14 +553,23 @@ class Sweep:
                     counts[outcome] = counts.get(outcome, 0) + 1
                     n_done += 1
                     break
+                self._progress = (n_done, total[0])
                 progress(t)
+                alarm = self._watch_sentinel(t, outcome)
+                if alarm:
+                    status, message = "alarm", alarm
+                    break
         finally:
             rig.make_safe()
+        # A sentinel alarm stops the run like a first Ctrl-C: `stopped`, with the alarm as reason.
+        self._progress = (n_done, total[0])
         with control.critical():
             finished = n_done == len(plan) and planned_out[0]
-            store.set_status("finished" if finished else status, current_trial="", rig_time_s=f"{rig_now():.3f}")
+            final = "finished" if finished else {"alarm": "stopped"}.get(status, status)
+            store.set_status(final, current_trial="", rig_time_s=f"{rig_now():.3f}", reason=message)
         if not finished and status == "finished":
             status, message = "stopped", "stopped before the design was done; resume with --resume"
+        self._emit("finish" if final == "finished" else "stop", message, counts=counts, rig_time_s=round(rig_now(), 3))
         return SweepResult(status, n_done, total[0], counts, rig_now(), time.monotonic() - wall0, message)
 
     def _record_interrupted(self, t: PlannedTrial, attempt: int, started_at: str, duration_s: float) -> None:
@@ -526,6 +578,34 @@ class Sweep:
         with self.control.critical():
             self.store.record_attempt(t.trial_index, attempt + 1, "aborted", "interrupted", started_at, duration_s)
             self.store.set_status("interrupted", current_trial="")
+
+    def _watch_sentinel(self, t: PlannedTrial, outcome: str) -> str:
+        """Tell the monitor a judged sentinel trial; on an alarm, pause or say why to stop."""
+        if self.monitor is None or not t.sentinel or outcome not in ("success", "failure"):
+            return ""
+        alarm = self.monitor.observe(outcome == "success", t.trial_index)
+        if alarm is None:
+            return ""
+        self._emit("alarm", alarm.message, trial_index=t.trial_index, sentinel=alarm.details)
+        self.rig.make_safe()
+        if self._pause(alarm.message):
+            self.monitor.acknowledge()
+            return ""
+        return alarm.message
+
+    def _pause(self, why: str) -> bool:
+        """Ask to continue (the rig is safe); the journal says `paused` meanwhile."""
+        if self.on_pause is None:
+            return False
+        with self.control.critical():
+            self.store.set_status("paused", reason=why)
+        self._emit("pause", why)
+        go_on = self.on_pause(why)
+        if go_on:
+            with self.control.critical():
+                self.store.set_status("running", reason="")
+            self._emit("continue", "the operator chose to continue")
+        return go_on
 
     def _safe_start(self) -> None:
         self.rig.regulators.vent()

@@ -5,7 +5,8 @@ Tables of the journal (WAL mode, so readers never block the sweep):
 - `plan`: every planned trial in run order (`trial_index` is the position in that order);
 - `trials`: one final row per planned trial, written once and never updated;
 - `attempts`: every attempt that did not give the final row (faults, aborted, crashed);
-- `state`: `status`, `current_trial`, `rig_time_s`, `updated_at`, for live status readers;
+- `state`: `status`, `current_trial`, `rig_time_s`, `updated_at` (the heartbeat), `reason` (why
+  the run ended), the owner (`owner_host`, `owner_pid`, `owner_started`), for live status readers;
 - `batches`: an adaptive sweep's design decisions, one row per batch (`batch`, `n_trials_before`,
   `created_at`, `decision`: JSON with the configurations chosen, why, and the law with its 95 %
   intervals at that point). The `batch` column of `plan` and `trials` names the batch a trial
@@ -45,6 +46,7 @@ from flexflip_cli import __version__
 from flexflip_cli.errors import FlexflipError, StorageError, StoreError
 from flexflip_cli.files import atomic_outputs, storage_error
 from flexflip_cli.grid import ORDERS, GridSpec, PlannedTrial
+from flexflip_cli.run_state import this_process
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -67,7 +69,8 @@ RIG_COLUMNS = ("rig_profile", "rig_profile_hash", "rig_host")
 _SCHEMA = """
 CREATE TABLE plan (
     trial_index INTEGER PRIMARY KEY, config_index INTEGER NOT NULL, repeat INTEGER NOT NULL,
-    x_mm REAL NOT NULL, z_mm REAL NOT NULL, theta_deg REAL NOT NULL, batch INTEGER);
+    x_mm REAL NOT NULL, z_mm REAL NOT NULL, theta_deg REAL NOT NULL, batch INTEGER,
+    sentinel INTEGER DEFAULT 0 CHECK (sentinel IN (0, 1)));
 CREATE TABLE trials (
     trial_index INTEGER PRIMARY KEY REFERENCES plan(trial_index),
     config_index INTEGER NOT NULL, repeat INTEGER NOT NULL,
@@ -77,7 +80,8 @@ CREATE TABLE trials (
     started_at TEXT NOT NULL, duration_s REAL, wall_s REAL, attempt INTEGER NOT NULL,
     tcp_x_mm REAL, tcp_y_mm REAL, tcp_z_mm REAL, p1_readback_mpa REAL, p2_readback_mpa REAL,
     phase_s TEXT, evidence TEXT, rig_profile TEXT, rig_profile_hash TEXT, rig_host TEXT,
-    batch INTEGER);
+    batch INTEGER,
+    sentinel INTEGER DEFAULT 0 CHECK (sentinel IN (0, 1)));
 CREATE TABLE attempts (
     id INTEGER PRIMARY KEY AUTOINCREMENT, trial_index INTEGER NOT NULL, attempt INTEGER NOT NULL,
     outcome TEXT NOT NULL, reason TEXT, started_at TEXT NOT NULL, duration_s REAL);
@@ -265,7 +269,8 @@ class RunStore:
             conn.executemany(
                 "INSERT INTO state VALUES (?, ?)",
                 [("status", "created"), ("current_trial", ""), ("rig_time_s", "0"), ("updated_at", utc_now()),
-                 ("plan_fields", ident), ("plan_sha256", full["plan_sha256"]), ("plan_rows", str(len(rows)))],
+                 ("plan_fields", ident), ("plan_sha256", full["plan_sha256"]), ("plan_rows", str(len(rows))),
+                 *this_process().state_values().items()],
             )
             conn.commit()
             conn.close()
@@ -318,6 +323,7 @@ class RunStore:
             conn.execute(f"PRAGMA synchronous={'FULL' if sync == 'full' else 'NORMAL'}")
             _add_rig_columns(conn)
             _add_batch_columns(conn)
+            _add_sentinel_columns(conn)
             store = cls(path, manifest, conn, fd)
             store._check_plan_identity()
         except BaseException as exc:
@@ -364,19 +370,29 @@ class RunStore:
 
     def plan(self) -> list[PlannedTrial]:
         rows = self._query(
-            "SELECT trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch FROM plan ORDER BY trial_index")
-        return [PlannedTrial(int(r[0]), int(r[1]), int(r[2]), r[3], r[4], r[5], r[6]) for r in rows]
+            "SELECT trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch, COALESCE(sentinel, 0) FROM plan"
+            " ORDER BY trial_index")
+        return [PlannedTrial(int(r[0]), int(r[1]), int(r[2]), r[3], r[4], r[5], r[6], sentinel=bool(r[7])) for r in rows]
 
     def judged_trials(self) -> list[tuple[float, float, float, int]]:
-        """(x_mm, z_mm, theta_deg, success) of every success/failure trial, in run order."""
+        """(x_mm, z_mm, theta_deg, success) of every success/failure trial but the sentinel's, in run order."""
         return self.conn.execute(
-            "SELECT x_mm, z_mm, theta_deg, success FROM trials WHERE success IS NOT NULL ORDER BY trial_index"
+            "SELECT x_mm, z_mm, theta_deg, success FROM trials WHERE success IS NOT NULL AND COALESCE(sentinel, 0) = 0"
+            " ORDER BY trial_index"
         ).fetchall()
 
     def batches(self) -> list[dict[str, Any]]:
         """The adaptive design's decisions, in batch order (empty for a grid sweep)."""
         rows = self.conn.execute("SELECT decision FROM batches ORDER BY batch").fetchall()
         return [json.loads(r[0]) for r in rows]
+
+    def sentinel_history(self) -> list[tuple[int, bool]]:
+        """(trial_index, success) of every judged sentinel trial, in run order."""
+        rows = self.conn.execute(
+            "SELECT trial_index, success FROM trials WHERE sentinel = 1 AND outcome IN ('success', 'failure')"
+            " ORDER BY trial_index"
+        ).fetchall()
+        return [(int(i), bool(s)) for i, s in rows]
 
     def done_indices(self) -> set[int]:
         return {r[0] for r in self._query("SELECT trial_index FROM trials")}
@@ -427,7 +443,7 @@ class RunStore:
         the run order (from `remaining_trials`) as the one now in progress."""
         following = self._next_trial.get(row.trial.trial_index)
         with self._transaction():
-            self.conn.execute(_INSERT_TRIAL, row.values() + self.rig.values())
+            self.conn.execute(_INSERT_TRIAL, row.values() + self.rig.values() + (int(row.trial.sentinel),))
             self._set_state(current_trial="" if following is None else following, rig_time_s=f"{rig_time_s:.3f}")
         self._marked = following
 
@@ -463,9 +479,10 @@ class RunStore:
         return _Transaction(self.conn, self.path / JOURNAL)
 
 
+# A sentinel trial (sentinel.py) is flagged in the SQLite journal; the fits leave it out.
 _INSERT_TRIAL = (
-    f"INSERT INTO trials ({', '.join(TRIAL_COLUMNS + RIG_COLUMNS)})"
-    f" VALUES ({', '.join('?' * len(TRIAL_COLUMNS + RIG_COLUMNS))})"
+    f"INSERT INTO trials ({', '.join(TRIAL_COLUMNS + RIG_COLUMNS)}, sentinel)"
+    f" VALUES ({', '.join('?' * (len(TRIAL_COLUMNS + RIG_COLUMNS) + 1))})"
 )
 
 
@@ -478,12 +495,13 @@ def _add_rig_columns(conn: sqlite3.Connection) -> None:
 
 
 _INSERT_PLAN = (
-    "INSERT INTO plan (trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch) VALUES (?, ?, ?, ?, ?, ?, ?)"
+    "INSERT INTO plan (trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch, sentinel)"
+    " VALUES (?, ?, ?, ?, ?, ?, ?, ?)"
 )
 
 
 def _plan_values(t: PlannedTrial) -> tuple:
-    return (t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, t.batch)
+    return (t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, t.batch, int(t.sentinel))
 
 
 def _add_batch_columns(conn: sqlite3.Connection) -> None:
@@ -496,6 +514,14 @@ def _add_batch_columns(conn: sqlite3.Connection) -> None:
         "CREATE TABLE IF NOT EXISTS batches (batch INTEGER PRIMARY KEY, n_trials_before INTEGER NOT NULL,"
         " created_at TEXT NOT NULL, decision TEXT NOT NULL)"
     )
+
+
+def _add_sentinel_columns(conn: sqlite3.Connection) -> None:
+    """Give a journal written before the sentinel existed its `sentinel` flags (all 0)."""
+    for table in ("plan", "trials"):
+        have = {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}
+        if "sentinel" not in have:
+            conn.execute(f"ALTER TABLE {table} ADD COLUMN sentinel INTEGER DEFAULT 0")
 
 
 class _Transaction:

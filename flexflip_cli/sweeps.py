@@ -7,9 +7,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 from flexflip_cli.errors import SafetyError
+from flexflip_cli.events import DEFAULT_NOTIFY_TIMEOUT_S, Event, EventLog, Notifier, fan_out
 from flexflip_cli.grid import GridSpec, plan_order
 from flexflip_cli.profile import Profile, load_profile, profile_from_manifest
 from flexflip_cli.runner import Rig, StopControl, Sweep, SweepProgress, SweepResult, build_mock_rig, check_plan, estimate_rig_time
+from flexflip_cli.sentinel import SentinelMonitor, SentinelSpec, design_chart, insert_sentinels
 from flexflip_cli.store import RunStore
 
 if TYPE_CHECKING:
@@ -54,20 +56,27 @@ def create_run(
     label: str = "",
     command: str = "sweep",
     extra: dict | None = None,
+    sentinel: SentinelSpec | None = None,
 ) -> RunStore:
     """Plan and check everything, then create the run; bad input writes nothing."""
-    trials, manifest = plan_run(prof, spec, order, seed, label=label, command=command, extra=extra)
+    trials, manifest = plan_run(prof, spec, order, seed, label=label, command=command, extra=extra, sentinel=sentinel)
     return RunStore.create(out, manifest, trials, sync=journal_sync(prof))
 
 
 def plan_run(
     prof: Profile, spec: GridSpec, order: str, seed: int, *, label: str = "", command: str = "sweep",
-    extra: dict | None = None,
+    extra: dict | None = None, sentinel: SentinelSpec | None = None,
 ) -> tuple[list, dict]:
     """The planned trials, checked against the profile's limits, and the run's manifest."""
     from flexflip_cli.analysis.provenance import outcome_source
 
     trials = plan_order(spec, order, seed)
+    if sentinel is not None:
+        trials = insert_sentinels(trials, sentinel)
+        extra = {**(extra or {}), "sentinel": sentinel.to_mapping()}
+        if sentinel.baseline is not None:  # designed now, so an impossible ARL writes nothing
+            chart = design_chart(sentinel.baseline, sentinel.drop, sentinel.arl)
+            extra["sentinel"]["chart"] = {"p1": chart.p1, "h": chart.h, "arl_in_control": chart.arl()}
     check = check_plan(prof, trials)
     if not check.ok:
         raise SafetyError(f"{len(check.violations)} limit violation(s), first: {check.violations[0]} (see `flexflip plan`)")
@@ -190,65 +199,49 @@ def run_stored(
     rig: Rig | None = None,
     control: StopControl | None = None,
     planner: Any = None,
+    notify: str | None = None,
 ) -> SweepResult:
-    """Run the remaining trials of an open run; the rig is safe and closed however it ends."""
+    """Run the remaining trials of an open run; the rig is safe and closed however it ends.
+
+    Events go to the run's `events.jsonl` and, for pause / alarm / stop / abort / finish, to the
+    notify command (`notify`, else the profile's `runner.on_event`), if there is one.
+    """
     control = control or StopControl()
+    on_event = sweep_events(store, prof, notify)
     try:
         # The stop signals are handled from before the devices come up, so a SIGTERM while the
         # rig connects (the UR connection check's child included) unwinds through their clean-up.
         with control.installed():
             rig = rig or build_rig(prof, int(store.manifest.get("seed", 0)))
             try:
-                return Sweep(store, prof, rig, control=control, on_progress=on_progress, on_pause=on_pause,
-                             planner=planner).run()
+                return Sweep(
+                    store, prof, rig, control=control, on_progress=on_progress, on_pause=on_pause,
+                    planner=planner, on_event=on_event, monitor=sentinel_monitor(store),
+                ).run()  # fmt: skip
             finally:
                 rig.close()
     finally:
         store.close()
 
 
-@contextmanager
-def progress_display(enabled: bool = True) -> Iterator[Callable[[SweepProgress], None]]:
-    """A rich progress bar: trials done, success so far, ETA in wall time and in rig time."""
-    import time
+def sentinel_monitor(store: RunStore) -> SentinelMonitor | None:
+    """The run's sentinel monitor, rebuilt from the journal's sentinel trials; None without one."""
+    spec = store.manifest.get("sentinel")
+    if not spec:
+        return None
+    return SentinelMonitor.replay(SentinelSpec.from_mapping(spec), store.sentinel_history())
 
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    console = Console(stderr=True)
-    if not enabled or not console.is_terminal:
-        yield lambda p: None
-        return
-    bar = Progress(
-        TextColumn("[bold]sweep"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("success {task.fields[success]}"),
-        TextColumn("faults {task.fields[faults]}"),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-        TextColumn("rig ETA {task.fields[rig_eta]}"),
-        console=console,
-        refresh_per_second=4,
-        transient=False,
-    )
-    task = bar.add_task("sweep", total=None, success="-", faults=0, rig_eta="-")
-    last = [0.0]
-
-    def update(p: SweepProgress) -> None:
-        now = time.monotonic()
-        if now - last[0] < 0.1 and p.done < p.total:
-            return
-        last[0] = now
-        judged = p.successes + p.failures
-        rate = f"{p.successes}/{judged} ({100 * p.successes / judged:.0f}%)" if judged else "-"
-        rig_eta = p.rig_s_per_trial * (p.total - p.done)
-        h, rem = divmod(int(rig_eta), 3600)
-        bar.update(task, total=p.total, completed=p.done, success=rate, faults=p.faults, rig_eta=f"{h}:{rem // 60:02d}:{rem % 60:02d}")
-
-    with bar:
-        yield update
+def sweep_events(store: RunStore, prof: Profile, notify: str | None = None) -> Callable[[Event], None]:
+    """The event sinks of a sweep: the run's event log, then the notify command if any."""
+    log = EventLog(store.path)
+    runner_cfg = prof.section("runner")
+    command = notify or runner_cfg.get("on_event") or ""
+    notifier = None
+    if command:
+        timeout_s = runner_cfg.get("on_event_timeout_s") or DEFAULT_NOTIFY_TIMEOUT_S
+        notifier = Notifier(command, timeout_s=timeout_s, run_dir=store.path, on_failure=log)
+    return fan_out(log, notifier)
 
 
 @contextmanager

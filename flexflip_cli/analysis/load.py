@@ -122,11 +122,26 @@ def _check_finite_coordinates(df: pd.DataFrame, path: Path) -> None:
         raise InputError(f"{path}: {where}: {name} is {coords[row, col]}, an infinite coordinate (they must be finite)")
 
 
-def counted_trials(df: pd.DataFrame) -> pd.DataFrame:
-    """Only success / failure rows with a finite configuration: the trials success rates count."""
+def counted_trials(df: pd.DataFrame, *, include_sentinel: bool = False) -> pd.DataFrame:
+    """Only success / failure rows with a finite configuration: the trials success rates count.
+
+    Sentinel trials (a `sentinel` column that is 1 or true) watch the rig for drift and are left
+    out unless `include_sentinel`; a blank or missing flag means an ordinary trial.
+    """
     keep = df["outcome"].isin(COUNTED_OUTCOMES) & df["success"].isin([0.0, 1.0])
     keep &= df[["x_mm", "z_mm", "theta_deg"]].notna().all(axis=1)
+    if not include_sentinel and "sentinel" in df.columns:
+        keep &= ~_flag(df["sentinel"])
     return df.loc[keep]
+
+
+def _flag(raw: pd.Series) -> np.ndarray:
+    """True where a flag column holds 1 / true / yes (any case); blanks and anything else: False."""
+    if pd.api.types.is_bool_dtype(raw):
+        return raw.to_numpy(bool)
+    numeric = pd.to_numeric(raw, errors="coerce").eq(1.0).to_numpy(bool)
+    text = raw.astype("string").str.strip().str.lower().isin({"true", "t", "yes", "y"}).fillna(False)
+    return numeric | text.to_numpy(bool)
 
 
 def read_manifest(run_dir: Path | object) -> dict[str, object]:

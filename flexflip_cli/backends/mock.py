@@ -266,4 +266,6 @@ class MockJudge:
     def judge(self, ctx: TrialContext) -> Judgement:
         self.clock.sleep(self.judge_s)
         rng = np.random.default_rng([self.seed, ctx.trial_index])
-        return self.model.decide(ctx.x_mm, ctx.z_mm, ctx.theta_deg, rng)
+        # A model with wear (the surrogate's drift knobs) is asked as it is at this trial.
+        model = self.model.at_trial(ctx.trial_index) if hasattr(self.model, "at_trial") else self.model
+        return model.decide(ctx.x_mm, ctx.z_mm, ctx.theta_deg, rng)

@@ -12,14 +12,20 @@ can be checked against known answers:
   `stuck_on_table` when too small (below it), `tip_not_pocketed` when x is too large.
 
 Inside the band the success probability is `peak_success`; its edges are logistic with
-`edge_sharpness` per degree; positioning noise blurs x and z. The physics-based alternative is
+`edge_sharpness` per degree; positioning noise blurs x and z.
+
+Wear (to simulate drift for the sentinel): with `drift_peak_success` set, the peak stays at
+`peak_success` up to trial `drift_after_trials`, then falls linearly to `drift_peak_success` over
+the next `drift_over_trials` trials (default: as many again as `drift_after_trials`; 0 is a
+step) and stays there. "Trial" is the trial index of the run: the position in the run order,
+sentinel trials included, so a resumed run wears exactly as an uninterrupted one. The physics-based alternative is
 `outcome_model = "mechanics"` (mechanics/simulator.py).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -42,10 +48,27 @@ class SurrogateOutcome:
     pocket_limit_mm: float = 72.0
     pocket_falloff_mm: float = 12.0
     position_noise_mm: float = 0.3
+    drift_after_trials: int = 0
+    drift_peak_success: float | None = None
+    drift_over_trials: int | None = None
 
     @classmethod
     def from_mapping(cls, section: dict[str, Any]) -> SurrogateOutcome:
         return cls(**section)
+
+    def peak_at(self, trial_index: int) -> float:
+        """The band's peak success at a trial index of the run (the wear knobs; see above)."""
+        if self.drift_peak_success is None or trial_index <= self.drift_after_trials:
+            return self.peak_success
+        over = self.drift_after_trials if self.drift_over_trials is None else self.drift_over_trials
+        done = 1.0 if over <= 0 else min(1.0, (trial_index - self.drift_after_trials) / over)
+        return self.peak_success + done * (self.drift_peak_success - self.peak_success)
+
+    def at_trial(self, trial_index: int) -> SurrogateOutcome:
+        """The model as worn at this trial of the run."""
+        if self.drift_peak_success is None:
+            return self
+        return replace(self, peak_success=self.peak_at(trial_index))
 
     def width_deg(self, x_mm: np.ndarray | float) -> np.ndarray:
         """Half-width of the band at x: flat on the plateau, Gaussian fall-off beyond it."""

@@ -1,0 +1,114 @@
+"""`flexflip status` of a run directory: its progress and state, alive or not, for a person or a script."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from flexflip_cli.errors import FlexflipError, InputError
+
+
+def read_state_table(run: Path) -> dict[str, str]:
+    """The journal's `state` table, read-only."""
+    from flexflip_cli.analysis.load import connect_readonly
+
+    try:
+        conn = connect_readonly(Path(run) / "trials.sqlite")
+        try:
+            return {row[0]: row[1] for row in conn.execute("SELECT key, value FROM state")}
+        finally:
+            conn.close()
+    except sqlite3.Error as exc:
+        raise InputError(f"cannot read the journal of {run}: {exc}") from None
+
+
+def run_status_json(st: Any, live: Any, sentinel: dict[str, Any] | None) -> dict[str, Any]:
+    """The `status --json` object: the progress counts and the liveness fields."""
+    cfg = st.current_config
+    return {
+        "run": str(st.run_dir),
+        "label": st.label,
+        **live.to_json(),
+        "state_text": live.describe(),
+        "planned": st.planned,
+        "done": st.done,
+        "successes": st.successes,
+        "failures": st.failures,
+        "faults": st.faults,
+        "aborted": st.aborted,
+        "excluded": st.excluded,
+        "current_trial": st.current_trial,
+        "current_config": None if cfg is None else dict(zip(("x_mm", "z_mm", "theta_deg"), cfg)),
+        "rig_time_s": st.rig_time_s,
+        "eta_s": st.eta_s,
+        "updated_at": st.updated_at,
+        "sentinel": sentinel,
+    }
+
+
+def sentinel_summary(run: Path) -> dict[str, Any] | None:
+    """The sentinel's running rate and chart, replayed from the journal; None without a sentinel."""
+    from flexflip_cli.analysis.load import connect_readonly, read_manifest
+    from flexflip_cli.sentinel import SentinelMonitor, SentinelSpec
+
+    spec = read_manifest(run).get("sentinel")
+    if not isinstance(spec, dict):
+        return None
+    try:
+        conn = connect_readonly(Path(run) / "trials.sqlite")
+        try:
+            rows = conn.execute(
+                "SELECT trial_index, success FROM trials WHERE sentinel = 1 AND outcome IN ('success', 'failure')"
+                " ORDER BY trial_index"
+            ).fetchall()
+        finally:
+            conn.close()
+    except sqlite3.Error as exc:
+        raise InputError(f"cannot read the sentinel trials of {run}: {exc}") from None
+    monitor = SentinelMonitor.replay(SentinelSpec.from_mapping(spec), [(int(i), bool(v)) for i, v in rows])
+    return monitor.summary()
+
+
+def snapshot(run: Path) -> tuple[Any, Any, dict[str, Any] | None]:
+    """(progress, liveness, sentinel summary) of a run."""
+    from flexflip_cli.analysis.status import read_status
+    from flexflip_cli.run_state import judge_liveness
+
+    st = read_status(run)
+    live = judge_liveness(read_state_table(run), st.rig_s_per_trial)
+    return st, live, sentinel_summary(run)
+
+
+def directory_status(run: Path, *, watch: bool, interval_s: float, as_json: bool, max_updates: int = 0) -> None:
+    """`flexflip status RUN_DIR`: print the state (once, or until a final state with `watch`)."""
+    from flexflip_cli.analysis.status import format_status
+
+    if not interval_s > 0:
+        typer.echo(f"flexflip: error: --interval-s must be > 0, got {interval_s:g}", err=True)
+        raise typer.Exit(2)
+    updates = 0
+    while True:
+        try:
+            st, live, sentinel = snapshot(run)
+        except FlexflipError as exc:
+            typer.echo(f"flexflip: error: {exc}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+        if as_json:
+            typer.echo(json.dumps(run_status_json(st, live, sentinel)))
+        else:
+            from flexflip_cli.sentinel import format_summary
+
+            text = format_status(replace(st, status=live.describe()))
+            typer.echo(text + (f"\n{format_summary(sentinel)}" if sentinel else ""))
+        updates += 1
+        if not watch or live.final or (max_updates and updates >= max_updates):
+            return
+        if not as_json:
+            typer.echo("")
+        time.sleep(interval_s)

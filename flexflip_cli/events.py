@@ -1,0 +1,141 @@
+"""What a sweep tells the world as it goes: events, the run's `events.jsonl`, a notify command.
+
+Every event is one JSON object: `event` (its kind), `time` (UTC, ISO 8601), `reason`, and the
+progress then (`done`, `total`), plus what the kind carries (`trial_index`, `attempt`, ...).
+Kinds: start, resume, fault, retry, pause, continue, alarm, stop, abort, finish, and
+notify_failed (the notify command failed; never fatal).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+EVENTS_FILE = "events.jsonl"
+KINDS = ("start", "resume", "fault", "retry", "pause", "continue", "alarm", "stop", "abort", "finish", "notify_failed")
+# The events worth waking someone for: the sweep stopped, or waits for a person.
+NOTIFY_KINDS = frozenset({"pause", "alarm", "stop", "abort", "finish"})
+DEFAULT_NOTIFY_TIMEOUT_S = 10.0
+
+
+@dataclass(frozen=True)
+class Event:
+    """One thing that happened to a sweep, at `time` (UTC ISO 8601)."""
+
+    kind: str
+    time: str
+    reason: str = ""
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"event": self.kind, "time": self.time, "reason": self.reason, **self.details}
+
+
+class EventLog:
+    """Appends each event to `<run>/events.jsonl` as one line, flushed before it returns."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.path = Path(run_dir) / EVENTS_FILE
+
+    def __call__(self, event: Event) -> None:
+        line = json.dumps(event.to_json(), default=str, ensure_ascii=False) + "\n"
+        try:
+            # Opened per event: a line is whole on disk before the sweep goes on, and an event
+            # log that cannot be written (disk full) never stops the sweep; the journal rules.
+            with open(self.path, "a", encoding="utf-8") as f:
+                f.write(line)
+                f.flush()
+        except OSError as exc:
+            print(f"flexflip: warning: cannot append to {self.path}: {exc.strerror}", file=sys.stderr)
+
+
+def read_events(run_dir: Path) -> list[dict[str, Any]]:
+    """The events of a run, oldest first (a torn last line, from a kill, is skipped)."""
+    path = Path(run_dir) / EVENTS_FILE
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+class Notifier:
+    """Runs a shell command for the events in NOTIFY_KINDS with the event as JSON on stdin.
+
+    It runs under a timeout (its whole process group is killed then); a failure goes to
+    `on_failure` (the event log) and one stderr line, and never reaches the sweep.
+    """
+
+    def __init__(
+        self,
+        command: str,
+        *,
+        timeout_s: float = DEFAULT_NOTIFY_TIMEOUT_S,
+        run_dir: Path | None = None,
+        on_failure: Callable[[Event], None] | None = None,
+        kinds: Iterable[str] = NOTIFY_KINDS,
+    ) -> None:
+        self.command = command
+        self.timeout_s = timeout_s
+        self.run_dir = run_dir
+        self.on_failure = on_failure or (lambda e: None)
+        self.kinds = frozenset(kinds)
+
+    def __call__(self, event: Event) -> None:
+        if event.kind not in self.kinds:
+            return
+        body = {**event.to_json(), "run": str(self.run_dir) if self.run_dir else None}
+        problem = self._run(json.dumps(body, default=str, ensure_ascii=False) + "\n")
+        if problem:
+            from flexflip_cli.store import utc_now
+
+            print(f"flexflip: warning: notify command failed for the {event.kind} event: {problem}", file=sys.stderr)
+            self.on_failure(Event("notify_failed", utc_now(), problem, {"for_event": event.kind, "command": self.command}))
+
+    def _run(self, payload: str) -> str:
+        """Run the command once; '' if it succeeded, else what went wrong."""
+        import signal
+
+        try:
+            proc = subprocess.Popen(
+                self.command, shell=True, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE, start_new_session=True, text=True,
+            )  # fmt: skip
+        except OSError as exc:
+            return f"cannot start {self.command!r}: {exc.strerror}"
+        try:
+            _, err = proc.communicate(payload, timeout=self.timeout_s)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.communicate()
+            return f"{self.command!r} did not finish within {self.timeout_s:g} s (killed)"
+        if proc.returncode != 0:
+            last = (err or "").strip().splitlines()[-1:] or [""]
+            return f"{self.command!r} exited with {proc.returncode}" + (f": {last[0][:200]}" if last[0] else "")
+        return ""
+
+
+def fan_out(*sinks: Callable[[Event], None] | None) -> Callable[[Event], None]:
+    """One callback that hands an event to every sink in turn; one sink's failure stops none."""
+    live = [s for s in sinks if s is not None]
+
+    def emit(event: Event) -> None:
+        for sink in live:
+            try:
+                sink(event)
+            except Exception as exc:  # noqa: BLE001 - telling the world must never stop a sweep
+                print(f"flexflip: warning: event {event.kind} not delivered: {exc}", file=sys.stderr)
+
+    return emit
