@@ -11,7 +11,6 @@ import tomllib
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
 
 from flexflip_cli.errors import FlexflipError, InputError, ProfileError
@@ -150,7 +149,7 @@ def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand],
 
 def load_mechanics_config(profile: Path):  # -> MechanicsConfig
     """MechanicsConfig from a TOML profile; ProfileError (exit 2) on any problem."""
-    from flexflip_cli.mechanics.simulator import MechanicsConfig
+    from flexflip_cli.mechanics.config import MechanicsConfig
 
     try:
         data = tomllib.loads(profile.read_text(encoding="utf-8"))
@@ -182,6 +181,8 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
                      plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 4: writes PLOT's .png and .svg"),
                      width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
     """Fit finger curvature against pressure (Fig. 4): prints k_per_mpa and R²."""
+    import numpy as np
+
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
     from flexflip_cli.mechanics.finger import curvature_from_image, fit_curvature, plot_curvature_fit, read_curvature_csv
 

@@ -341,7 +341,7 @@ def parse_profile(raw: dict[str, Any], source: str = "<memory>") -> Profile:
 
 def mechanics_config(prof: Profile):
     """The mechanics simulator's configuration from [hand], [mechanics], [strip], [regulators]."""
-    from flexflip_cli.mechanics.simulator import MechanicsConfig
+    from flexflip_cli.mechanics.config import MechanicsConfig
 
     s, r = prof.section("strip"), prof.section("regulators")
     strip = {k: s[k] for k in ("length_mm", "width_mm", "gsm")}
