@@ -31,9 +31,26 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help texts as written: "[hand]" is a profile table, not markup
 )
 
 EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_STORAGE, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from flexflip_cli import __version__
+
+        typer.echo(f"flexflip {__version__}")
+        raise typer.Exit(EXIT_OK)
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                 help="Print flexflip's version and exit."),
+) -> None:
+    """Run, record and fit flex-and-flip grasping experiments."""
 
 
 def fail(message: str, code: int = EXIT_INPUT) -> None:
@@ -253,10 +270,9 @@ def plan(
 
             typer.echo(format_plan_summary(summary["sentinel"]))
     if not check.ok:
-        for v in check.violations[:20]:
+        for v in check.violations:
             typer.echo(f"flexflip: violation: {v}", err=True)
-        more = len(check.violations) - 20
-        fail(f"{len(check.violations)} pose/pressure limit violation(s)" + (f" ({more} more not shown)" if more > 0 else ""))
+        fail(f"{len(check.violations)} pose/pressure limit violation(s)")
 
 
 # --- sweep --------------------------------------------------------------------------------
@@ -518,8 +534,10 @@ def main(argv: list[str] | None = None) -> None:
 
     command = typer.main.get_command(app)
     signal.signal(signal.SIGTERM, _terminate)
+    args = sys.argv[1:] if argv is None else list(argv)
     try:
-        rv = command.main(args=argv, prog_name="flexflip", standalone_mode=False)
+        # Bare `flexflip` shows the help, as asked for, not an (empty) usage error.
+        rv = command.main(args=args or ["--help"], prog_name="flexflip", standalone_mode=False)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except typer.Abort:

@@ -16,7 +16,8 @@ import typer
 from flexflip_cli.errors import FlexflipError, InputError, ProfileError
 from flexflip_cli.files import atomic_outputs
 
-theory_app = typer.Typer(help="The paper's mechanics: elastica energy and friction maps, finger tip paths.")
+theory_app = typer.Typer(help="The paper's mechanics: elastica energy and friction maps, finger tip paths.",
+                         rich_markup_mode=None)  # help as written: "[hand]" names a profile table
 
 
 def _fail(err: FlexflipError) -> None:

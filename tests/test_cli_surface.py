@@ -1,0 +1,47 @@
+"""What a user sees first: the version, bare `flexflip`, help texts, plan's violation list."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+
+import pytest
+
+from helpers import MOCK_PROFILE, ROOT, flexflip
+
+
+def test_version_matches_the_package_metadata():
+    r = flexflip("--version")
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert (r.returncode, r.stdout.strip(), r.stderr) == (0, f"flexflip {version}", "")
+
+
+def test_bare_flexflip_shows_the_help_without_an_error_line():
+    r = flexflip()
+    assert r.returncode == 0 and "Usage: flexflip" in r.stdout and "plan" in r.stdout
+    assert "error" not in r.stderr
+
+
+@pytest.mark.parametrize(("args", "text"), [
+    (["locate", "--help"], "Hardware profile with [camera] and [tag] tables."),
+    (["theory", "paths", "--help"], "TOML with [hand], [mechanics], [strip], [regulators]"),
+])
+def test_help_texts_are_printed_as_written(args, text):
+    r = flexflip(*args)
+    assert r.returncode == 0
+    assert text in re.sub(r"\s+", " ", r.stdout)
+
+
+def test_flags_are_shown_without_a_type():
+    r = flexflip("plan", "--help")
+    assert r.returncode == 0 and "--json" in r.stdout and "<bool>" not in r.stdout
+
+
+def test_plan_lists_every_violation(tmp_path):
+    """README: a violation stops the command with exit 2 and `flexflip plan` lists them all."""
+    low = tmp_path / "low.toml"
+    low.write_text(MOCK_PROFILE.read_text().replace("min_tcp_height_mm = 105.0", "min_tcp_height_mm = 125.0"))
+    r = flexflip("plan", "--profile", low)
+    listed = [line for line in r.stderr.splitlines() if line.startswith("flexflip: violation: ")]
+    total = int(re.search(r"flexflip: error: (\d+) pose/pressure limit violation", r.stderr).group(1))
+    assert r.returncode == 2 and total > 20 and len(listed) == total
