@@ -59,12 +59,15 @@ def _success_column(raw: pd.Series, path: Path) -> pd.Series:
         values = raw.astype(float)
         bad = values.notna() & ~values.isin([0.0, 1.0])
     else:
-        text = raw.astype("string").str.strip().str.lower()
-        values = pd.Series(np.nan, index=raw.index, dtype=float)
-        values[text.isin(_TRUE_TEXT).fillna(False).to_numpy(bool)] = 1.0
-        values[text.isin(_FALSE_TEXT).fillna(False).to_numpy(bool)] = 0.0
-        blank = text.isna() | (text == "") | (text == "nan")
-        bad = values.isna() & ~blank
+        # The text of each distinct value decides; a column of a million rows holds a few.
+        codes, uniques = pd.factorize(raw, use_na_sentinel=True)
+        text = pd.Series(uniques, dtype="string").str.strip().str.lower()
+        meaning = np.full(len(uniques) + 1, np.nan)  # the last entry: a missing value (code -1)
+        meaning[:-1][text.isin(_TRUE_TEXT).fillna(False).to_numpy(bool)] = 1.0
+        meaning[:-1][text.isin(_FALSE_TEXT).fillna(False).to_numpy(bool)] = 0.0
+        unclear = np.append(np.isnan(meaning[:-1]) & ~(text.isna() | text.isin(["", "nan"])).to_numpy(bool), False)
+        values = pd.Series(meaning[codes], index=raw.index)
+        bad = pd.Series(unclear[codes], index=raw.index)
     if bool(bad.any()):
         first = raw[bad].iloc[0]
         raise InputError(f"{path}: column 'success' holds {first!r}; expected 0/1 or true/false")
@@ -88,15 +91,17 @@ def load_trials(path: Path | str | object) -> pd.DataFrame:
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
         raise InputError(f"{path} lacks the column(s) {', '.join(missing)}")
-    df = df.copy()
+    # The frame was just read: it is ours to change, no copy needed.
     df["success"] = _success_column(df["success"], path)
     for column in ("x_mm", "z_mm", "theta_deg"):
-        df[column] = pd.to_numeric(df[column], errors="coerce")
+        if not pd.api.types.is_float_dtype(df[column]):
+            df[column] = pd.to_numeric(df[column], errors="coerce")
     _check_finite_coordinates(df, path)
     if "outcome" not in df.columns:
         # A bare CSV of (x, z, θ, success): every row with a success value is a counted trial.
-        df["outcome"] = np.where(df["success"] == 1.0, "success",
-                                 np.where(df["success"] == 0.0, "failure", "excluded"))
+        # Categorical: three strings and a code per row, not a million strings.
+        codes = np.where(df["success"] == 1.0, 0, np.where(df["success"] == 0.0, 1, 2)).astype(np.int8)
+        df["outcome"] = pd.Categorical.from_codes(codes, categories=["success", "failure", "excluded"])
     return df
 
 
