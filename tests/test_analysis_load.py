@@ -3,6 +3,8 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from flexflip_cli.analysis.load import counted_trials, load_trials
 from flexflip_cli.errors import InputError
@@ -55,3 +57,21 @@ def test_bool_column_round_trip(tmp_path: Path) -> None:
     pd.DataFrame({"x_mm": [1, 1], "z_mm": [2, 2], "theta_deg": [3, 3],
                   "success": [True, False]}).to_csv(path, index=False)
     assert load_trials(path)["success"].tolist() == [1.0, 0.0]
+
+
+TRUE_WORDS, FALSE_WORDS = ("1", "true", "t", "yes", "y", "success"), ("0", "false", "f", "no", "n", "failure")
+
+
+@settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.sampled_from(TRUE_WORDS + FALSE_WORDS + ("",)), st.booleans(), st.booleans()),
+                min_size=1, max_size=40))
+def test_text_success_values_decode_one_by_one_as_written(tmp_path: Path, cells) -> None:
+    """Each cell, in any case and with spaces around it, means what its word means; blank: none."""
+    texts = [(w.upper() if upper else w) + (" " if pad else "") for w, upper, pad in cells]
+    path = tmp_path / "words.csv"
+    pd.DataFrame({"x_mm": 50.0, "z_mm": 120.0, "theta_deg": 3.0, "success": texts}).to_csv(path, index=False)
+    df = load_trials(path)
+    expected = [1.0 if w in TRUE_WORDS else 0.0 if w in FALSE_WORDS else None for w, _, _ in cells]
+    got = [None if pd.isna(v) else v for v in df["success"]]
+    assert got == expected  # also when the column reads as numbers (only 0, 1 and blanks)
+    assert list(df["outcome"]) == ["success" if e == 1.0 else "failure" if e == 0.0 else "excluded" for e in expected]
