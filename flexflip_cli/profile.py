@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 
+from flexflip_cli.backends.hw_config import pose_limit_problems
 from flexflip_cli.backends.surrogate import SurrogateOutcome
 from flexflip_cli.errors import ProfileError, SafetyError
 from flexflip_cli.geometry import Pose, hand_in_strip
@@ -296,17 +297,9 @@ class Profile:
     def pose_violations(self, pose: Pose, what: str = "pose") -> list[str]:
         """Every way `pose` breaks the workspace box or the minimum TCP height; [] if none."""
         s = self.data["safety"]
-        out = []
-        t = pose.t_mm
-        for axis, v, a, b in zip("xyz", t, s["workspace_min_mm"], s["workspace_max_mm"]):
-            if not a <= v <= b:
-                out.append(f"{what}: {axis} = {v:.1f} mm outside the workspace [{a:g}, {b:g}]")
-        height = t[2] - s["table_z_mm"]
-        if height < s["min_tcp_height_mm"]:
-            out.append(
-                f"{what}: TCP {height:.1f} mm above the table, below the minimum {s['min_tcp_height_mm']:g} mm"
-            )
-        return out
+        problems = pose_limit_problems(pose.t_mm, s["workspace_min_mm"], s["workspace_max_mm"],
+                                       s["table_z_mm"], s["min_tcp_height_mm"])
+        return [f"{what}: {p}" for p in problems]
 
 
 def parse_profile(raw: dict[str, Any], source: str = "<memory>") -> Profile:

@@ -1,6 +1,8 @@
 import tomllib
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from flexflip_cli.errors import ProfileError
 from flexflip_cli.profile import load_profile, parse_profile
@@ -56,3 +58,14 @@ def test_malformed_and_missing(tmp_path):
         load_profile(bad)
     with pytest.raises(ProfileError, match="not found"):
         load_profile(tmp_path / "nope.toml")
+
+
+@given(st.floats(-1200, 1200), st.floats(-1200, 1200), st.floats(-200, 800))
+def test_the_profile_and_the_arm_check_a_pose_against_the_same_limits(x, y, z):
+    from flexflip_cli.backends.real import safety_config
+    from flexflip_cli.backends.ur import check_pose_limits
+    from flexflip_cli.geometry import Pose
+
+    prof = load_profile(PAPER_PROFILE)
+    pose = Pose((x, y, z))
+    assert prof.pose_violations(pose, "target") == [f"target: {p}" for p in check_pose_limits(pose, safety_config(prof))]

@@ -189,6 +189,21 @@ class ArmConfig:
         return cfg
 
 
+def pose_limit_problems(t_mm: tuple[float, float, float], workspace_min_mm: tuple[float, ...],
+                        workspace_max_mm: tuple[float, ...], table_z_mm: float,
+                        min_tcp_height_mm: float) -> list[str]:
+    """Every way a TCP position (base frame, mm) leaves the workspace box or comes nearer the
+    table than the minimum height; [] if none. The one check of a pose against the limits."""
+    problems: list[str] = []
+    for axis, v, lo, hi in zip("xyz", t_mm, workspace_min_mm, workspace_max_mm):
+        if not lo <= v <= hi:
+            problems.append(f"{axis} = {v:.1f} mm outside the workspace [{lo:g}, {hi:g}] mm")
+    height_mm = t_mm[2] - table_z_mm
+    if height_mm < min_tcp_height_mm:
+        problems.append(f"TCP {height_mm:.1f} mm over the table, below the minimum {min_tcp_height_mm:g} mm")
+    return problems
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """Where the TCP may go: a workspace box in the base frame (mm) and a floor over the table."""

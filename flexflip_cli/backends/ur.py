@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from flexflip_cli.backends.base import ArmStatus
-from flexflip_cli.backends.hw_config import ArmConfig, SafetyConfig
+from flexflip_cli.backends.hw_config import ArmConfig, SafetyConfig, pose_limit_problems
 from flexflip_cli.errors import HardwareError, SafetyStop
 from flexflip_cli.geometry import Pose
 from flexflip_cli.watchdog import call_with_timeout
@@ -58,19 +58,8 @@ Factory = Callable[[str, float], Any]
 
 def check_pose_limits(pose: Pose, safety: SafetyConfig) -> list[str]:
     """What is wrong with a TCP target (base frame, mm) under the profile's limits; [] if ok."""
-    problems: list[str] = []
-    for i, axis in enumerate("xyz"):
-        v = pose.t_mm[i]
-        lo, hi = safety.workspace_min_mm[i], safety.workspace_max_mm[i]
-        if not lo <= v <= hi:
-            problems.append(f"{axis} = {v:.1f} mm outside the workspace [{lo:g}, {hi:g}] mm")
-    height_mm = pose.t_mm[2] - safety.table_z_mm
-    if height_mm < safety.min_tcp_height_mm:
-        problems.append(
-            f"TCP {height_mm:.1f} mm over the table, below the minimum "
-            f"{safety.min_tcp_height_mm:g} mm"
-        )
-    return problems
+    return pose_limit_problems(pose.t_mm, safety.workspace_min_mm, safety.workspace_max_mm,
+                               safety.table_z_mm, safety.min_tcp_height_mm)
 
 
 def probe_rtde(host: str, timeout_s: float, port: int = RTDE_PORT) -> None:
