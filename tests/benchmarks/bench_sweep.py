@@ -31,21 +31,22 @@ ROOT = Path(__file__).resolve().parents[2]
 REPEATS = 3
 
 
-def bare_commits(path: Path, rows: list[tuple], sync: str) -> float:
-    """The floor: the journal's own schema, one INSERT of a whole trial row + COMMIT per trial."""
+def bare_commits(path: Path, rows: list[tuple], sync: str) -> tuple[float, float]:
+    """The floor: the journal's own schema, one INSERT of a whole trial row + COMMIT per trial.
+    (wall s, CPU s)."""
     conn = sqlite3.connect(path, isolation_level=None)
     conn.execute("PRAGMA journal_mode=WAL")
     conn.execute(f"PRAGMA synchronous={sync}")
     conn.executescript(store_module._SCHEMA)
     insert = f"INSERT INTO trials VALUES ({', '.join('?' * len(rows[0]))})"
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for row in rows:
         conn.execute("BEGIN IMMEDIATE")
         conn.execute(insert, row)
         conn.execute("COMMIT")
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
     conn.close()
-    return dt
+    return dt, dc
 
 
 def fresh_interpreter(*args: str, cwd: Path) -> float:
@@ -60,19 +61,22 @@ def fresh_interpreter(*args: str, cwd: Path) -> float:
 def test_full_mock_sweep_throughput(tmp_path):
     prof = load_profile()
     grid = GridSpec.paper()
-    loops, bares, plans = [], [], []
+    loops, bares, plans, loop_cpu, bare_cpu = [], [], [], [], []
     for k in range(REPEATS):
         t0 = time.perf_counter()
         store = sweeps.create_run(tmp_path / f"run{k}", prof, grid, "random", 0)
         plans.append(time.perf_counter() - t0)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         result = sweeps.run_stored(store, prof)
         loops.append(time.perf_counter() - t1)
+        loop_cpu.append(time.process_time() - c1)
         assert result.done == grid.n_trials
         conn = sqlite3.connect(tmp_path / f"run{k}" / "trials.sqlite")
         rows = conn.execute("SELECT * FROM trials ORDER BY trial_index").fetchall()
         conn.close()
-        bares.append(bare_commits(tmp_path / f"bare{k}.sqlite", rows, sweeps.journal_sync(prof).upper()))
+        wall, cpu = bare_commits(tmp_path / f"bare{k}.sqlite", rows, sweeps.journal_sync(prof).upper())
+        bares.append(wall)
+        bare_cpu.append(cpu)
     ratios = [a / b for a, b in zip(loops, bares)]
     n = grid.n_trials
     loop, bare = statistics.median(loops), statistics.median(bares)
@@ -80,6 +84,9 @@ def test_full_mock_sweep_throughput(tmp_path):
           f"plan + run directory {statistics.median(plans):.2f} s")
     print(f"bare one-commit-per-trial loop, real schema: {bare:.2f} s ({n / bare:,.0f} commits/s)")
     print(f"ratio loop/bare: {statistics.median(ratios):.1f}x (runs: {', '.join(f'{r:.1f}' for r in ratios)}; goal <= 5)")
+    cpu_ratios = [a / b for a, b in zip(loop_cpu, bare_cpu)]
+    print(f"  in CPU time (steadier on a shared machine): {statistics.median(loop_cpu) / n * 1e6:.0f} us/trial "
+          f"against {statistics.median(bare_cpu) / n * 1e6:.0f} us/commit, {statistics.median(cpu_ratios):.1f}x")
 
     walls, numpys = [], []
     for k in range(REPEATS):
