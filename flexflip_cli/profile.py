@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 
-from flexflip_cli.backends.hw_config import pose_limit_problems
+from flexflip_cli.backends.hw_config import ARM_DEFAULTS, SAFETY_DEFAULTS, pose_limit_problems
 from flexflip_cli.backends.surrogate import SurrogateOutcome
 from flexflip_cli.errors import ProfileError, SafetyError
 from flexflip_cli.geometry import Pose, hand_in_strip
@@ -99,6 +99,9 @@ def validate_table(data: Any, schema: dict[str, Key], where: str) -> dict[str, A
             out[key] = spec.default
             continue
         value = data[key]
+        if value is None and spec.default is None and not spec.required:
+            out[key] = None  # "not set", as a manifest stores it (TOML itself has no null)
+            continue
         ok, what = _KINDS[spec.kind]
         if not ok(value):
             raise ProfileError(f"{name}: must be {what}, got {value!r}")
@@ -136,23 +139,24 @@ _TOP = {
 
 _DEVICES = {kind: Key("str", "mock", one_of(*choices)) for kind, choices in DEVICE_CHOICES.items()}
 
+# The keys the real arm uses take their defaults from backends/hw_config.py (one set).
 _ARM = {
     "host": Key("str", "127.0.0.1"),
-    "connect_timeout_s": Key("float", 2.0, positive),
-    "speed_mm_s": Key("float", 250.0, positive),
-    "accel_mm_s2": Key("float", 1000.0, positive),
-    "approach_speed_mm_s": Key("float", 50.0, positive),
-    "tcp_offset": Key("vec6", [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+    "connect_timeout_s": Key("float", ARM_DEFAULTS["connect_timeout_s"], positive),
+    "speed_mm_s": Key("float", ARM_DEFAULTS["speed_mm_s"], positive),
+    "accel_mm_s2": Key("float", ARM_DEFAULTS["accel_mm_s2"], positive),
+    "approach_speed_mm_s": Key("float", ARM_DEFAULTS["approach_speed_mm_s"], positive),
+    "tcp_offset": Key("vec6", list(ARM_DEFAULTS["tcp_offset"])),
     "observe_pose": Key("vec6", required=True),
     "pre_approach_mm": Key("float", 30.0, non_negative),
     "lift_mm": Key("float", 5.0, positive),
-    "rtde_frequency_hz": Key("float", 125.0, positive),
+    "rtde_frequency_hz": Key("float", ARM_DEFAULTS["rtde_frequency_hz"], positive),
 }
 
 _SAFETY = {
     "workspace_min_mm": Key("vec3", required=True),
     "workspace_max_mm": Key("vec3", required=True),
-    "table_z_mm": Key("float", 0.0),
+    "table_z_mm": Key("float", SAFETY_DEFAULTS["table_z_mm"]),
     "min_tcp_height_mm": Key("float", required=True, check=non_negative),
     "max_speed_mm_s": Key("float", 500.0, positive),
 }

@@ -1,3 +1,4 @@
+import json
 import tomllib
 
 import pytest
@@ -69,3 +70,26 @@ def test_the_profile_and_the_arm_check_a_pose_against_the_same_limits(x, y, z):
     prof = load_profile(PAPER_PROFILE)
     pose = Pose((x, y, z))
     assert prof.pose_violations(pose, "target") == [f"target: {p}" for p in check_pose_limits(pose, safety_config(prof))]
+
+
+@pytest.mark.parametrize("path", [MOCK_PROFILE, PAPER_PROFILE])
+def test_a_profile_as_a_manifest_stores_it_loads_back_the_same(path):
+    from flexflip_cli.profile import profile_from_manifest
+
+    prof = load_profile(path)
+    again = profile_from_manifest(json.loads(json.dumps(prof.data)), "manifest", False)
+    assert again.data == json.loads(json.dumps(prof.data))
+
+
+def test_the_arm_and_safety_tables_have_one_set_of_defaults():
+    """Keys left out of [arm] and [safety] mean the same to the profile and to the real arm."""
+    from flexflip_cli.backends.hw_config import ArmConfig, SafetyConfig
+    from flexflip_cli.backends.real import arm_config, safety_config
+
+    raw = tomllib.loads(PAPER_PROFILE.read_text())
+    arm = {k: v for k, v in raw["arm"].items() if k in ("host", "observe_pose")}
+    safety = {k: v for k, v in raw["safety"].items() if k in ("workspace_min_mm", "workspace_max_mm", "min_tcp_height_mm")}
+    prof = parse_profile({**raw, "arm": arm, "safety": safety})
+    assert arm_config(prof) == ArmConfig.from_mapping({"host": arm["host"]})
+    assert safety_config(prof) == SafetyConfig.from_mapping(safety)
+    assert arm_config(prof).rtde_frequency_hz is None  # ur_rtde chooses, as the example table says

@@ -160,30 +160,44 @@ def _check_num(v: Any, key: str, *, gt: float | None = None, ge: float | None = 
     return f
 
 
+# The defaults of the profile's [arm] and [safety] keys that the real arm uses: the one set,
+# used by the profile's schema (profile.py) and by these configurations alike.
+ARM_DEFAULTS: dict[str, Any] = {
+    "connect_timeout_s": 2.0,
+    "speed_mm_s": 250.0,
+    "accel_mm_s2": 1000.0,
+    "approach_speed_mm_s": 50.0,
+    "tcp_offset": (0.0,) * 6,
+    "rtde_frequency_hz": None,  # None: ur_rtde chooses (500 Hz on e-Series, 125 Hz on CB3)
+}
+SAFETY_DEFAULTS: dict[str, Any] = {"table_z_mm": 0.0}
+
+
 @dataclass(frozen=True)
 class ArmConfig:
     """How to reach and drive the UR arm; speeds in mm/s, tcp_offset as a UR pose (m, rad)."""
 
     host: str
-    connect_timeout_s: float = 2.0
-    speed_mm_s: float = 100.0
-    accel_mm_s2: float = 300.0
-    approach_speed_mm_s: float = 20.0
-    tcp_offset: tuple[float, float, float, float, float, float] = (0.0,) * 6
-    rtde_frequency_hz: float | None = None
+    connect_timeout_s: float = ARM_DEFAULTS["connect_timeout_s"]
+    speed_mm_s: float = ARM_DEFAULTS["speed_mm_s"]
+    accel_mm_s2: float = ARM_DEFAULTS["accel_mm_s2"]
+    approach_speed_mm_s: float = ARM_DEFAULTS["approach_speed_mm_s"]
+    tcp_offset: tuple[float, float, float, float, float, float] = ARM_DEFAULTS["tcp_offset"]
+    rtde_frequency_hz: float | None = ARM_DEFAULTS["rtde_frequency_hz"]
 
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any], where: str = "arm") -> ArmConfig:
         t = _Table(d, where)
+        a = ARM_DEFAULTS
         cfg = cls(
             host=t.string("host"),
-            connect_timeout_s=t.num("connect_timeout_s", 2.0, gt=0.0, le=60.0),
+            connect_timeout_s=t.num("connect_timeout_s", a["connect_timeout_s"], gt=0.0, le=60.0),
             # UR's tool speed limit is 1 m/s (5 m/s² acceleration) in normal mode.
-            speed_mm_s=t.num("speed_mm_s", 100.0, gt=0.0, le=1000.0),
-            accel_mm_s2=t.num("accel_mm_s2", 300.0, gt=0.0, le=5000.0),
-            approach_speed_mm_s=t.num("approach_speed_mm_s", 20.0, gt=0.0, le=1000.0),
-            tcp_offset=t.nums("tcp_offset", 6, (0.0,) * 6),
-            rtde_frequency_hz=t.num("rtde_frequency_hz", None, gt=0.0, le=500.0),
+            speed_mm_s=t.num("speed_mm_s", a["speed_mm_s"], gt=0.0, le=1000.0),
+            accel_mm_s2=t.num("accel_mm_s2", a["accel_mm_s2"], gt=0.0, le=5000.0),
+            approach_speed_mm_s=t.num("approach_speed_mm_s", a["approach_speed_mm_s"], gt=0.0, le=1000.0),
+            tcp_offset=t.nums("tcp_offset", 6, a["tcp_offset"]),
+            rtde_frequency_hz=t.num("rtde_frequency_hz", a["rtde_frequency_hz"], gt=0.0, le=500.0),
         )
         t.finish()
         return cfg
@@ -227,7 +241,7 @@ class SafetyConfig:
         cfg = cls(
             workspace_min_mm=lo,
             workspace_max_mm=hi,
-            table_z_mm=t.num("table_z_mm"),
+            table_z_mm=t.num("table_z_mm", SAFETY_DEFAULTS["table_z_mm"]),
             min_tcp_height_mm=t.num("min_tcp_height_mm", ge=0.0),
         )
         t.finish()
