@@ -67,12 +67,17 @@ def test_kill_9_and_ctrl_c_then_resume_give_the_uninterrupted_run(tmp_path):
     assert proc.wait(timeout=HANG_GUARD_S) == 130
     rng = random.Random(11)
     kills, seen = 0, {}
+    n_ref = len(ref_trials)
     while True:
         proc = start("--resume", run)
-        target = len(query(run, "SELECT 1 FROM trials")) + rng.randint(3, 20)
+        done = len(query(run, "SELECT 1 FROM trials"))
+        if done >= n_ref - 3 or kills >= 12:
+            break  # the last resume runs to the end uninterrupted
+        # Aim short of the end, so that the kill lands however fast the machine runs trials.
+        target = min(done + rng.randint(3, 20), n_ref - 3)
         while proc.poll() is None and len(query(run, "SELECT 1 FROM trials")) < target:
             time.sleep(0.01)
-        time.sleep(rng.uniform(0.0, 0.3))  # anywhere: mid-trial, mid-decision, mid-commit
+        time.sleep(rng.uniform(0.0, 0.05))  # anywhere: mid-trial, mid-decision, mid-commit
         if proc.poll() is not None:
             break
         proc.send_signal(signal.SIGKILL)
