@@ -32,6 +32,7 @@ from flexflip_cli.analysis.law import (
     NAN_PAIR, ConfigCounts, LawFit, count_configs, grid_fields, mid_z_mm, onehot_x, r2_about_line,
     x_interval_from_counts,
 )
+from flexflip_cli.analysis.threads import one_blas_thread
 from flexflip_cli.errors import InputError
 
 PER_X_LIMIT = 12
@@ -50,6 +51,7 @@ _ETA_BOUND = 15.0
 _LOG_W_BOUNDS = (math.log(0.05), math.log(60.0))
 _EXT_BOUNDS = {"skew": (-3.0, 3.0), "curvature": (-0.5, 0.5), "peak_z": (-3.0, 3.0)}
 _Z_UNIT_MM = 10.0  # peak_z is per 10 mm of z, so its scale matches the other parameters
+_BLOCK_ELEMENTS = 1 << 18  # probabilities of many draws, this many cells at a time (cache-sized)
 
 
 @dataclass(frozen=True)
@@ -139,6 +141,7 @@ class _Design:
     z_pivot_mm: float
     active: tuple[str, ...] = ()
     min_width_deg: float = 0.05
+    x_index: np.ndarray | None = None  # per-x basis: the coefficient each row of B picks
 
     @classmethod
     def build(cls, x, z, theta, n, k, basis: XBasis, z_pivot_mm: float,
@@ -148,9 +151,13 @@ class _Design:
         # A band narrower than half the θ spacing cannot be resolved by the grid: it would
         # fit a spike through the few cells that happen to sit on the line.
         min_width = max(0.5 * float(steps.min()), 0.05) if steps.size else 0.05
-        return cls(basis.matrix(x), np.asarray(z, float) - z_pivot_mm, theta,
+        B = basis.matrix(x)
+        # With a per-x basis each row of B picks one coefficient: terms that depend on x alone
+        # are then computed once per x and gathered (a few values instead of one per cell).
+        x_index = B.argmax(axis=1) if basis.kind == "per_x" else None
+        return cls(B, np.asarray(z, float) - z_pivot_mm, theta,
                    np.asarray(n, float), np.asarray(k, float), basis, float(z_pivot_mm), active,
-                   min_width)
+                   min_width, x_index)
 
     # Layout: a, c, γ, log β, q coefficients, log-width coefficients, then active extensions.
     @property
@@ -190,16 +197,31 @@ class _Design:
     def _ext(self, beta: np.ndarray, name: str) -> float:
         return float(beta[self.ext_index(name)]) if name in self.active else 0.0
 
+    def _per_x(self, coef: np.ndarray, fn) -> np.ndarray:
+        """fn(B @ coef) per configuration; fn evaluated once per x with a per-x basis."""
+        if self.x_index is not None:
+            return fn(coef)[self.x_index]
+        return fn(self.B @ coef)
+
     def _terms(self, beta: np.ndarray):
         d = self.d
         a, c, floor, beta_shape = beta[0], beta[1], beta[2], math.exp(beta[3])
         skew, curv, peak_z = (self._ext(beta, e) for e in EXTENSIONS)
-        eta = self.B @ beta[4:4 + d] + peak_z * self.zc / _Z_UNIT_MM
-        q = special.expit(eta)
-        r = self.theta - (a * self.zc + c + curv * self.zc * self.zc)
-        side = np.where(r >= 0.0, 0.5, -0.5)
-        log_w = self.B @ beta[4 + d:4 + 2 * d] + skew * side
-        s = np.abs(r) * np.exp(-log_w)
+        if "peak_z" in self.active:
+            q = special.expit(self.B @ beta[4:4 + d] + peak_z * self.zc / _Z_UNIT_MM)
+        else:
+            q = self._per_x(beta[4:4 + d], special.expit)
+        if "curvature" in self.active:
+            r = self.theta - (a * self.zc + c + curv * self.zc * self.zc)
+        else:
+            r = self.theta - (a * self.zc + c)
+        if "skew" in self.active:
+            side = np.where(r >= 0.0, 0.5, -0.5)
+            inv_w = np.exp(-(self.B @ beta[4 + d:4 + 2 * d] + skew * side))
+        else:
+            side = None
+            inv_w = self._per_x(beta[4 + d:4 + 2 * d], lambda v: np.exp(-v))
+        s = np.abs(r) * inv_w
         s_pow = s ** beta_shape
         e = np.exp(-0.5 * s_pow)
         band = q * e
@@ -209,23 +231,59 @@ class _Design:
     def probability(self, beta: np.ndarray) -> np.ndarray:
         return self._terms(beta)[0]
 
+    def probabilities(self, betas: np.ndarray) -> np.ndarray:
+        """P per configuration for each row of `betas` (m, n_params): (m, n_cfg), as
+        `probability` row by row, computed a block of rows at a time."""
+        betas = np.atleast_2d(np.asarray(betas, dtype=float))
+        out = np.empty((betas.shape[0], self.theta.size))
+        rows = max(1, _BLOCK_ELEMENTS // max(self.theta.size, 1))
+        for start in range(0, betas.shape[0], rows):
+            out[start:start + rows] = self._probability_block(betas[start:start + rows])
+        return out
+
+    def _probability_block(self, betas: np.ndarray) -> np.ndarray:
+        d = self.d
+        a, c, floor = betas[:, 0:1], betas[:, 1:2], betas[:, 2:3]
+        shape = np.exp(betas[:, 3:4])
+        zero = np.zeros((betas.shape[0], 1))
+        skew, curv, peak_z = (betas[:, self.ext_index(e)][:, None] if e in self.active else zero
+                              for e in EXTENSIONS)
+        per_x = self.x_index is not None
+
+        def rows_per_x(coef: np.ndarray, fn) -> np.ndarray:
+            return fn(coef)[:, self.x_index] if per_x else fn(coef @ self.B.T)
+
+        if "peak_z" in self.active:
+            q = special.expit(betas[:, 4:4 + d] @ self.B.T + peak_z * self.zc / _Z_UNIT_MM)
+        else:
+            q = rows_per_x(betas[:, 4:4 + d], special.expit)
+        r = self.theta - (a * self.zc + c + curv * self.zc * self.zc)
+        if "skew" in self.active:
+            inv_w = np.exp(-(betas[:, 4 + d:4 + 2 * d] @ self.B.T
+                             + skew * np.where(r >= 0.0, 0.5, -0.5)))
+        else:
+            inv_w = rows_per_x(betas[:, 4 + d:4 + 2 * d], lambda v: np.exp(-v))
+        s = np.abs(r) * inv_w
+        band = q * np.exp(-0.5 * s ** shape)
+        return floor + (1.0 - floor) * band
+
     def _partials(self, beta: np.ndarray):
         """P and its partial derivatives per configuration, by parameter group."""
         p, band, q, e, s, s_pow, r, side, floor, bs = self._terms(beta)
         scale = 1.0 - floor
         with np.errstate(divide="ignore", invalid="ignore"):
-            # dA/ds = −½ β s^(β−1)·A, and ds/dr = sign(r)/w = s/r.
-            dA_ds = np.where(s > 0, -0.5 * bs * s_pow / s, 0.0) * band
-            ds_dr = np.where(r != 0, s / r, 0.0)
-            log_s = np.where(s > 0, np.log(np.where(s > 0, s, 1.0)), 0.0)
-        dP_dr = scale * dA_ds * ds_dr
-        dP_dlogw = scale * dA_ds * (-s)
+            # A = band term, dA/ds = −½ β s^(β−1)·A and ds/dr = s/r, so
+            # dP/dr = −½ β s^β A (1 − γ) / r and dP/dlog w = ½ β s^β A (1 − γ).
+            half_beta_pow = (0.5 * bs * scale) * s_pow * band
+            dP_dr = np.where(r != 0, -half_beta_pow / r, 0.0)
+            log_s = np.log(s)
+            log_s[s <= 0] = 0.0
+        dP_dlogw = half_beta_pow
         dP_deta = scale * e * q * (1.0 - q)
-        line = [dP_dr * (-self.zc), -dP_dr, 1.0 - band,
-                scale * band * (-0.5) * bs * s_pow * log_s]
-        ext = {"skew": dP_dlogw * side, "curvature": dP_dr * (-self.zc * self.zc),
-               "peak_z": dP_deta * self.zc / _Z_UNIT_MM}
-        return p, line, dP_deta, dP_dlogw, [ext[name] for name in self.active]
+        line = [dP_dr * (-self.zc), -dP_dr, 1.0 - band, -half_beta_pow * log_s]
+        ext = {"skew": (lambda: dP_dlogw * side), "curvature": (lambda: dP_dr * (-self.zc * self.zc)),
+               "peak_z": (lambda: dP_deta * self.zc / _Z_UNIT_MM)}
+        return p, line, dP_deta, dP_dlogw, [ext[name]() for name in self.active]
 
     def probability_and_jacobian(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """P per configuration and ∂P/∂β (n_cfg × n_params)."""
@@ -239,13 +297,34 @@ class _Design:
         return -float(np.sum(self.k * np.log(p) + (self.n - self.k) * np.log1p(-p)))
 
     def nll_and_grad(self, beta: np.ndarray) -> tuple[float, np.ndarray]:
-        p, line, dP_deta, dP_dlogw, ext = self._partials(beta)
+        # The optimiser's hot path: the gradient is assembled from g = ∂nll/∂P and the partials
+        # of _partials without forming the Jacobian (a sum per x with a per-x basis).
+        p, band, q, e, s, s_pow, r, side, floor, bs = self._terms(beta)
         p = np.clip(p, _P_EPS, 1.0 - _P_EPS)
-        nll = -float(np.sum(self.k * np.log(p) + (self.n - self.k) * np.log1p(-p)))
-        g = (self.n - self.k) / (1.0 - p) - self.k / p
-        grad = np.concatenate([[np.dot(g, c) for c in line], (g * dP_deta) @ self.B,
-                               (g * dP_dlogw) @ self.B, [np.dot(g, c) for c in ext]])
+        n_fail = self.n - self.k
+        nll = -float(np.dot(self.k, np.log(p)) + np.dot(n_fail, np.log1p(-p)))
+        g = n_fail / (1.0 - p) - self.k / p
+        scale = 1.0 - floor
+        g_half_pow = g * ((0.5 * bs * scale) * s_pow * band)   # g·∂P/∂log w
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g_dr = np.where(r != 0, -g_half_pow / r, 0.0)      # g·∂P/∂r
+            log_s = np.log(s)
+        log_s[s <= 0] = 0.0
+        g_deta = g * (scale * band * (1.0 - q))                # g·∂P/∂η
+        head = [-np.dot(g_dr, self.zc), -g_dr.sum(), g.sum() - np.dot(g, band),
+                -np.dot(g_half_pow, log_s)]
+        ext = {"skew": lambda: np.dot(g_half_pow, side),
+               "curvature": lambda: -np.dot(g_dr, self.zc * self.zc),
+               "peak_z": lambda: np.dot(g_deta, self.zc) / _Z_UNIT_MM}
+        grad = np.concatenate([head, self._sum_per_basis(g_deta), self._sum_per_basis(g_half_pow),
+                               [ext[name]() for name in self.active]])
         return nll, grad
+
+    def _sum_per_basis(self, values: np.ndarray) -> np.ndarray:
+        """values @ B: with a per-x basis, the sum of the values at each x."""
+        if self.x_index is not None:
+            return np.bincount(self.x_index, weights=values, minlength=self.d)
+        return values @ self.B
 
     def fisher_information(self, beta: np.ndarray) -> np.ndarray:
         """Expected information Σ n·(∂P/∂β)(∂P/∂β)ᵀ / (P(1−P)) of the binomial likelihood."""
@@ -293,6 +372,9 @@ class BandFit:
     floor_ci95: tuple[float, float]
     off_band_trials: int
     draws: np.ndarray | None = field(default=None, repr=False)
+    # P(success) of every tested configuration under each draw (n_draws, n_configs), aligned
+    # with `configs`: what the threshold method's parametric bootstrap draws trials from.
+    draw_probabilities: np.ndarray | None = field(default=None, repr=False)
     design: _Design | None = field(default=None, repr=False)
     cache: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -509,6 +591,7 @@ def _line_profile(configs: ConfigCounts, model: BandModel, z_ref_mm: float | Non
                        "Wald (profile did not close)")
 
 
+@one_blas_thread
 def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHOLD,
              x_fraction: float = DEFAULT_X_FRACTION, *, n_draws: int = 1000,
              seed: int = 0) -> BandFit:
@@ -554,7 +637,7 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
     floor_ci = NAN_PAIR
     x_ci = (NAN_PAIR, NAN_PAIR)
     x_freq: tuple[tuple[tuple[float, float], ...], tuple[tuple[float, float], ...]] = ((), ())
-    draws = None
+    draws = draw_p = None
     ci_method = ""
     if n_draws > 0:
         profiles = [_line_profile(configs, model, z_ref, not floor_identified, nll)
@@ -565,7 +648,9 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
             floor_ci, _ = _profile_ci(design, beta, nll, 2, math.sqrt(max(cov[2, 2], 0.0)))
         rng = np.random.default_rng(seed)
         draws = _laplace_draws(design, beta, cov, n_draws, rng)
-        p_draws = np.stack([cell_design.probability(b) for b in draws])
+        p_draws = cell_design.probabilities(draws)
+        at_configs = _cell_index(cells, configs)
+        draw_p = p_draws if at_configs is None else p_draws[:, at_configs]
         lo_d, hi_d = x_interval_from_counts((p_draws >= threshold).astype(float) @ onehot,
                                             x_fraction)
         x_lo_d = np.where(lo_d >= 0, grid_x[np.clip(lo_d, 0, None)], np.nan)
@@ -597,7 +682,7 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
     return BandFit(law=law, model=model, covariance=cov, neg_log_likelihood=nll,
                    converged=converged, configs=configs, floor_identified=floor_identified,
                    floor_note=floor_note, floor_ci95=floor_ci, off_band_trials=off_band,
-                   draws=draws, design=design)
+                   draws=draws, design=design, draw_probabilities=draw_p)
 
 
 MAX_PREDICTION_CELLS = 50_000
@@ -612,6 +697,18 @@ def _prediction_cells(configs: ConfigCounts) -> tuple[np.ndarray, np.ndarray, np
         return configs.x_mm, configs.z_mm, configs.theta_deg
     x, z, t = np.meshgrid(*axes, indexing="ij")
     return x.ravel(), z.ravel(), t.ravel()
+
+
+def _cell_index(cells: tuple[np.ndarray, np.ndarray, np.ndarray],
+                configs: ConfigCounts) -> np.ndarray | None:
+    """Index of each tested configuration among the prediction cells (None: they are the same)."""
+    if cells[0] is configs.x_mm:
+        return None
+    # The cells are the full grid of the tested axes, x-major (np.meshgrid 'ij', raveled).
+    axes = [np.unique(v) for v in cells]
+    ix, iz, it = (np.searchsorted(a, v) for a, v in zip(axes, (configs.x_mm, configs.z_mm,
+                                                                  configs.theta_deg)))
+    return (ix * axes[1].size + iz) * axes[2].size + it
 
 
 def _laplace_draws(design: _Design, beta: np.ndarray, cov: np.ndarray, n: int,

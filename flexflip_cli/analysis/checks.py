@@ -20,6 +20,7 @@ from scipy import stats
 
 from flexflip_cli.analysis.band import EXTENSIONS, BandFit, fit_band_model
 from flexflip_cli.analysis.law import LawFit
+from flexflip_cli.analysis.threads import one_blas_thread
 
 WARN_P = 0.01      # a check below this warns
 REJECT_P = 0.001   # below this the band model is taken not to describe the data
@@ -169,6 +170,7 @@ def shape_checks(fit: BandFit) -> tuple[ShapeCheck, ...]:
     return tuple(out)
 
 
+@one_blas_thread
 def check_band(fit: BandFit, seed: int = 0) -> BandChecks:
     """All model checks of a band fit; computed once per fit and kept with it."""
     cached = fit.cache.get("checks")

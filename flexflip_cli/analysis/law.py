@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from flexflip_cli.analysis.load import counted_trials
+from flexflip_cli.analysis.load import counted_mask
 from flexflip_cli.errors import InputError
 
 NAN_PAIR: tuple[float, float] = (math.nan, math.nan)
@@ -37,22 +37,41 @@ class ConfigCounts:
 
 def count_configs(df: pd.DataFrame) -> ConfigCounts:
     """Successes and counted trials per distinct (x, z, θ); raises InputError if none counted."""
-    counted = counted_trials(df)
-    if counted.empty:
+    keep = counted_mask(df)
+    if not keep.any():
         raise InputError("no success/failure trials to fit")
-    coords = counted[["x_mm", "z_mm", "theta_deg"]].to_numpy(float)
-    if not np.isfinite(coords).all():
-        bad = int((~np.isfinite(coords)).any(axis=1).sum())
+    every = bool(keep.all())
+    coords = [_floats(df[c]) if every else _floats(df[c])[keep] for c in ("x_mm", "z_mm", "theta_deg")]
+    if not all(np.isfinite(c).all() for c in coords):
+        bad = int(np.logical_or.reduce([~np.isfinite(c) for c in coords]).sum())
         raise InputError(f"{bad} counted trial(s) have an infinite x_mm, z_mm or theta_deg")
-    grouped = (counted.groupby(["x_mm", "z_mm", "theta_deg"], sort=True)["success"]
-               .agg(["size", "sum"]).reset_index())
-    return ConfigCounts(
-        x_mm=grouped["x_mm"].to_numpy(float),
-        z_mm=grouped["z_mm"].to_numpy(float),
-        theta_deg=grouped["theta_deg"].to_numpy(float),
-        n=grouped["size"].to_numpy(np.int64),
-        k=grouped["sum"].to_numpy(float).round().astype(np.int64),
-    )
+    # Each coordinate factorised (hashing, as a groupby does) and the three codes made one key:
+    # a million trials on a grid hold a few thousand keys, so counting them is a bincount
+    # rather than a three-column groupby of the whole frame.
+    codes, values = zip(*(pd.factorize(c) for c in coords))
+    sizes = [v.size for v in values]
+    key = (codes[0].astype(np.int64) * sizes[1] + codes[1]) * sizes[2] + codes[2]
+    success = _floats(df["success"]) if every else _floats(df["success"])[keep]
+    if math.prod(sizes) <= max(4 * key.size, 1 << 16):
+        n_all = np.bincount(key, minlength=math.prod(sizes))
+        used = np.flatnonzero(n_all)
+        n, k = n_all[used], np.bincount(key, weights=success, minlength=n_all.size)[used]
+    else:  # scattered values: the product grid would dwarf the trials
+        used, index = np.unique(key, return_inverse=True)
+        n, k = np.bincount(index), np.bincount(index, weights=success, minlength=used.size)
+    x_code, rest = np.divmod(used, sizes[1] * sizes[2])
+    z_code, t_code = np.divmod(rest, sizes[2])
+    x, z, t = (np.asarray(v, float)[c] for v, c in zip(values, (x_code, z_code, t_code)))
+    order = np.lexsort((t, z, x))  # configurations sorted by x, then z, then θ
+    return ConfigCounts(x_mm=x[order], z_mm=z[order], theta_deg=t[order],
+                        n=n[order].astype(np.int64), k=k[order].round().astype(np.int64))
+
+
+def _floats(column: pd.Series) -> np.ndarray:
+    """A column as float64 (NaN for missing), without a copy when it already is one."""
+    if column.dtype == np.float64:
+        return column.to_numpy()
+    return column.to_numpy(float, na_value=np.nan)
 
 
 def onehot_x(configs: ConfigCounts) -> np.ndarray:

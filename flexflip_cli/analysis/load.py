@@ -56,8 +56,12 @@ def _success_column(raw: pd.Series, path: Path) -> pd.Series:
     if pd.api.types.is_bool_dtype(raw):
         return raw.astype(float)
     if pd.api.types.is_numeric_dtype(raw):
-        values = raw.astype(float)
-        bad = values.notna() & ~values.isin([0.0, 1.0])
+        array = raw.to_numpy(float, na_value=np.nan)
+        bad = ~((array == 0.0) | (array == 1.0) | np.isnan(array))
+        if not bad.any():
+            return pd.Series(array, index=raw.index, name=raw.name, copy=False)
+        values = pd.Series(array, index=raw.index)
+        bad = pd.Series(bad, index=raw.index)
     else:
         # The text of each distinct value decides; a column of a million rows holds a few.
         codes, uniques = pd.factorize(raw, use_na_sentinel=True)
@@ -118,6 +122,9 @@ def check_fit_options(seed: int | None = None, plot: Path | None = None) -> None
 
 def _check_finite_coordinates(df: pd.DataFrame, path: Path) -> None:
     """Infinite coordinates are refused (blank ones are missing values and are left out)."""
+    if not any(np.isinf(df[c].to_numpy(float, na_value=np.nan)).any()
+               for c in ("x_mm", "z_mm", "theta_deg")):
+        return
     coords = df[["x_mm", "z_mm", "theta_deg"]].to_numpy(dtype=float)
     bad = np.isinf(coords)
     if bad.any():
@@ -133,11 +140,18 @@ def counted_trials(df: pd.DataFrame, *, include_sentinel: bool = False) -> pd.Da
     Sentinel trials (a `sentinel` column that is 1 or true) watch the rig for drift and are left
     out unless `include_sentinel`; a blank or missing flag means an ordinary trial.
     """
-    keep = df["outcome"].isin(COUNTED_OUTCOMES) & df["success"].isin([0.0, 1.0])
-    keep &= df[["x_mm", "z_mm", "theta_deg"]].notna().all(axis=1)
+    return df.loc[counted_mask(df, include_sentinel=include_sentinel)]
+
+
+def counted_mask(df: pd.DataFrame, *, include_sentinel: bool = False) -> np.ndarray:
+    """Boolean row mask of `counted_trials` (no copy of the frame)."""
+    success = df["success"].to_numpy(float, na_value=np.nan)
+    keep = df["outcome"].isin(COUNTED_OUTCOMES).to_numpy(bool) & ((success == 0.0) | (success == 1.0))
+    for column in ("x_mm", "z_mm", "theta_deg"):
+        keep &= ~np.isnan(df[column].to_numpy(float, na_value=np.nan))
     if not include_sentinel and "sentinel" in df.columns:
         keep &= ~_flag(df["sentinel"])
-    return df.loc[keep]
+    return keep
 
 
 def _flag(raw: pd.Series) -> np.ndarray:

@@ -12,6 +12,7 @@ from flexflip_cli.analysis.checks import BandChecks, check_band, disagreement
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.law import LawFit, count_configs
 from flexflip_cli.analysis.threshold import threshold_fit, validate_rule
+from flexflip_cli.analysis.threads import one_blas_thread
 from flexflip_cli.errors import InputError
 
 METHODS: tuple[str, ...] = ("threshold", "band", "both")
@@ -71,6 +72,7 @@ class FitReport:
         return out
 
 
+@one_blas_thread
 def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = DEFAULT_THRESHOLD,
                x_fraction: float = DEFAULT_X_FRACTION, *, n_boot: int = 1000, seed: int = 0,
                source: str = "", checks: bool = True) -> FitReport:

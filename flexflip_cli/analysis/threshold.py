@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from scipy import special
 
 from flexflip_cli.analysis.band import BandFit, band_fit
 from flexflip_cli.analysis.checks import band_misfit
@@ -33,6 +34,7 @@ from flexflip_cli.analysis.law import (
     NAN_PAIR, ConfigCounts, LawFit, count_configs, grid_fields, mid_z_mm, onehot_x, r2_about_line,
     x_interval_from_counts,
 )
+from flexflip_cli.analysis.threads import one_blas_thread
 from flexflip_cli.errors import InputError
 
 DEFAULT_N_BOOT = 1000
@@ -51,17 +53,25 @@ class RuleLines:
 def apply_rule(feasible: np.ndarray, configs: ConfigCounts, x_fraction: float) -> RuleLines:
     """The paper's rule on (…, n_configs) boolean feasibility, vectorised over leading axes."""
     w = np.atleast_2d(feasible).astype(float)
-    z, t = configs.z_mm[None, :], configs.theta_deg[None, :]
-    sw = w.sum(axis=1)
+    # Every sum the rule needs is linear in the feasibility weights: one product with a column
+    # per sum (about the configurations' mean, so the moments do not cancel) does a thousand
+    # replicates at once. A line needs feasible cells at two distinct z at least.
+    z = configs.z_mm - configs.z_mm.mean()
+    t = configs.theta_deg - configs.theta_deg.mean()
+    z_values, z_index = np.unique(configs.z_mm, return_inverse=True)
+    onehot_z = np.zeros((z.size, z_values.size))
+    onehot_z[np.arange(z.size), z_index] = 1.0
+    columns = np.column_stack([np.ones_like(z), z, t, z * z, z * t, onehot_x(configs), onehot_z])
+    sums = w @ columns
+    sw, sz, st, szz, szt = sums[:, :5].T
+    per_x = sums[:, 5:5 + configs.grid_x_mm.size]
+    spans_z = (sums[:, 5 + configs.grid_x_mm.size:] > 0).sum(axis=1) >= 2
     with np.errstate(invalid="ignore", divide="ignore"):
-        z_mean = (w * z).sum(axis=1) / sw
-        t_mean = (w * t).sum(axis=1) / sw
-        dz = z - z_mean[:, None]
-        szz = (w * dz ** 2).sum(axis=1)
-        szt = (w * dz * (t - t_mean[:, None])).sum(axis=1)
-        slope = np.where((sw >= 2) & (szz > 0), szt / szz, np.nan)
-    intercept = t_mean - slope * z_mean
-    lo, hi = x_interval_from_counts(w @ onehot_x(configs), x_fraction)
+        z_mean, t_mean = sz / sw, st / sw
+        var_z = szz - sz * z_mean
+        slope = np.where(spans_z & (var_z > 0), (szt - sz * t_mean) / var_z, np.nan)
+        intercept = (t_mean + configs.theta_deg.mean()) - slope * (z_mean + configs.z_mm.mean())
+    lo, hi = x_interval_from_counts(per_x, x_fraction)
     grid = configs.grid_x_mm
     x_low = np.where(lo >= 0, grid[np.clip(lo, 0, None)], np.nan)
     x_high = np.where(hi >= 0, grid[np.clip(hi, 0, None)], np.nan)
@@ -81,6 +91,55 @@ def corrected_interval(estimate: float, estimator: np.ndarray, estimand: np.ndar
     return float(min(lo, estimate)), float(max(hi, estimate))
 
 
+_CERTAIN = 1e-12  # below this chance a replicate's outcome at a configuration is decided by U alone
+
+
+def draw_feasible(rng: np.random.Generator, n: np.ndarray, p: np.ndarray,
+                  threshold: float) -> np.ndarray:
+    """Whether k/n ≥ threshold for k ~ Binomial(n, p), per element of p (…, n_cfg), in exactly
+    that distribution, drawing k only where the outcome is in doubt.
+
+    The rule sees only whether a replicate's rate reaches the threshold: a Bernoulli(π), with
+    π = P(k ≥ m) = I_p(m, n − m + 1) increasing in p. Per configuration, p_low and p_high are
+    where π = 1e-12 and 1 − π = 1e-12. Below p_low the outcome is U < π with U uniform, decided
+    as False for every U ≥ 1e-12 (π is computed only for a smaller U); above p_high likewise;
+    between them (the band's edges, a few per cent of the draws) k is drawn.
+    """
+    n = np.asarray(n, dtype=np.int64)
+    m = np.ceil(threshold * n).astype(np.int64)
+    m = np.where((m - 1) / n >= threshold, m - 1, m)  # the least k with k / n ≥ threshold, in
+    m = np.where(m / n < threshold, m + 1, m)         # the same floating-point division
+    m = np.clip(m, 1, n).astype(float)
+    nf, b = n.astype(float), n - m + 1.0
+    p_low = _shrink_into(special.betaincinv(m, b, _CERTAIN), m, b, lambda pi: pi <= _CERTAIN, -1)
+    p_high = _shrink_into(special.betaincinv(m, b, 1.0 - _CERTAIN), m, b,
+                          lambda pi: 1.0 - pi <= _CERTAIN, +1)
+    low, high = p < p_low, p > p_high
+    u = rng.random(p.shape)
+    feasible = high & (u < 1.0 - _CERTAIN)
+    doubt = (low & (u < _CERTAIN)) | (high & ~feasible)
+    if doubt.any():  # U alone does not decide: compare it with π itself
+        mm, bb = np.broadcast_to(m, p.shape)[doubt], np.broadcast_to(b, p.shape)[doubt]
+        feasible[doubt] = u[doubt] < special.betainc(mm, bb, p[doubt])
+    edge = ~(low | high)
+    if edge.any():
+        n_edge = np.broadcast_to(n, p.shape)[edge]
+        feasible[edge] = rng.binomial(n_edge, p[edge]) / n_edge >= threshold
+    return feasible
+
+
+def _shrink_into(p0: np.ndarray, m: np.ndarray, b: np.ndarray, holds, direction: int) -> np.ndarray:
+    """p0 moved (away from the threshold) until `holds(π(p))`: betaincinv is accurate to a few
+    ulp, and the bound must hold exactly for the draw to stay exact."""
+    p = np.nan_to_num(np.asarray(p0, dtype=float), nan=0.0 if direction < 0 else 1.0)
+    for _ in range(60):
+        bad = ~holds(special.betainc(m, b, p))
+        if not bad.any():
+            break
+        p = np.where(bad, p * (1.0 - 1e-6) if direction < 0 else 1.0 - (1.0 - p) * (1.0 - 1e-6), p)
+    return p
+
+
 def validate_rule(threshold: float, x_fraction: float) -> None:
     """The rule's parameters: threshold and x fraction in (0, 1]."""
     if not (math.isfinite(threshold) and 0.0 < threshold <= 1.0):
@@ -89,6 +148,7 @@ def validate_rule(threshold: float, x_fraction: float) -> None:
         raise InputError(f"x fraction must be in (0, 1], got {x_fraction}")
 
 
+@one_blas_thread
 def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHOLD,
                   x_fraction: float = DEFAULT_X_FRACTION, *, n_boot: int = DEFAULT_N_BOOT,
                   seed: int = 0, band: BandFit | str | None = None) -> LawFit:
@@ -176,8 +236,10 @@ def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boo
     if band.draws is None or band.design is None:
         return "no interval: the band model was fitted without parameter draws", None
     rng = np.random.default_rng(seed + 1)
-    p_true = np.stack([band.design.probability(b) for b in band.draws[:n_boot]])
-    k_star = rng.binomial(configs.n[None, :], p_true)
-    estimator = apply_rule(k_star / configs.n[None, :] >= threshold, configs, x_fraction)
+    if band.draw_probabilities is not None:
+        p_true = band.draw_probabilities[:n_boot]
+    else:
+        p_true = band.design.probabilities(band.draws[:n_boot])
+    estimator = apply_rule(draw_feasible(rng, configs.n, p_true, threshold), configs, x_fraction)
     estimand = apply_rule(p_true >= threshold, configs, x_fraction)
     return None, (estimator, estimand)

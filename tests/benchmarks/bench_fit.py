@@ -2,8 +2,9 @@
 
 Baseline: `pd.read_csv`, a groupby of the success rate per (x, z, θ), the feasible cells
 (rate ≥ 0.6), and a least-squares line θ on z (`np.polyfit`) — the paper's analysis with nothing
-else. flexflip: `load_trials` (the CSV checked and normalised) and `fit_law` as `flexflip fit`
-runs it (bootstrap intervals and all). Goals (issue 14): threshold ≤ 1.5×, band ≤ 3×; also
+else. flexflip: `load_trials` (the CSV checked and normalised) and `fit_report`, the library call
+`flexflip fit --method M` makes with its defaults: the band model fitted for the intervals (the
+threshold method's parametric bootstrap draws from it), 1000 draws, and the model checks. Goals (issue 14): threshold ≤ 1.5×, band ≤ 3×; also
 printed: load_trials against `pd.read_csv` alone.
 
 Run: pytest tests/benchmarks/bench_fit.py -s
@@ -19,7 +20,7 @@ import pandas as pd
 import pytest
 
 from flexflip_cli.analysis.load import counted_trials, load_trials
-from flexflip_cli.analysis.methods import fit_law
+from flexflip_cli.analysis.methods import fit_report
 
 N_TRIALS = 1_000_000
 ROUNDS = 3
@@ -60,8 +61,8 @@ def test_fit_of_a_million_trials(tmp_path, text_success):
             "load_trials + counted_trials": lambda: counted_trials(load_trials(path))}
     if not text_success:
         runs.update({"plain pandas (read, groupby, OLS)": lambda: plain_pandas(path),
-                     "fit --method threshold": lambda: fit_law(load_trials(path), "threshold"),
-                     "fit --method band": lambda: fit_law(load_trials(path), "band")})
+                     "fit --method threshold": lambda: fit_report(load_trials(path), "threshold"),
+                     "fit --method band": lambda: fit_report(load_trials(path), "band")})
     times: dict[str, list[float]] = {name: [] for name in runs}
     for _ in range(ROUNDS):  # in turn, so a change of load hits every figure alike
         for name, fn in runs.items():

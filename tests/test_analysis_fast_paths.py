@@ -1,0 +1,134 @@
+"""The fit's vectorised paths against their plain definitions: counts per configuration against
+a pandas groupby, the band likelihood's gradient against finite differences, probabilities of
+many draws against one draw at a time, and the bootstrap's feasibility draws against the
+binomial distribution they stand for."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import stats
+
+from flexflip_cli.analysis.band import EXTENSIONS, fit_band_model
+from flexflip_cli.analysis.law import count_configs
+from flexflip_cli.analysis.threshold import draw_feasible
+
+
+def _band_trials(rng: np.random.Generator, xs: np.ndarray, n: int) -> pd.DataFrame:
+    x = rng.choice(xs, n)
+    z = rng.choice(np.arange(116.0, 136.0), n)
+    t = rng.choice(np.arange(0.0, 13.0), n)
+    p = 0.03 + 0.9 * np.exp(-0.5 * np.abs((t - (-0.8 * z + 108.0)) / (1.0 + x / 100.0)) ** 2.5)
+    return pd.DataFrame({"x_mm": x, "z_mm": z, "theta_deg": t,
+                         "success": (rng.random(n) < p).astype(float), "outcome": "success"})
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([-0.0, 0.0, 1.5, 2.0, np.nan, 1e9]),
+                          st.sampled_from([3.0, -2.25, 7.0]), st.integers(0, 3),
+                          st.sampled_from([0.0, 1.0, np.nan]),
+                          st.sampled_from(["success", "failure", "fault", "excluded"])),
+                min_size=1, max_size=60))
+def test_counts_per_configuration_are_a_groupby_of_the_counted_trials(rows) -> None:
+    df = pd.DataFrame(rows, columns=["x_mm", "z_mm", "theta_deg", "success", "outcome"])
+    counted = df[df["outcome"].isin(["success", "failure"]) & df["success"].isin([0.0, 1.0])
+                 & df[["x_mm", "z_mm", "theta_deg"]].notna().all(axis=1)]
+    if counted.empty:
+        return
+    expected = (counted.groupby(["x_mm", "z_mm", "theta_deg"], sort=True)["success"]
+                .agg(["size", "sum"]).reset_index())
+    got = count_configs(df)
+    np.testing.assert_array_equal(got.x_mm, expected["x_mm"])
+    np.testing.assert_array_equal(got.z_mm, expected["z_mm"])
+    np.testing.assert_array_equal(got.theta_deg, expected["theta_deg"])
+    np.testing.assert_array_equal(got.n, expected["size"])
+    np.testing.assert_array_equal(got.k, expected["sum"])
+
+
+def test_counts_of_scattered_coordinates_match_a_groupby() -> None:
+    # Many distinct values on every axis: the product grid would be far larger than the trials.
+    rng = np.random.default_rng(4)
+    df = pd.DataFrame({"x_mm": rng.normal(60, 10, 3000).round(3), "z_mm": rng.normal(125, 5, 3000).round(3),
+                       "theta_deg": rng.normal(6, 3, 3000).round(3),
+                       "success": rng.integers(0, 2, 3000).astype(float), "outcome": "success"})
+    df = pd.concat([df, df.iloc[:500]], ignore_index=True)  # some configurations twice
+    expected = df.groupby(["x_mm", "z_mm", "theta_deg"])["success"].agg(["size", "sum"]).reset_index()
+    got = count_configs(df)
+    assert got.n.size == len(expected)
+    np.testing.assert_array_equal(got.x_mm, expected["x_mm"])
+    np.testing.assert_array_equal(got.n, expected["size"])
+    np.testing.assert_array_equal(got.k, expected["sum"])
+
+
+@pytest.mark.parametrize("xs", [np.arange(30.0, 91.0, 10.0), np.arange(30.0, 100.0, 5.0)],
+                         ids=["per-x basis", "quadratic basis"])
+@pytest.mark.parametrize("active", [(), *((e,) for e in EXTENSIONS)], ids=lambda a: "+".join(a) or "base")
+def test_band_gradient_and_batched_probabilities(xs, active) -> None:
+    configs = count_configs(_band_trials(np.random.default_rng(1), xs, 6000))
+    base_design, base_beta, _, _ = fit_band_model(configs)
+    # The extended model from the base optimum, as the shape checks fit it.
+    design, beta, _, _ = fit_band_model(configs, active=active, start=base_design.unpack(base_beta))
+    assert design.basis.kind == ("per_x" if xs.size <= 12 else "poly")
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        b = beta + rng.normal(scale=0.05, size=beta.size)
+        b[2] = 0.04  # a floor inside its bounds
+        nll, grad = design.nll_and_grad(b)
+        assert nll == pytest.approx(design.nll(b), rel=1e-12)
+        h = 1e-6
+        numeric = np.array([(design.nll(b + h * e) - design.nll(b - h * e)) / (2 * h)
+                            for e in np.eye(b.size)])
+        np.testing.assert_allclose(grad, numeric, rtol=1e-5, atol=1e-3)
+    betas = beta + rng.normal(scale=0.05, size=(7, beta.size))
+    many = design.probabilities(betas)
+    for row, b in zip(many, betas):
+        np.testing.assert_allclose(row, design.probability(b), rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("n, p, threshold", [
+    (5, 0.5, 0.6), (5, 0.97, 0.6), (5, 1e-4, 0.6), (3, 0.2, 1.0), (10, 0.01, 0.1),
+    (550, 0.59, 0.6), (550, 0.45, 0.6), (550, 0.75, 0.6), (7, 0.3, 0.5), (1, 0.3, 0.6),
+])
+def test_feasibility_draws_follow_the_binomial_tail(n, p, threshold) -> None:
+    """The share of draws reaching the threshold is P(k/n ≥ threshold) for k ~ Binomial(n, p),
+    within 4.5 standard errors (scipy's binomial tail as the reference)."""
+    draws = 200_000
+    rng = np.random.default_rng(11)
+    feasible = draw_feasible(rng, np.array([n]), np.full((draws, 1), p), threshold)
+    k = np.arange(n + 1)
+    exact = float(stats.binom.pmf(k, n, p)[k / n >= threshold].sum())
+    se = max(np.sqrt(exact * (1 - exact) / draws), 1e-12)
+    assert abs(feasible.mean() - exact) <= 4.5 * se
+
+
+def test_feasibility_draws_per_configuration_match_drawn_binomials() -> None:
+    """Mixed trial counts and probabilities in one call: per configuration, the same feasible
+    share as thresholding Binomial(n, p) draws, which it replaces."""
+    rng = np.random.default_rng(5)
+    n = np.array([1, 3, 5, 11, 40, 550, 550, 2000])
+    p = np.array([0.6, 0.62, 0.9, 0.55, 0.6, 0.601, 0.2, 0.61])
+    reps = 60_000
+    fast = draw_feasible(rng, n, np.broadcast_to(p, (reps, n.size)), 0.6).mean(axis=0)
+    slow = (rng.binomial(n, p, size=(reps, n.size)) / n >= 0.6).mean(axis=0)
+    se = np.sqrt(2 * slow * (1 - slow) / reps) + 1e-9
+    assert np.all(np.abs(fast - slow) <= 4.5 * se)
+
+
+@pytest.mark.parametrize("share", [1.0, 0.3], ids=["full grid", "a third of the grid"])
+def test_the_bootstraps_probabilities_are_the_draws_at_the_tested_configurations(share) -> None:
+    """band_fit predicts every cell of the spanned grid under each draw; the threshold method's
+    bootstrap takes the tested configurations' columns, which must be the model at those."""
+    from flexflip_cli.analysis.band import band_fit
+
+    df = _band_trials(np.random.default_rng(3), np.arange(30.0, 91.0, 10.0), 8000)
+    if share < 1.0:
+        keys = df["x_mm"] * 1e6 + df["z_mm"] * 1e3 + df["theta_deg"]
+        chosen = np.random.default_rng(4).permutation(np.unique(keys))[: int(share * keys.nunique())]
+        df = df[keys.isin(chosen)]
+    fit = band_fit(df, n_draws=50)
+    assert fit.draw_probabilities.shape == (50, fit.configs.n.size)
+    np.testing.assert_allclose(fit.draw_probabilities, fit.design.probabilities(fit.draws),
+                               rtol=1e-13, atol=1e-15)
