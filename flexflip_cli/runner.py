@@ -93,6 +93,7 @@ class StopControl:
         self._critical = 0
         self._pending = False  # an immediate stop held back by a critical section
         self._notify = notify or (lambda msg: print(msg, file=sys.stderr))
+        self._section = _CriticalSection(self)
 
     def request_stop(self) -> None:
         self.stop_requested = True
@@ -137,16 +138,35 @@ class StopControl:
             signal.signal(signal.SIGINT, old_int)
             signal.signal(signal.SIGTERM, old_term)
 
-    @contextmanager
-    def critical(self) -> Iterator[None]:
+    def critical(self) -> _CriticalSection:
+        """A block during which an immediate stop is held back (blocks may nest)."""
+        return self._section
+
+    def _enter_critical(self) -> None:
         self._critical += 1
-        try:
-            yield
-        finally:
-            self._critical -= 1
-        if self._critical == 0 and self._pending:
+
+    def _leave_critical(self, failed: bool) -> None:
+        self._critical -= 1
+        # An error leaving the block goes on as it is; a held stop acts at the next clean exit.
+        if self._critical == 0 and self._pending and not failed:
             self._pending = False
             raise Interrupted("interrupted: rig made safe; resume with --resume")
+
+
+class _CriticalSection:
+    """`StopControl.critical()`: a plain context manager, entered twice per trial (a generator-
+    based one would cost more than the rest of the bookkeeping of a mock trial)."""
+
+    __slots__ = ("_control",)
+
+    def __init__(self, control: StopControl) -> None:
+        self._control = control
+
+    def __enter__(self) -> None:
+        self._control._enter_critical()
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        self._control._leave_critical(exc_type is not None)
 
 
 class PlannedBatch(Protocol):
@@ -261,6 +281,9 @@ def _retreat(arm: Arm, pre: Pose, observe: Pose, arm_cfg: dict[str, Any]) -> Non
     arm.move_to(observe, speed_mm_s=arm_cfg["speed_mm_s"], accel_mm_s2=arm_cfg["accel_mm_s2"])
 
 
+_CHANNEL_NAMES = {1: "channel 1", 2: "channel 2"}
+
+
 @dataclass
 class _TrialOutcome:
     judgement: Judgement
@@ -292,6 +315,7 @@ class Sweep:
         self.rig = rig
         self.control = control or StopControl()
         self.on_progress = on_progress or (lambda p: None)
+        self._shows_progress = on_progress is not None  # no display: no progress record per trial
         self.on_pause = on_pause  # None: nobody to ask (no terminal), so a pause stops
         self.on_event = on_event or (lambda e: None)
         # The sentinel's monitor (sentinel.py): told each judged sentinel trial, it may alarm.
@@ -303,6 +327,10 @@ class Sweep:
         self.pressures = profile.pressures
         self.observe = profile.observe_pose()
         self.nominal_strip = profile.nominal_strip()
+        # Read once, not per trial.
+        self._relocalize_every = self.runner_cfg["relocalize_every"]
+        self._readback_tolerance_mpa = profile.section("regulators")["readback_tolerance_mpa"]
+        self._max_offset_mm = profile.section("strip")["max_offset_mm"]
         self._strip: StripFix | None = None
         self._since_localized = 0
 
@@ -312,7 +340,7 @@ class Sweep:
         frame = self.rig.camera.grab()
         fix = self.rig.localizer.locate(frame, self.rig.arm.read_pose())
         offset = fix.base_strip.distance_mm(self.nominal_strip)
-        limit = self.profile.section("strip")["max_offset_mm"]
+        limit = self._max_offset_mm
         if offset > limit:
             raise LocalizationError(
                 f"strip found {offset:.1f} mm from where the profile expects it (limit {limit:g} mm); put it back"
@@ -335,13 +363,14 @@ class Sweep:
             raise Interrupted(f"interrupted: {what} refused after a stop signal; resume with --resume")
 
     def _set(self, channel: int, p_mpa: float) -> None:
-        self._may_command(f"pressure on channel {channel}")
-        self.pressures.check(p_mpa, f"channel {channel}")
+        if self.control.abort_requested:
+            self._may_command(f"pressure on channel {channel}")
+        self.pressures.check(p_mpa, _CHANNEL_NAMES.get(channel) or f"channel {channel}")
         self.rig.regulators.set_pressure(channel, p_mpa)
 
     def _readback(self, channel: int, expected_mpa: float) -> float | None:
         value = self.rig.regulators.read_pressure(channel)
-        tol = self.profile.section("regulators")["readback_tolerance_mpa"]
+        tol = self._readback_tolerance_mpa
         if value is not None and abs(value - expected_mpa) > tol:
             raise HardwareError(
                 f"regulator {channel} reads {value:.3f} MPa, commanded {expected_mpa:.3f} MPa (tolerance {tol:g})"
@@ -349,54 +378,53 @@ class Sweep:
         return value
 
     def run_trial(self, t: PlannedTrial) -> _TrialOutcome:
-        rig, clock, timing = self.rig, self.rig.clock, self.timing
-        phases: dict[str, float] = {}
-        mark = clock.now()
+        rig, timing = self.rig, self.timing
+        now, sleep = rig.clock.now, rig.clock.sleep
+        arm, regulators = rig.arm, rig.regulators
+        t_start = now()
 
-        def lap(name: str) -> None:
-            nonlocal mark
-            now = clock.now()
-            phases[name] = round(phases.get(name, 0.0) + now - mark, 4)
-            mark = now
-
-        rig.regulators.vent()
-        every = self.runner_cfg["relocalize_every"]
-        if self._strip is None or self._since_localized >= every:
+        regulators.vent()
+        if self._strip is None or self._since_localized >= self._relocalize_every:
             self._strip = None
             self._strip = self._localize()
             self._since_localized = 0
         self._since_localized += 1
-        lap("localize")
+        t_localized = now()
 
         pre, target = self.profile.target_poses(self._strip.base_strip, t.x_mm, t.z_mm, t.theta_deg)
         self._check_targets(pre, target)
         self._may_command("the approach")
-        _approach(rig.arm, pre, target, self.arm_cfg)
-        tcp = rig.arm.read_pose().t_mm
-        lap("move")
+        _approach(arm, pre, target, self.arm_cfg)
+        tcp = arm.read_pose().t_mm
+        t_moved = now()
 
-        self._set(1, self.pressures.p1_mpa)
-        clock.sleep(timing["fix_s"])
-        p1 = self._readback(1, self.pressures.p1_mpa)
-        lap("fix")
+        p1_mpa, p2_mpa = self.pressures.p1_mpa, self.pressures.p2_mpa
+        self._set(1, p1_mpa)
+        sleep(timing["fix_s"])
+        p1 = self._readback(1, p1_mpa)
+        t_fixed = now()
 
-        self._set(2, self.pressures.p2_mpa)
-        clock.sleep(timing["flex_s"])
-        p2 = self._readback(2, self.pressures.p2_mpa)
-        lap("flex")
+        self._set(2, p2_mpa)
+        sleep(timing["flex_s"])
+        p2 = self._readback(2, p2_mpa)
+        t_flexed = now()
 
-        ctx = TrialContext(t.trial_index, t.x_mm, t.z_mm, t.theta_deg, target, self._strip)
-        judgement = rig.judge.judge(ctx)
-        lap("judge")
+        judgement = rig.judge.judge(TrialContext(t.trial_index, t.x_mm, t.z_mm, t.theta_deg, target, self._strip))
+        t_judged = now()
 
         # Vent finger #2 first so the strip, still held by finger #1, does not fly off.
         self._set(2, 0.0)
         self._set(1, 0.0)
-        rig.regulators.vent()
-        clock.sleep(timing["reset_s"])
+        regulators.vent()
+        sleep(timing["reset_s"])
         self._may_command("the retreat")
-        _retreat(rig.arm, pre, self.observe, self.arm_cfg)
-        lap("reset")
+        _retreat(arm, pre, self.observe, self.arm_cfg)
+        t_reset = now()
+        phases = {
+            "localize": round(t_localized - t_start, 4), "move": round(t_moved - t_localized, 4),
+            "fix": round(t_fixed - t_moved, 4), "flex": round(t_flexed - t_fixed, 4),
+            "judge": round(t_judged - t_flexed, 4), "reset": round(t_reset - t_judged, 4),
+        }  # fmt: skip
         return _TrialOutcome(judgement, (round(tcp[0], 3), round(tcp[1], 3), round(tcp[2], 3)), p1, p2, phases)
 
     # --- the loop --------------------------------------------------------------------------
@@ -470,6 +498,8 @@ class Sweep:
             return rig.clock.now() + clock_offset
 
         def progress(last: PlannedTrial | None) -> None:
+            if not self._shows_progress:
+                return
             per = (rig_now() - rig_time0) / max(1, n_done - len(done)) if n_done > len(done) else 0.0
             self.on_progress(
                 SweepProgress(
@@ -555,10 +585,11 @@ class Sweep:
                     break
                 self._progress = (n_done, total[0])
                 progress(t)
-                alarm = self._watch_sentinel(t, outcome)
-                if alarm:
-                    status, message = "alarm", alarm
-                    break
+                if t.sentinel:
+                    alarm = self._watch_sentinel(t, outcome)
+                    if alarm:
+                        status, message = "alarm", alarm
+                        break
         finally:
             rig.make_safe()
         # A sentinel alarm stops the run like a first Ctrl-C: `stopped`, with the alarm as reason.

@@ -37,8 +37,10 @@ import socket
 import sqlite3
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
+from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -121,8 +123,18 @@ def journal_error(exc: sqlite3.Error, db: Path) -> FlexflipError:
     return StorageError(f"cannot write {db}: {text} (committed trials are kept)")
 
 
+@lru_cache(maxsize=2)
+def _utc_second(second: int) -> str:
+    return datetime.fromtimestamp(second, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S")
+
+
 def utc_now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+    """Now in UTC, ISO 8601 to the millisecond (`2026-12-16T17:45:00.123+00:00`).
+
+    Every trial stamps two of these; the date part is formatted once per second.
+    """
+    second, ns = divmod(time.time_ns(), 1_000_000_000)
+    return f"{_utc_second(second)}.{ns // 1_000_000:03d}+00:00"
 
 
 def profile_hash(profile_data: dict[str, Any]) -> str:
@@ -174,7 +186,7 @@ class TrialRow:
 
     def values(self) -> tuple:
         t = self.trial
-        success = {"success": 1, "failure": 0}.get(self.outcome)
+        success = 1 if self.outcome == "success" else 0 if self.outcome == "failure" else None
         tcp = self.tcp_mm or (None, None, None)
         return (
             t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, self.outcome,
@@ -229,6 +241,8 @@ class RunStore:
         self._next_trial: dict[int, int] = {}
         self._marked: int | str | None = None
         self.rig = RigIdentity.of(manifest.get("profile") or {})
+        self._rig_values = self.rig.values()
+        self._tx = _Transaction(conn, path / JOURNAL)
 
     # --- creating and opening -------------------------------------------------------------
 
@@ -442,9 +456,10 @@ class RunStore:
         """Commit a trial's final row and, in the same transaction, mark the trial after it in
         the run order (from `remaining_trials`) as the one now in progress."""
         following = self._next_trial.get(row.trial.trial_index)
-        with self._transaction():
-            self.conn.execute(_INSERT_TRIAL, row.values() + self.rig.values() + (int(row.trial.sentinel),))
-            self._set_state(current_trial="" if following is None else following, rig_time_s=f"{rig_time_s:.3f}")
+        values = row.values() + self._rig_values + (int(row.trial.sentinel),)
+        with self._tx:
+            self.conn.execute(_INSERT_TRIAL, values)
+            self.conn.execute(_MARK, ("" if following is None else str(following), f"{rig_time_s:.3f}", utc_now()))
         self._marked = following
 
     def record_attempt(
@@ -476,7 +491,15 @@ class RunStore:
             self._marked = extra["current_trial"] if extra["current_trial"] != "" else None
 
     def _transaction(self) -> _Transaction:
-        return _Transaction(self.conn, self.path / JOURNAL)
+        return self._tx
+
+
+# The state a trial's commit writes: the trial now in progress, the rig time, the heartbeat.
+# (An upsert: cheaper in SQLite than INSERT OR REPLACE, which deletes each row and inserts it again.)
+_MARK = (
+    "INSERT INTO state VALUES ('current_trial', ?), ('rig_time_s', ?), ('updated_at', ?)"
+    " ON CONFLICT (key) DO UPDATE SET value = excluded.value"
+)
 
 
 # A sentinel trial (sentinel.py) is flagged in the SQLite journal; the fits leave it out.
@@ -541,7 +564,7 @@ class _Transaction:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             try:
-                self.conn.execute("COMMIT")
+                self.conn.commit()
                 return
             except sqlite3.Error as commit_exc:
                 exc = commit_exc

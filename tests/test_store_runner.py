@@ -282,3 +282,28 @@ def test_a_further_signal_while_already_stopping_is_only_noted():
         control.request_abort()
     control.request_abort()  # does not raise again: the safing after the first must finish
     assert notes and "already stopping" in notes[-1]
+
+
+@given(st.integers(0, 2**70), st.integers(0, 2**40))
+def test_the_mock_judges_per_trial_stream_is_numpys_default_rng_of_seed_and_trial(seed, trial_index):
+    from flexflip_cli.backends.mock import trial_rng
+
+    ours, numpys = trial_rng(seed, trial_index), np.random.default_rng([seed, trial_index])
+    assert ours.normal(0.0, 1.0, 3).tolist() == numpys.normal(0.0, 1.0, 3).tolist()
+    assert ours.random(3).tolist() == numpys.random(3).tolist()
+
+
+def test_critical_sections_hold_an_immediate_stop_until_the_outermost_ends_cleanly():
+    control = StopControl(notify=lambda msg: None)
+    reached = []
+    with pytest.raises(Interrupted):
+        with control.critical():
+            with control.critical():
+                control.request_abort()  # held: a journal write is in progress
+            reached.append("inner block ended")  # the inner end does not act on it
+    assert reached == ["inner block ended"]
+    control = StopControl(notify=lambda msg: None)
+    with pytest.raises(ZeroDivisionError):  # an error leaving the block is not replaced by the stop
+        with control.critical():
+            control.request_abort()
+            1 / 0

@@ -208,6 +208,10 @@ def pose_limit_problems(t_mm: tuple[float, float, float], workspace_min_mm: tupl
                         min_tcp_height_mm: float) -> list[str]:
     """Every way a TCP position (base frame, mm) leaves the workspace box or comes nearer the
     table than the minimum height; [] if none. The one check of a pose against the limits."""
+    x, y, z = t_mm
+    if (workspace_min_mm[0] <= x <= workspace_max_mm[0] and workspace_min_mm[1] <= y <= workspace_max_mm[1]
+            and workspace_min_mm[2] <= z <= workspace_max_mm[2] and z - table_z_mm >= min_tcp_height_mm):
+        return []  # the common case, first and cheaply: a sweep checks two poses per trial (NaN fails it)
     problems: list[str] = []
     for axis, v, lo, hi in zip("xyz", t_mm, workspace_min_mm, workspace_max_mm):
         if not lo <= v <= hi:

@@ -30,7 +30,8 @@ class VirtualClock:
         return self.t_s
 
     def sleep(self, duration_s: float) -> None:
-        self.t_s += max(0.0, duration_s)
+        if duration_s > 0.0:
+            self.t_s += duration_s
 
 
 class RealClock:
@@ -112,16 +113,18 @@ class MockArm:
             self.calls.append((name, arg))
 
     def move_to(self, pose: Pose, *, speed_mm_s: float, accel_mm_s2: float) -> None:
-        self._log("move_to", pose)
+        if self._record:
+            self.calls.append(("move_to", pose))
         if self.protective_stopped:
             raise SafetyStop("arm: protective stop is active; clear it on the pendant")
         self.moving = True
-        try:
-            self.faults.maybe("rtde_drop", "protective_stop")
-        except SafetyStop:
-            self.protective_stopped = True
-            raise
-        distance = self.pose.distance_mm(pose)
+        if self.faults.active:
+            try:
+                self.faults.maybe("rtde_drop", "protective_stop")
+            except SafetyStop:
+                self.protective_stopped = True
+                raise
+        distance = math.dist(self.pose.t_mm, pose.t_mm)
         # Trapezoidal profile: accelerate, cruise, decelerate.
         t_acc = speed_mm_s / accel_mm_s2
         if distance < speed_mm_s * t_acc:
@@ -181,7 +184,8 @@ class MockRegulators:
             raise ValueError(f"channel must be 1 or 2, got {channel}")
         if not 0.0 <= p_mpa <= self.ceiling_mpa:
             raise SafetyStop(f"regulators: {p_mpa:g} MPa is outside 0..{self.ceiling_mpa:g} MPa")
-        self.faults.maybe("serial_timeout", "serial_disconnect")
+        if self.faults.active:
+            self.faults.maybe("serial_timeout", "serial_disconnect")
         self.pressure_mpa[channel] = p_mpa
 
     def read_pressure(self, channel: int) -> float | None:
@@ -214,7 +218,8 @@ class MockCamera:
 
     def grab(self) -> np.ndarray:
         self.clock.sleep(self.frame_s)
-        self.faults.maybe("dropped_frame")
+        if self.faults.active:
+            self.faults.maybe("dropped_frame")
         self.frames += 1
         return self._frame
 
@@ -244,7 +249,8 @@ class MockLocalizer:
 
     def locate(self, frame: np.ndarray, base_tcp: Pose) -> StripFix:
         self.clock.sleep(self.localize_s)
-        self.faults.maybe("tag_lost")
+        if self.faults.active:
+            self.faults.maybe("tag_lost")
         dx, dy = self._rng.normal(0.0, self.noise_mm, 2).tolist() if self.noise_mm else (0.0, 0.0)
         pose = self.nominal.offset(dx, dy, 0.0)
         return StripFix(pose, {"tag_id": 0, "offset_mm": round(math.hypot(dx, dy), 3)})
@@ -265,7 +271,24 @@ class MockJudge:
 
     def judge(self, ctx: TrialContext) -> Judgement:
         self.clock.sleep(self.judge_s)
-        rng = np.random.default_rng([self.seed, ctx.trial_index])
+        rng = trial_rng(self.seed, ctx.trial_index)
         # A model with wear (the surrogate's drift knobs) is asked as it is at this trial.
         model = self.model.at_trial(ctx.trial_index) if hasattr(self.model, "at_trial") else self.model
         return model.decide(ctx.x_mm, ctx.z_mm, ctx.theta_deg, rng)
+
+
+_UINT32_END = 1 << 32
+
+
+def trial_rng(seed: int, trial_index: int) -> np.random.Generator:
+    """`np.random.default_rng([seed, trial_index])`, the same stream at half the cost.
+
+    numpy seeds a SeedSequence from a list of ints by cutting each into 32-bit words; below
+    2**32 each int is one word, and the SeedSequence of those words as a uint32 array is the
+    same one, without the conversion that is most of the cost of a mock trial's seeding.
+    """
+    if 0 <= seed < _UINT32_END and 0 <= trial_index < _UINT32_END:
+        entropy: Any = np.array((seed, trial_index), np.uint32)
+    else:
+        entropy = [seed, trial_index]
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy)))
