@@ -1,4 +1,4 @@
-"""Session fixtures shared by several test modules."""
+"""Session fixtures shared by several test modules, and the order the tests run in."""
 
 from __future__ import annotations
 
@@ -18,3 +18,10 @@ def pg_server():
         yield server
     finally:
         stop_server(server)
+
+
+def pytest_collection_modifyitems(config, items):
+    """With workers (`-n 2`), the slow tests first: handed out last, the longest of them would
+    leave one worker running alone at the end. Stable, so each group keeps its own order."""
+    if getattr(config.option, "numprocesses", None):
+        items.sort(key=lambda item: item.get_closest_marker("slow") is None)

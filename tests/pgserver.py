@@ -121,7 +121,17 @@ def start_server() -> PgServer:
     server = PgServer(bin_dir, root, _free_port(), _run_as())
     try:
         server.init()
-        server.start()
+        for attempt in range(3):
+            try:
+                server.start()
+                break
+            except subprocess.CalledProcessError:
+                # Another process (a second test worker's server) may have taken the free port
+                # between our probe and the server's bind: try a new one.
+                if attempt == 2:
+                    raise
+                server.stop("immediate")
+                server.port = _free_port()
         server.create_database()
     except BaseException:
         stop_server(server)

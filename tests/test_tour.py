@@ -30,8 +30,59 @@ def test_the_tour_block_is_found_and_runs_flexflip_only():
     assert len(lines) > 20 and all(line.startswith("flexflip") for line in lines)
 
 
+# What the tour writes, checked after the lines that name it have run.
+TOUR_OUTPUTS = ("runs/a/manifest.json", "a.csv", "a.parquet", "figs", "report/report.html", "tag0.png",
+                "map.csv", "fig3.png", "fig4.png", "fig6.png", "runs/m/trials.sqlite")
+
+
+def _mentions(line: str, token: str) -> bool:
+    return re.search(rf"(?<![\w/.-]){re.escape(token)}(?![\w-])", line) is not None
+
+
+def _output_token(path: str) -> str:
+    """The word of a tour line that names where `path` is written: runs/NAME or the top entry."""
+    parts = path.split("/")
+    return "/".join(parts[:2]) if parts[0] == "runs" else parts[0]
+
+
+def tour_groups() -> list[list[str]]:
+    """The tour's lines in groups that share no run directory, each in README order: a line that
+    reads runs/NAME runs after the line that wrote it, in the same fresh directory."""
+    lines = tour_lines()
+    group_of = list(range(len(lines)))
+
+    def root(i: int) -> int:
+        while group_of[i] != i:
+            i = group_of[i]
+        return i
+
+    first_with: dict[str, int] = {}
+    for i, line in enumerate(lines):
+        for run in re.findall(r"runs/[\w-]+", line):
+            if run in first_with:
+                group_of[root(i)] = root(first_with[run])
+            else:
+                first_with[run] = i
+    groups: dict[int, list[str]] = {}
+    for i, line in enumerate(lines):
+        groups.setdefault(root(i), []).append(line)
+    return list(groups.values())
+
+
+def test_the_tour_groups_keep_every_line_once_in_order_and_name_every_output():
+    groups = tour_groups()
+    assert sorted(line for g in groups for line in g) == sorted(tour_lines())
+    order = {line: i for i, line in enumerate(tour_lines())}
+    assert all([order[line] for line in g] == sorted(order[line] for line in g) for g in groups)
+    runs_a = next(g for g in groups if any(_mentions(line, "runs/a") for line in g))
+    assert any(line.startswith("flexflip sweep --resume runs/a") for line in runs_a)
+    for path in TOUR_OUTPUTS:
+        assert sum(any(_mentions(line, _output_token(path)) for line in g) for g in groups) == 1, path
+
+
 @pytest.mark.slow
-def test_every_tour_command_runs_as_written(tmp_path):
+@pytest.mark.parametrize("lines", tour_groups(), ids=lambda g: re.sub(r"\W+", "-", g[0][len("flexflip "):])[:48])
+def test_every_tour_command_runs_as_written(tmp_path, lines):
     # A fresh directory with what a checkout gives a newcomer: the profiles and the example data.
     for folder in ("data", "hardware_profiles"):
         shutil.copytree(ROOT / folder, tmp_path / folder)  # symlinks copied as files
@@ -40,13 +91,13 @@ def test_every_tour_command_runs_as_written(tmp_path):
     (bin_dir / "flexflip").write_text(f'#!/bin/sh\nexec "{sys.executable}" -m flexflip_cli "$@"\n')
     (bin_dir / "flexflip").chmod(0o755)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
-    for line in tour_lines():
+    for line in lines:
         r = subprocess.run(["bash", "-c", line], cwd=tmp_path, env=env, capture_output=True, text=True,
                            stdin=subprocess.DEVNULL)
         assert r.returncode == 0, f"{line}\n{r.stderr[-2000:]}"
-    for written in ("runs/a/manifest.json", "a.csv", "a.parquet", "figs", "report/report.html", "tag0.png",
-                    "map.csv", "fig3.png", "fig4.png", "fig6.png", "runs/m/trials.sqlite"):
-        assert (tmp_path / written).exists(), written
+    for written in TOUR_OUTPUTS:
+        if any(_mentions(line, _output_token(written)) for line in lines):
+            assert (tmp_path / written).exists(), written
 
 
 def test_locate_recovers_the_pose_the_example_frame_was_rendered_at(tmp_path):
@@ -84,3 +135,17 @@ def test_the_example_data_holds_the_papers_numbers():
     run = pd.read_csv(ROOT / "data" / "example_run.csv")
     assert {"trial_index", "x_mm", "z_mm", "theta_deg", "outcome", "success"} <= set(run.columns)
     assert len(run) == 3 * 20 * 13 * 3
+
+
+def test_ci_runs_readme_command_b_verbatim():
+    """`.ci/run` ends with README's set-up command (b), so CI checks what a newcomer runs."""
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("(b) Install what the tests need"):]
+    command = re.search(r"```sh\n(.*?)\n```", section, re.S).group(1).strip()
+    ci_lines = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines() if line.strip()]
+    assert ci_lines[-1] == command
+    if " -n " in f"{command} ":  # workers need pytest-xdist in the test extra the command installs
+        import tomllib
+
+        test_extra = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["test"]
+        assert any(req.startswith("pytest-xdist") for req in test_extra)
