@@ -86,13 +86,14 @@ TargetSlopeOpt = typer.Option(None, "--target-slope", help="Adaptive: stop at th
 TargetThetaOpt = typer.Option(None, "--target-theta", help="Adaptive: stop at this 95 % half-width of θ̂ at mid-z (deg). Default 0.5.")
 MaxTrialsOpt = typer.Option(None, "--max-trials", help="Adaptive: never run more trials than this. Default 1820.")
 BatchOpt = typer.Option(None, "--batch", help="Adaptive: trials per batch (the first, space-filling batch is twice this). Default 40.")
+TargetsOpt = typer.Option(None, "--targets", help="Adaptive: what to aim at and stop on, a comma-separated subset of slope,theta,x. Default all three.")
 
 
 def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | None, target_theta: float | None,
-                       max_trials: int | None, batch: int | None):
+                       max_trials: int | None, batch: int | None, targets: str | None = None):
     """The adaptive settings from the options (None for a grid sweep); misuse is bad input."""
     given = [n for n, v in (("--target-slope", target_slope), ("--target-theta", target_theta),
-                            ("--max-trials", max_trials), ("--batch", batch)) if v is not None]  # fmt: skip
+                            ("--max-trials", max_trials), ("--batch", batch), ("--targets", targets)) if v is not None]  # fmt: skip
     if not adaptive:
         if given:
             raise InputError(f"{given[0]} needs --adaptive")
@@ -107,6 +108,7 @@ def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | 
         target_theta=defaults.target_theta if target_theta is None else target_theta,
         max_trials=defaults.max_trials if max_trials is None else max_trials,
         batch=defaults.batch if batch is None else batch,
+        targets=defaults.targets if targets is None else tuple(t.strip() for t in targets.split(",") if t.strip()),
     )
 
 
@@ -189,6 +191,7 @@ def plan(
     target_theta: Optional[float] = TargetThetaOpt,
     max_trials: Optional[int] = MaxTrialsOpt,
     batch: Optional[int] = BatchOpt,
+    targets: Optional[str] = TargetsOpt,
     dry_run: bool = typer.Option(False, "--dry-run", help="Adaptive: simulate on the profile's mock outcome model."),
     outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Adaptive: simulate on surrogate | mechanics."),
     sentinel: Optional[str] = SentinelOpt,
@@ -209,7 +212,7 @@ def plan(
 
     watch = _sentinel(sentinel, {"every": sentinel_every, "baseline": sentinel_baseline, "drop": sentinel_drop,
                                  "arl": sentinel_arl, "warmup": sentinel_warmup})  # fmt: skip
-    settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch)
+    settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets)
     order = order or "random"
     if settings is None and (dry_run or outcome_model):
         raise InputError("--dry-run and --outcome-model choose the model --adaptive is simulated on; add --adaptive")
@@ -302,6 +305,7 @@ def sweep(
     target_theta: Optional[float] = TargetThetaOpt,
     max_trials: Optional[int] = MaxTrialsOpt,
     batch: Optional[int] = BatchOpt,
+    targets: Optional[str] = TargetsOpt,
     sentinel: Optional[str] = SentinelOpt,
     sentinel_every: Optional[int] = SentinelEveryOpt,
     sentinel_baseline: Optional[float] = SentinelBaselineOpt,
@@ -334,14 +338,15 @@ def sweep(
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
                                 ("--repeats", repeats), ("--grid", grid), ("--order", order),
                                 ("--target-slope", target_slope), ("--target-theta", target_theta),
-                                ("--max-trials", max_trials), ("--batch", batch), ("--sentinel", sentinel)) if v is not None]  # fmt: skip
+                                ("--max-trials", max_trials), ("--batch", batch), ("--targets", targets),
+                                ("--sentinel", sentinel)) if v is not None]  # fmt: skip
         given += ["--adaptive"] if adaptive else []
         given += given_sentinel
         if given or dry_run or outcome_model:
             raise InputError(f"--resume takes the grid, order and profile from the run; drop {', '.join(given) or '--dry-run'}")
         store, prof = sweeps.open_run(resume)
     else:
-        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch)
+        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets)
         watch = _sentinel(sentinel, sentinel_options)
         if settings is not None and watch is not None:
             raise InputError("--sentinel goes with a grid sweep, not --adaptive (yet)")

@@ -97,6 +97,67 @@ def test_adaptive_sweep_finds_a_planted_band(tmp_path):
 
 
 @pytest.mark.slow
+def test_aiming_at_the_law_only_stops_on_the_law_and_recovers_it(tmp_path):
+    """--targets slope,theta: the design stops once both half-widths are met, whatever P(x), and the
+    law it reports is the planted one."""
+    settings = AdaptiveSettings(max_trials=1500, batch=40, targets=("slope", "theta"))
+    result, decisions = run_planted(tmp_path / "run", settings, seed=5)
+    final = decisions[-1]
+    assert result.status == "finished" and final["reason"] == "targets met"
+    law = final["law"]
+    assert law["slope_half_width"] <= 0.05 and law["theta_half_width"] <= 0.5
+    assert abs(law["slope_deg_per_mm"] - SLOPE) <= 0.05
+    assert abs(law["theta_mid_deg"] - (SLOPE * 118.0 + INTERCEPT)) <= 0.5
+    # The stop did not wait for the x interval: some step before the last had the law's targets unmet.
+    assert any(d["law"] and d["law"]["slope_half_width"] > 0.05 for d in decisions[1:-1])
+    assert final["targets"]["asked"] == ["slope", "theta"]
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert manifest["adaptive"]["targets"] == ["slope", "theta"]
+
+
+class EdgeBand(PlantedBand):
+    """A planted band whose x = 70 mm sits on the threshold rule's edge: its feasible-cell count
+    is the nearest the grid allows to x_fraction × the best x's, set here by bisection."""
+
+    def __init__(self, fraction=0.7):
+        self.drop = 0.0
+        xs, zs, ts = GRID.x.values(), GRID.z.values(), GRID.theta.values()
+        count = lambda x: sum(self.probability(x, z, t) >= 0.6 for z in zs for t in ts)  # noqa: E731
+        lo, hi = 0.0, 1.0
+        for _ in range(40):
+            self.drop = 0.5 * (lo + hi)
+            lo, hi = (self.drop, hi) if count(70.0) / max(count(x) for x in xs) > fraction else (lo, self.drop)
+        self.ratio = count(70.0) / max(count(x) for x in xs)
+
+    def probability(self, x, z, theta):
+        x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
+        d = theta - (SLOPE * z + INTERCEPT)
+        width = 1.6 * (1.0 - self.drop * (x >= 70.0)) * np.exp(-(((x - 50.0) / 60.0) ** 2))
+        return FLOOR + (0.9 - FLOOR) * np.exp(-0.5 * (d / np.maximum(width, 1e-3)) ** 2)
+
+
+@pytest.mark.slow
+def test_an_x_on_the_rules_edge_is_named_as_undecided(tmp_path):
+    """When one grid x sits on the threshold rule's edge the interval cannot settle: the budget ends
+    the run, and the decision names that x as undecided with a count/best range that straddles the
+    rule's fraction, while the x far from the edge are decided."""
+    model = EdgeBand()
+    assert abs(model.ratio - 0.7) < 0.05
+    settings = AdaptiveSettings(max_trials=600, batch=40)
+    result, decisions = run_planted(tmp_path / "run", settings, seed=2, model=model)
+    final = decisions[-1]
+    assert final["reason"] == "--max-trials 600 reached"
+    members = {m["x_mm"]: m for m in final["law"]["x_membership"]}
+    assert sorted(members) == [40.0, 50.0, 60.0, 70.0, 80.0]
+    edge = members[70.0]
+    assert 0.1 < edge["p_in"] < 0.9 and edge["ratio_q05"] < 0.7 < edge["ratio_q95"]
+    assert members[50.0]["p_in"] >= 0.9 and members[40.0]["p_in"] >= 0.9
+    from flexflip_cli.adaptive.planner import decision_line
+
+    assert "undecided 70 mm: P(in)" in decision_line(final)
+
+
+@pytest.mark.slow
 def test_the_budget_stops_the_design_and_faults_never_count(tmp_path):
     settings = AdaptiveSettings(max_trials=200, batch=30, target_slope=0.001)
     clean, d_clean = run_planted(tmp_path / "clean", settings)
@@ -128,6 +189,8 @@ def test_the_budget_stops_the_design_and_faults_never_count(tmp_path):
         (["--order", "random"], "drop --order"),
         (["--z", "120"], "at least two z values"),
         (["--theta", "5:5:1"], "at least two theta values"),
+        (["--targets", "slope,intercept"], "--targets takes a comma-separated subset of slope,theta,x"),
+        (["--targets", ","], "--targets takes a comma-separated subset"),
     ],
 )
 @pytest.mark.parametrize("command", ["sweep", "plan"])
@@ -142,7 +205,8 @@ def test_adaptive_bad_input_is_one_line_exit_2_nothing_written(tmp_path, command
     assert tree(tmp_path) == before
 
 
-@pytest.mark.parametrize("args", [["--target-slope", "0.1"], ["--max-trials", "300"], ["--batch", "10"]])
+@pytest.mark.parametrize("args", [["--target-slope", "0.1"], ["--max-trials", "300"], ["--batch", "10"],
+                                  ["--targets", "slope"]])
 def test_adaptive_options_need_adaptive(tmp_path, args):
     r = flexflip("sweep", *args, "--out", tmp_path / "run")
     assert r.returncode == 2 and "needs --adaptive" in r.stderr
@@ -176,13 +240,15 @@ def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = {line.split()[1] if not line.startswith("planted    full") else "full": line.split()
             for line in r.stdout.splitlines() if line.startswith("planted ")}
-    assert set(rows) == {"adaptive", "random", "full"}
-    assert int(rows["full"][3]) == 9100 and int(rows["adaptive"][2]) == int(rows["random"][2]) < 9100
-    assert "truth planted: slope -0.6000" in r.stdout and "goal planted:" in r.stdout
+    assert set(rows) == {"adaptive", "law-only", "random", "full", "2nd-grid"}
+    assert int(rows["full"][3]) == 9100 and int(rows["2nd-grid"][2]) == 9100
+    assert int(rows["adaptive"][2]) == int(rows["random"][2]) < 9100
+    assert "truth planted: slope -0.6000" in r.stdout and "goal planted adaptive:" in r.stdout
+    assert "goal planted law-only:" in r.stdout and "a second full grid:" in r.stdout
     import pandas as pd
 
     df = pd.read_csv(tmp_path / "rows.csv")
-    assert set(df["design"]) == {"adaptive", "random", "full grid"} and (df["seed"] == 0).all()
+    assert set(df["design"]) == {"adaptive", "law-only", "random", "full grid", "2nd-grid"} and (df["seed"] == 0).all()
 
 
 @pytest.mark.slow

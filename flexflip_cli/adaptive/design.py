@@ -52,6 +52,13 @@ class Candidates:
         return self.configs.shape[0]
 
 
+def feasible_ratio(p: np.ndarray, cand: Candidates, threshold: float) -> np.ndarray:
+    """Each particle's feasible-cell count per grid x over its best x's count (m, n_x); 0 where none."""
+    counts = (p >= threshold).reshape(p.shape[0], cand.xs.size, -1).sum(axis=2).astype(float)
+    best = counts.max(axis=1, keepdims=True)
+    return np.divide(counts, best, out=np.zeros_like(counts), where=best > 0)
+
+
 def x_intervals(p: np.ndarray, cand: Candidates, threshold: float, x_fraction: float) -> tuple[np.ndarray, np.ndarray]:
     """Index bounds (inclusive) of each particle's x interval; (−1, −1) where nothing is feasible.
 
@@ -85,6 +92,13 @@ class Summary:
     p_interval: float
     floor: float
     ess: float
+    # Per grid x: (x mm, P(x inside the interval), 5 % and 95 % posterior quantiles of its
+    # feasible-cell count over the best x's): which x keep the interval from settling, and by how much.
+    x_membership: tuple[tuple[float, float, float, float], ...] = ()
+
+    def undecided_x(self, p_target: float) -> list[tuple[float, float]]:
+        """The grid x whose membership is not yet decided either way at p_target: (x mm, P(in))."""
+        return [(x, p) for x, p, _, _ in self.x_membership if 1.0 - p_target < p < p_target]
 
     @property
     def slope_half_width(self) -> float:
@@ -110,6 +124,8 @@ class Summary:
             "p_interval": round(self.p_interval, 4),
             "floor": round(self.floor, 4),
             "ess": round(self.ess, 1),
+            "x_membership": [{"x_mm": x, "p_in": round(p, 4), "ratio_q05": round(lo, 4), "ratio_q95": round(hi, 4)}
+                             for x, p, lo, hi in self.x_membership],
         }
 
 
@@ -149,6 +165,11 @@ def analyse(particles: Particles, cand: Candidates, n_trials: int, threshold: fl
     interval = None if top_lo == 0 else (float(cand.xs[top_lo - 1]), float(cand.xs[top_hi - 1]))
     a, c = beta[:, 0], beta[:, 1]
     b = c - a * frame.z_mid_mm
+    inside = (np.arange(cand.xs.size)[None, :] >= lo[:, None]) & (np.arange(cand.xs.size)[None, :] <= hi[:, None])
+    ratio = feasible_ratio(p, cand, threshold)
+    membership = tuple(
+        (float(x), float(w @ inside[:, j]), *(float(q) for q in weighted_quantile(ratio[:, j], w, np.array([0.05, 0.95]))))
+        for j, x in enumerate(cand.xs))
     summary = Summary(
         n_trials=n_trials,
         slope=float(w @ a), slope_ci95=_ci(a, w),
@@ -157,6 +178,7 @@ def analyse(particles: Particles, cand: Candidates, n_trials: int, threshold: fl
         x_interval_mm=interval, p_interval=float(mass[top]),
         floor=float(w @ (0.5 / (1.0 + np.exp(-beta[:, 2])))),
         ess=particles.ess,
+        x_membership=membership,
     )
     labels = {"slope": _quantile_bins(a, w, _BINS), "theta": _quantile_bins(c, w, _BINS), "interval": label.reshape(-1)}
     return Analysis(summary, p, labels, w)
@@ -184,16 +206,24 @@ def mutual_information(p: np.ndarray, w: np.ndarray, label: np.ndarray, h_mean: 
     return h_mean - mass[keep] @ _entropy(p_k)
 
 
-def target_weights(s: Summary, target_slope: float, target_theta: float, target_p: float) -> dict[str, float]:
-    """How much each target still needs: its shortfall relative to the goal (small once met)."""
+TARGETS = ("slope", "theta", "x")
+
+
+def target_weights(s: Summary, target_slope: float, target_theta: float, target_p: float,
+                   targets: tuple[str, ...] = TARGETS) -> dict[str, float]:
+    """How much each asked-for target still needs: its shortfall relative to the goal (small once met).
+
+    Keys are the analysis' label names (`interval` for the x interval); targets not asked for are left out.
+    """
     def need(ratio: float) -> float:
         return float(np.clip(ratio, 0.0, 3.0)) if ratio > 1.0 else 0.1
 
-    return {
+    out = {
         "slope": need(s.slope_half_width / target_slope),
         "theta": need(s.theta_half_width / target_theta),
         "interval": need((1.0 - s.p_interval) / max(1.0 - target_p, 1e-6)),
     }
+    return {k: v for k, v in out.items() if ("x" if k == "interval" else k) in targets}
 
 
 def score(analysis: Analysis, weights: dict[str, float]) -> np.ndarray:
@@ -264,7 +294,13 @@ def travel_mm(picks: list[int], cand: Candidates) -> float:
     return float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))
 
 
-def met(s: Summary, target_slope: float, target_theta: float, target_p: float) -> bool:
-    """The stop rule: both half-widths at their targets and the x interval settled."""
-    return (s.slope_half_width <= target_slope and s.theta_half_width <= target_theta
-            and s.x_interval_mm is not None and s.p_interval >= target_p and math.isfinite(s.slope))
+def met(s: Summary, target_slope: float, target_theta: float, target_p: float,
+        targets: tuple[str, ...] = TARGETS) -> bool:
+    """The stop rule: every asked-for target reached (half-widths at their goals, the x interval
+    settled); the law must exist whatever was asked."""
+    ok = {
+        "slope": s.slope_half_width <= target_slope,
+        "theta": s.theta_half_width <= target_theta,
+        "x": s.x_interval_mm is not None and s.p_interval >= target_p,
+    }
+    return math.isfinite(s.slope) and all(ok[t] for t in targets)

@@ -15,7 +15,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from flexflip_cli.adaptive.design import (
-    Candidates, Summary, analyse, greedy_batch, met, score, serpentine, space_filling, target_weights,
+    TARGETS, Candidates, Summary, analyse, greedy_batch, met, score, serpentine, space_filling, target_weights,
 )
 from flexflip_cli.adaptive.posterior import Observations, fit_posterior
 from flexflip_cli.errors import InputError
@@ -38,6 +38,8 @@ class AdaptiveSettings:
     n_particles: int = 2000
     threshold: float = 0.6
     x_fraction: float = 0.7
+    # What the user asked for: the design aims at, and stops on, these only (`--targets`).
+    targets: tuple[str, ...] = TARGETS
 
     @property
     def first_batch(self) -> int:
@@ -49,6 +51,10 @@ class AdaptiveSettings:
         for name, value in (("--target-slope", self.target_slope), ("--target-theta", self.target_theta)):
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"{name} must be > 0, got {value:g}")
+        unknown = [t for t in self.targets if t not in TARGETS]
+        if unknown or not self.targets:
+            raise InputError(f"--targets takes a comma-separated subset of {','.join(TARGETS)}, got "
+                             f"{','.join(self.targets) or 'nothing'}")
         if not 0 < self.target_p_interval < 1:
             raise InputError(f"the interval probability target must be in (0, 1), got {self.target_p_interval:g}")
         if self.batch < 1:
@@ -67,12 +73,15 @@ class AdaptiveSettings:
             "target_slope": self.target_slope, "target_theta": self.target_theta,
             "target_p_interval": self.target_p_interval, "max_trials": self.max_trials,
             "batch": self.batch, "initial": self.first_batch, "n_particles": self.n_particles,
-            "threshold": self.threshold, "x_fraction": self.x_fraction,
+            "threshold": self.threshold, "x_fraction": self.x_fraction, "targets": list(self.targets),
         }
 
     @classmethod
     def from_mapping(cls, data: dict[str, Any]) -> AdaptiveSettings:
-        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+        kw = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
+        if "targets" in kw:  # JSON keeps a list; runs made before --targets aimed at all three
+            kw["targets"] = tuple(kw["targets"])
+        return cls(**kw)
 
 
 @dataclass(frozen=True)
@@ -99,8 +108,9 @@ class Decision:
             "weights": {k: round(v, 4) for k, v in self.weights.items()},
             "law": self.summary.to_json() if self.summary else None,
             "targets": {"slope": settings.target_slope, "theta": settings.target_theta,
-                        "p_interval": settings.target_p_interval},
+                        "p_interval": settings.target_p_interval, "asked": list(settings.targets)},
             "choose_s": round(self.choose_s, 3),
+            "x_fraction": settings.x_fraction,
         }
 
 
@@ -109,9 +119,14 @@ def targets_text(decision: dict[str, Any]) -> str:
     law, t = decision.get("law"), decision.get("targets") or {}
     if not law:
         return "slope ±? θ̂ ±? P(x) ?"
-    return (f"slope ±{law['slope_half_width']:.3f}/{t.get('slope', float('nan')):g} "
-            f"θ̂ ±{law['theta_half_width']:.2f}/{t.get('theta', float('nan')):g}° "
-            f"P(x) {law['p_interval']:.2f}/{t.get('p_interval', float('nan')):g}")
+    asked = t.get("asked", TARGETS)
+
+    def goal(name: str, key: str) -> str:  # a target the user did not ask for is shown, not aimed at
+        return f"/{t.get(key, float('nan')):g}" if name in asked else " (not a target)"
+
+    return (f"slope ±{law['slope_half_width']:.3f}{goal('slope', 'slope')} "
+            f"θ̂ ±{law['theta_half_width']:.2f}{goal('theta', 'theta')}° "
+            f"P(x) {law['p_interval']:.2f}{goal('x', 'p_interval')}")
 
 
 def decision_line(decision: dict[str, Any]) -> str:
@@ -130,7 +145,18 @@ def decision_line(decision: dict[str, Any]) -> str:
     xs = f"{x[0]:g}–{x[1]:g} mm" if x else "none"
     return (f"{head}; after {law['n_trials']} judged: θ̂ = {law['slope_deg_per_mm']:+.3f} z {law['intercept_deg']:+.2f}"
             f", slope [{lo:+.3f}, {hi:+.3f}], θ̂({law['z_mid_mm']:g}) {law['theta_mid_deg']:.2f} [{tlo:.2f}, {thi:.2f}]"
-            f", x {xs} (P {law['p_interval']:.2f}); {targets_text(decision)}")
+            f", x {xs} (P {law['p_interval']:.2f}{undecided_text(decision)}); {targets_text(decision)}")
+
+
+def undecided_text(decision: dict[str, Any]) -> str:
+    """The grid x still undecided (in or out of the interval), with P(in) and the 90 % range of its
+    feasible count over the best x's, e.g. "; undecided 70 mm: P(in) 0.60, count/best 0.62–0.80 vs 0.7"."""
+    law, t = decision.get("law") or {}, decision.get("targets") or {}
+    p_target = t.get("p_interval", 0.9)
+    fraction = decision.get("x_fraction", 0.7)
+    parts = [f"{m['x_mm']:g} mm: P(in) {m['p_in']:.2f}, count/best {m['ratio_q05']:.2f}–{m['ratio_q95']:.2f} vs {fraction:g}"
+             for m in law.get("x_membership", []) if 1.0 - p_target < m["p_in"] < p_target]
+    return f"; undecided {'; '.join(parts)}" if parts else ""
 
 
 def candidates_for(grid: GridSpec) -> Candidates:
@@ -150,13 +176,14 @@ def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_p
     particles = fit_posterior(cand.frame, obs, rng, settings.n_particles)
     analysis = analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction)
     s = analysis.summary
-    if met(s, settings.target_slope, settings.target_theta, settings.target_p_interval):
+    if met(s, settings.target_slope, settings.target_theta, settings.target_p_interval, settings.targets):
         return Decision(batch, n_planned, [], True, "targets met", s, {}, time.perf_counter() - t0)
     room = settings.max_trials - n_planned
     if room <= 0:
         return Decision(batch, n_planned, [], True, f"--max-trials {settings.max_trials} reached", s, {},
                         time.perf_counter() - t0)
-    weights = target_weights(s, settings.target_slope, settings.target_theta, settings.target_p_interval)
+    weights = target_weights(s, settings.target_slope, settings.target_theta, settings.target_p_interval,
+                             settings.targets)
     scores = score(analysis, weights)
     picks = serpentine(greedy_batch(scores, cand, min(settings.batch, room)), cand)
     return Decision(batch, n_planned, picks, False, "expected information gain about the targets", s, weights,

@@ -16,7 +16,7 @@ import argparse
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -131,41 +131,49 @@ def scenarios() -> dict[str, tuple[Any, GridSpec, Truth]]:
 def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: list[int],
           settings: AdaptiveSettings) -> tuple[list[dict[str, Any]], Truth]:
     truth = truth or truth_from_band_fit(model, grid)
+    law_only = replace(settings, targets=("slope", "theta"))
     rows = []
     for seed in seeds:
         t0 = time.perf_counter()
         sim = simulate(grid, settings, seed, model)
         wall = time.perf_counter() - t0
+        sim_law = simulate(grid, law_only, seed, model)
         n = len(sim.trials)
         full = run_grid(model, grid, seed)
-        designs = {"adaptive": sim.final, "random": summarise(grid, settings, run_random(model, grid, seed, n), seed),
-                   "full grid": summarise(grid, settings, full, seed)}
-        full_interval = designs["full grid"].x_interval_mm
-        settled = next((d.n_trials_before for d in sim.decisions[1:]
-                        if d.summary.slope_half_width <= settings.target_slope
-                        and d.summary.theta_half_width <= settings.target_theta), np.nan)
+        # The ceiling for "the same x interval as the full grid": how often a second full grid
+        # (other trial seeds, same rig) gives the first one's interval.
+        other = run_grid(model, grid, seed + 50_000)
+        designs = {"adaptive": (sim, sim.final), "law-only": (sim_law, sim_law.final),
+                   "random": (None, summarise(grid, settings, run_random(model, grid, seed, n), seed)),
+                   "full grid": (None, summarise(grid, settings, full, seed)),
+                   "2nd-grid": (None, summarise(grid, settings, other, seed))}
+        full_interval = designs["full grid"][1].x_interval_mm
         # Baseline for the time to choose a batch, measured now: one band_fit of the same trials.
         t_fit = time.perf_counter()
         band_fit(frame_of(sim.trials), n_draws=0)
         t_fit = time.perf_counter() - t_fit
-        choose = [d.choose_s for d in sim.decisions]
-        for design, s in designs.items():
+        for design, (run, s) in designs.items():
+            choose = [d.choose_s for d in run.decisions] if run else [np.nan]
+            settled = next((d.n_trials_before for d in run.decisions[1:]
+                            if d.summary.slope_half_width <= settings.target_slope
+                            and d.summary.theta_half_width <= settings.target_theta), np.nan) if run else np.nan
             rows.append({
                 "scenario": name, "seed": seed, "design": design,
-                "trials": n if design != "full grid" else len(full),
+                "trials": len(run.trials) if run else (n if design == "random" else len(full)),
                 "slope_err": abs(s.slope - truth.slope), "theta_err": abs(s.theta_mid - truth.theta_mid),
                 "slope_hw": s.slope_half_width, "theta_hw": s.theta_half_width,
-                "x_vs_full": s.x_interval_mm == full_interval,
+                "x_vs_full": s.x_interval_mm == full_interval if design != "full grid" else np.nan,
                 "x_vs_truth": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.x_interval),
                 "p_interval": s.p_interval,
-                "law_settled_at": settled if design == "adaptive" else np.nan,
-                "median_choose_s": float(np.median(choose)) if design == "adaptive" else np.nan,
-                "max_choose_s": max(choose) if design == "adaptive" else np.nan,
-                "band_fit_s": t_fit if design == "adaptive" else np.nan,
-                "reason": sim.decisions[-1].reason if design == "adaptive" else "",
+                "law_settled_at": settled,
+                "median_choose_s": float(np.median(choose)),
+                "max_choose_s": max(choose),
+                "band_fit_s": t_fit if run else np.nan,
+                "reason": run.decisions[-1].reason if run else "",
             })
         print(f"  {name} seed {seed}: {n} trials ({sim.decisions[-1].reason}), slope {sim.final.slope:+.3f} "
-              f"θ̂ {sim.final.theta_mid:.2f} x {sim.final.x_interval_mm} [{wall:.0f} s]", file=sys.stderr, flush=True)
+              f"θ̂ {sim.final.theta_mid:.2f} x {sim.final.x_interval_mm}; law only {len(sim_law.trials)} trials, "
+              f"slope {sim_law.final.slope:+.3f} [{wall:.0f} s]", file=sys.stderr, flush=True)
     return rows, truth
 
 
@@ -176,13 +184,14 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
              f"{'law settled med':>15}"]
     for (scen, design), g in df.groupby(["scenario", "design"], sort=False):
         both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
-        settled = f"{g.law_settled_at.median():>15.0f}" if design == "adaptive" else f"{'':>15}"
+        settled = f"{g.law_settled_at.median():>15.0f}" if g.law_settled_at.notna().any() else f"{'':>15}"
+        x_full = f"{g.x_vs_full.mean():>7.0%}" if g.x_vs_full.notna().any() else f"{'—':>7}"
         lines.append(
             f"{scen:<10} {design:<9} {g.trials.median():>10.0f} {np.percentile(g.trials, 90):>6.0f} "
             f"{g.slope_err.median():>12.4f} {(g.slope_err <= GOAL_SLOPE).mean():>6.0%} {g.theta_err.median():>9.3f} "
-            f"{(g.theta_err <= GOAL_THETA).mean():>6.0%} {both:>6.0%} {g.x_vs_full.mean():>7.0%} {g.x_vs_truth.mean():>7.0%} "
+            f"{(g.theta_err <= GOAL_THETA).mean():>6.0%} {both:>6.0%} {x_full} {g.x_vs_truth.mean():>7.0%} "
             f"{g.p_interval.median():>8.2f} {settled}")
-    ad_all = df[df.design == "adaptive"]
+    ad_all = df[df.design.isin(["adaptive", "law-only"])]
     lines.append("")
     lines.append(f"choosing one batch: median {ad_all.median_choose_s.median():.2f} s, slowest {ad_all.max_choose_s.max():.2f} s"
                  f" (goal ≤ 2 s); baseline measured in the same run: one band_fit of a final adaptive run's trials,"
@@ -190,12 +199,16 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
     lines.append("")
     for scen, t in truths.items():
         lines.append(f"truth {scen}: slope {t.slope:+.4f} deg/mm, θ̂(mid-z) {t.theta_mid:.3f}°, x {t.x_interval} ({t.source})")
-    ad = df[df.design == "adaptive"]
-    for scen, g in ad.groupby("scenario", sort=False):
-        both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
-        ok = g.trials.median() <= GOAL_TRIALS and both >= 0.9 and g.x_vs_full.mean() >= 0.9
-        lines.append(f"goal {scen}: median {g.trials.median():.0f} ≤ {GOAL_TRIALS}, both errors within goal in "
-                     f"{both:.0%} ≥ 90 %, x interval = full grid's in {g.x_vs_full.mean():.0%}: {'met' if ok else 'NOT met'}")
+    for scen, sc in df.groupby("scenario", sort=False):
+        ceiling = sc[sc.design == "2nd-grid"].x_vs_full.mean()
+        for design in ("adaptive", "law-only"):
+            g = sc[sc.design == design]
+            both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
+            ok = g.trials.median() <= GOAL_TRIALS and both >= 0.9 and (design == "law-only" or g.x_vs_full.mean() >= 0.9)
+            x_part = (f", x interval = full grid's in {g.x_vs_full.mean():.0%} (a second full grid: {ceiling:.0%})"
+                      if design == "adaptive" else " (x interval not asked for)")
+            lines.append(f"goal {scen} {design}: median {g.trials.median():.0f} ≤ {GOAL_TRIALS}, both errors within goal in "
+                         f"{both:.0%} ≥ 90 %{x_part}: {'met' if ok else 'NOT met'}")
     return "\n".join(lines)
 
 
