@@ -294,13 +294,25 @@ def travel_mm(picks: list[int], cand: Candidates) -> float:
     return float(np.sum(np.linalg.norm(np.diff(c, axis=0), axis=1)))
 
 
-def met(s: Summary, target_slope: float, target_theta: float, target_p: float,
+def met(law: dict, target_slope: float, target_theta: float, target_p: float,
         targets: tuple[str, ...] = TARGETS) -> bool:
-    """The stop rule: every asked-for target reached (half-widths at their goals, the x interval
-    settled); the law must exist whatever was asked."""
+    """Every asked-for target reached by one posterior summary (`Summary.to_json()`): half-widths
+    at their goals, the x interval settled; the law must exist whatever was asked."""
     ok = {
-        "slope": s.slope_half_width <= target_slope,
-        "theta": s.theta_half_width <= target_theta,
-        "x": s.x_interval_mm is not None and s.p_interval >= target_p,
+        "slope": law["slope_half_width"] <= target_slope,
+        "theta": law["theta_half_width"] <= target_theta,
+        "x": law["x_interval_mm"] is not None and law["p_interval"] >= target_p,
     }
-    return math.isfinite(s.slope) and all(ok[t] for t in targets)
+    return math.isfinite(law["slope_deg_per_mm"]) and all(ok[t] for t in targets)
+
+
+def stop_rule(law: dict, previous: dict | None, target_slope: float, target_theta: float, target_p: float,
+              targets: tuple[str, ...] = TARGETS) -> bool:
+    """Stop when two consecutive posteriors (one batch apart) both reach the targets, and agree on
+    the x interval when it is asked for. One posterior that happens to be narrow — few trials, or
+    the moment optional stopping would pick — is not enough."""
+    if previous is None or not met(law, target_slope, target_theta, target_p, targets):
+        return False
+    if not met(previous, target_slope, target_theta, target_p, targets):
+        return False
+    return "x" not in targets or list(previous["x_interval_mm"]) == list(law["x_interval_mm"])

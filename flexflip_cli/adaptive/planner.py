@@ -15,7 +15,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from flexflip_cli.adaptive.design import (
-    TARGETS, Candidates, Summary, analyse, greedy_batch, met, score, serpentine, space_filling, target_weights,
+    TARGETS, Candidates, Summary, analyse, greedy_batch, score, serpentine, space_filling, stop_rule, target_weights,
 )
 from flexflip_cli.adaptive.posterior import Observations, fit_posterior
 from flexflip_cli.errors import InputError
@@ -164,8 +164,9 @@ def candidates_for(grid: GridSpec) -> Candidates:
 
 
 def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_planned: int,
-           batch: int, seed: int) -> Decision:
-    """The next design step from the judged trials (rows x, z, θ, success) and the trials planned."""
+           batch: int, seed: int, previous: dict[str, Any] | None = None) -> Decision:
+    """The next design step from the judged trials (rows x, z, θ, success), the trials planned and
+    the previous step's law as the journal keeps it (`Decision.to_json()["law"]`; None before any)."""
     t0 = time.perf_counter()
     rng = np.random.default_rng([seed, _STREAM, batch])
     if n_planned == 0:
@@ -176,7 +177,8 @@ def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_p
     particles = fit_posterior(cand.frame, obs, rng, settings.n_particles)
     analysis = analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction)
     s = analysis.summary
-    if met(s, settings.target_slope, settings.target_theta, settings.target_p_interval, settings.targets):
+    if stop_rule(s.to_json(), previous, settings.target_slope, settings.target_theta, settings.target_p_interval,
+                 settings.targets):
         return Decision(batch, n_planned, [], True, "targets met", s, {}, time.perf_counter() - t0)
     room = settings.max_trials - n_planned
     if room <= 0:
@@ -243,7 +245,8 @@ class AdaptivePlanner:
             return None
         number = len(done)
         judged = np.asarray(store.judged_trials(), float).reshape(-1, 4)
-        decision = decide(self.settings, self.cand, judged, len(planned), number, self.seed)
+        previous = done[-1].get("law") if done else None
+        decision = decide(self.settings, self.cand, judged, len(planned), number, self.seed, previous)
         record = decision.to_json(self.cand, self.settings)
         self.on_decision(record)
         return Batch(number, plan_rows(decision, self.cand, planned), record)
@@ -278,7 +281,8 @@ def simulate(grid: GridSpec, settings: AdaptiveSettings, seed: int, model: Any) 
     decisions = []
     while True:
         judged = np.array([r[:4] for r in rows], float).reshape(-1, 4)
-        d = decide(settings, cand, judged, len(rows), len(decisions), seed)
+        previous = decisions[-1].to_json(cand, settings)["law"] if decisions else None
+        d = decide(settings, cand, judged, len(rows), len(decisions), seed, previous)
         decisions.append(d)
         if d.stop:
             return Simulation(np.array(rows, float).reshape(-1, 5), decisions)

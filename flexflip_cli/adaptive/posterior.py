@@ -8,6 +8,12 @@ with γ = ½ · expit(h) a chance-success floor in [0, ½), logit(peak) and log 
 degree ≤ 2 in u = (x − x_mid) / x_half (x_mid, x_half: the grid's centre and half range), so
 peak < 1 leaves room for lapses. c is θ̂ at mid-z (deg), a the slope (deg/mm).
 
+Why quadratic in x and not free per x as the band fit has it: the x interval is the threshold
+rule on predicted feasible cells, and each x's count hangs on where its peak crosses the
+threshold. Free per x, that count follows each x's own noise, and two full grids of the same rig
+give different intervals (the benchmark measured 20–35 % agreement on the planted band and the
+mechanics dry run, against 95 % with the quadratic); smoothed over x it is reproducible.
+
 Parameters β = [a, c, h, peak coefficients…, log-width coefficients…]. The prior is Gaussian and
 weak, scaled to the grid (the band's centre anywhere in, or a little beyond, the tested θ range;
 slopes up to a few times θ span / z span). The posterior is approximated by a Laplace fit at the
@@ -121,10 +127,19 @@ def probability(beta: np.ndarray, frame: Frame, powers: np.ndarray, zc: np.ndarr
     pw = powers[first].astype(dtype)
     floor = 0.5 * special.expit(beta[:, 2:3])
     amp = special.expit(beta[:, 3:3 + d] @ pw.T) - floor
-    inv_w = np.exp(-(beta[:, 3 + d:] @ pw.T))
     out = np.empty((beta.shape[0], zc.size), dtype=dtype)
     contiguous = bool(np.all(np.diff(inverse) >= 0))
-    for j in range(ux.size):
+    # A far-off residual of a narrow band squares to ∞ (P = floor there, as it should); a width
+    # below 1e-12 deg is a spike whatever its value, and the cap keeps 0 · ∞ out of the residuals.
+    with np.errstate(over="ignore"):
+        inv_w = np.minimum(np.exp(-(beta[:, 3 + d:] @ pw.T)), 1e12)
+        _fill(out, beta, zc, theta, inverse, ux.size, contiguous, inv_w, amp, floor)
+    return out
+
+
+def _fill(out, beta, zc, theta, inverse, n_x, contiguous, inv_w, amp, floor) -> None:
+    """The band term x by x into out (see probability)."""
+    for j in range(n_x):
         cols = slice(int(np.searchsorted(inverse, j)), int(np.searchsorted(inverse, j, side="right"))) \
             if contiguous else np.flatnonzero(inverse == j)
         r = np.multiply(beta[:, 0:1], -zc[None, cols])
@@ -137,7 +152,6 @@ def probability(beta: np.ndarray, frame: Frame, powers: np.ndarray, zc: np.ndarr
         r *= amp[:, j:j + 1]
         r += floor
         out[:, cols] = r
-    return out
 
 
 class _Objective:
