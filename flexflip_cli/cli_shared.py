@@ -53,6 +53,7 @@ def pulled_copy(source) -> Iterator[Path]:
 def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> None:
     """Join `ref` with `prof` and work it; prints like `sweep`, exit 130 if stopped."""
     from flexflip_cli import sweeps
+    from flexflip_cli.rig import build_rig
     from flexflip_cli.cli import EXIT_INTERRUPTED, _ask_to_continue, _hms
     from flexflip_cli.shared_worker import open_worker, run_worker, worker_seed
 
@@ -60,7 +61,7 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> 
     store = open_worker(ref, prof)
     typer.echo(f"worker     {store.worker} ({prof.name}) on {ref}, lease {store.lease_s:g} s", err=True)
     try:
-        rig = sweeps.build_rig(prof, worker_seed(int(store.manifest.get("seed", 0)), store.worker))
+        rig = build_rig(prof, worker_seed(int(store.manifest.get("seed", 0)), store.worker))
     except BaseException:
         store.close()
         raise

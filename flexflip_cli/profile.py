@@ -16,7 +16,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 
-from flexflip_cli.backends.hw_config import ARM_DEFAULTS, SAFETY_DEFAULTS, pose_limit_problems
+from flexflip_cli.backends.hw_config import (
+    ARM_BOUNDS, ARM_DEFAULTS, SAFETY_DEFAULTS, bound_problem, pose_limit_problems, safety_limits_problem,
+)  # fmt: skip
 from flexflip_cli.backends.surrogate import SurrogateOutcome
 from flexflip_cli.errors import ProfileError, SafetyError
 from flexflip_cli.geometry import Pose, hand_in_strip
@@ -139,18 +141,23 @@ _TOP = {
 
 _DEVICES = {kind: Key("str", "mock", one_of(*choices)) for kind, choices in DEVICE_CHOICES.items()}
 
-# The keys the real arm uses take their defaults from backends/hw_config.py (one set).
+def _arm_key(name: str) -> Key:
+    """A key the real arm uses: its default and bounds are hw_config's (one set, one wording)."""
+    gt, le = ARM_BOUNDS[name]
+    return Key("float", ARM_DEFAULTS[name], lambda v: bound_problem(v, gt=gt, le=le))
+
+
 _ARM = {
-    "host": Key("str", "127.0.0.1"),
-    "connect_timeout_s": Key("float", ARM_DEFAULTS["connect_timeout_s"], positive),
-    "speed_mm_s": Key("float", ARM_DEFAULTS["speed_mm_s"], positive),
-    "accel_mm_s2": Key("float", ARM_DEFAULTS["accel_mm_s2"], positive),
-    "approach_speed_mm_s": Key("float", ARM_DEFAULTS["approach_speed_mm_s"], positive),
+    "host": Key("str", "127.0.0.1", lambda v: None if v else "must be a non-empty string"),
+    "connect_timeout_s": _arm_key("connect_timeout_s"),
+    "speed_mm_s": _arm_key("speed_mm_s"),
+    "accel_mm_s2": _arm_key("accel_mm_s2"),
+    "approach_speed_mm_s": _arm_key("approach_speed_mm_s"),
     "tcp_offset": Key("vec6", list(ARM_DEFAULTS["tcp_offset"])),
     "observe_pose": Key("vec6", required=True),
     "pre_approach_mm": Key("float", 30.0, non_negative),
     "lift_mm": Key("float", 5.0, positive),
-    "rtde_frequency_hz": Key("float", ARM_DEFAULTS["rtde_frequency_hz"], positive),
+    "rtde_frequency_hz": _arm_key("rtde_frequency_hz"),
 }
 
 _SAFETY = {
@@ -347,9 +354,9 @@ def mechanics_config(prof: Profile):
 
 def _check_consistency(data: dict[str, Any]) -> None:
     s, r = data["safety"], data["regulators"]
-    for axis, a, b in zip("xyz", s["workspace_min_mm"], s["workspace_max_mm"]):
-        if a >= b:
-            raise ProfileError(f"safety.workspace_min_mm: {axis} min {a:g} is not below max {b:g}")
+    problem = safety_limits_problem(s["workspace_min_mm"], s["workspace_max_mm"], s["table_z_mm"], s["min_tcp_height_mm"])
+    if problem:
+        raise ProfileError(problem)
     lo, hi = r["range_mpa"]
     if not 0 <= lo < hi:
         raise ProfileError(f"regulators.range_mpa: must be [min, max] with 0 <= min < max, got {r['range_mpa']}")

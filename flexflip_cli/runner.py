@@ -7,166 +7,20 @@ then the attempt is recorded, then the error goes on. Nothing here imports a har
 
 from __future__ import annotations
 
-import signal
-import sys
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Iterator, Protocol
+from typing import Any, Callable, Iterable, Protocol
 
-from flexflip_cli.backends.base import Arm, Camera, Clock, Judgement, Localizer, Regulators, StripFix, SuccessJudge, TrialContext
+from flexflip_cli.backends.base import Arm, Judgement, StripFix, TrialContext
 from flexflip_cli.errors import HardwareError, Interrupted, LocalizationError, SafetyError, SafetyStop
 from flexflip_cli.events import Event
 from flexflip_cli.geometry import Pose
 from flexflip_cli.grid import PlannedTrial
 from flexflip_cli.profile import PlanCheck, Profile
+# The rig and the stop policy have modules of their own; their names are the runner's too.
+from flexflip_cli.rig import Rig, build_mock_rig, outcome_model  # noqa: F401
+from flexflip_cli.stop_control import StopControl, signals_held  # noqa: F401
 from flexflip_cli.store import RunStore, TrialRow, utc_now
-
-
-@dataclass
-class Rig:
-    """The devices of one sweep and the clock their phases run on."""
-
-    arm: Arm
-    regulators: Regulators
-    camera: Camera
-    localizer: Localizer
-    judge: SuccessJudge
-    clock: Clock
-
-    def make_safe(self) -> list[str]:
-        """Stop the arm, then vent both regulators; each step runs even if the other fails.
-
-        An immediate stop (second Ctrl-C, SIGTERM) is held while it runs and acted on when it
-        is done, so a signal can never cut a stop or a vent short.
-        """
-        problems = []
-        with signals_held():
-            try:
-                self.arm.stop()
-            except Exception as exc:  # noqa: BLE001 - safing must go on whatever the arm says
-                problems.append(f"arm stop failed: {exc}")
-            try:
-                self.regulators.vent()
-            except Exception as exc:  # noqa: BLE001
-                problems.append(f"venting failed: {exc}")
-        return problems
-
-    def close(self) -> None:
-        self.make_safe()
-        for device in (self.regulators, self.arm, self.camera):
-            try:
-                device.close()
-            except Exception:  # noqa: BLE001 - closing is best effort once the rig is safe
-                pass
-
-
-# The StopControl whose handlers are installed, if any: `signals_held` defers its immediate stop.
-_ACTIVE_CONTROL: StopControl | None = None
-
-
-@contextmanager
-def signals_held() -> Iterator[None]:
-    """Hold an immediate stop (second Ctrl-C, SIGTERM) until the block is done.
-
-    Python runs signal handlers in the main thread whichever thread the signal reached, so
-    blocking the signal in one thread is not enough; the installed StopControl defers instead.
-    """
-    control = _ACTIVE_CONTROL
-    if control is None:
-        yield
-        return
-    with control.critical():
-        yield
-
-
-class StopControl:
-    """Ctrl-C policy: the first finishes the current trial and stops; the second stops now.
-
-    SIGTERM stops now. While a journal write is in progress (`critical`), an immediate stop is
-    held back until the write has committed, so no row is ever half-recorded.
-    """
-
-    def __init__(self, notify: Callable[[str], None] | None = None) -> None:
-        self.stop_requested = False
-        self.abort_requested = False
-        self._critical = 0
-        self._pending = False  # an immediate stop held back by a critical section
-        self._notify = notify or (lambda msg: print(msg, file=sys.stderr))
-        self._section = _CriticalSection(self)
-
-    def request_stop(self) -> None:
-        self.stop_requested = True
-
-    def request_abort(self) -> None:
-        if self.abort_requested:
-            # Already stopping now: a further signal must not cut short the safing that follows.
-            self._notify("flexflip: already stopping; making the rig safe and recording the run")
-            return
-        self.abort_requested = True
-        if self._critical == 0:
-            raise Interrupted("interrupted: stopping now, rig made safe; resume with --resume")
-        self._pending = True
-
-    def _on_sigint(self, signum: int, frame: Any) -> None:
-        if not self.stop_requested:
-            self.stop_requested = True
-            self._notify("flexflip: finishing the current trial, then stopping (Ctrl-C again to stop now)")
-            return
-        self.request_abort()
-
-    def _on_sigterm(self, signum: int, frame: Any) -> None:
-        self.stop_requested = True
-        self.request_abort()
-
-    @contextmanager
-    def installed(self) -> Iterator[StopControl]:
-        """Install the handlers for the duration of a sweep (main thread only)."""
-        import threading
-
-        if threading.current_thread() is not threading.main_thread():
-            yield self
-            return
-        global _ACTIVE_CONTROL
-        old_int = signal.signal(signal.SIGINT, self._on_sigint)
-        old_term = signal.signal(signal.SIGTERM, self._on_sigterm)
-        previous, _ACTIVE_CONTROL = _ACTIVE_CONTROL, self
-        try:
-            yield self
-        finally:
-            _ACTIVE_CONTROL = previous
-            signal.signal(signal.SIGINT, old_int)
-            signal.signal(signal.SIGTERM, old_term)
-
-    def critical(self) -> _CriticalSection:
-        """A block during which an immediate stop is held back (blocks may nest)."""
-        return self._section
-
-    def _enter_critical(self) -> None:
-        self._critical += 1
-
-    def _leave_critical(self, failed: bool) -> None:
-        self._critical -= 1
-        # An error leaving the block goes on as it is; a held stop acts at the next clean exit.
-        if self._critical == 0 and self._pending and not failed:
-            self._pending = False
-            raise Interrupted("interrupted: rig made safe; resume with --resume")
-
-
-class _CriticalSection:
-    """`StopControl.critical()`: a plain context manager, entered twice per trial (a generator-
-    based one would cost more than the rest of the bookkeeping of a mock trial)."""
-
-    __slots__ = ("_control",)
-
-    def __init__(self, control: StopControl) -> None:
-        self._control = control
-
-    def __enter__(self) -> None:
-        self._control._enter_critical()
-
-    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-        self._control._leave_critical(exc_type is not None)
 
 
 class PlannedBatch(Protocol):
@@ -660,39 +514,3 @@ class Sweep:
 
     def _fault_attempts(self) -> dict[int, int]:
         return self.store.fault_attempts()
-
-
-def build_mock_rig(profile: Profile, seed: int, *, fault_rates: dict[str, float] | None = None) -> Rig:
-    """The mock rig for a profile: its geometry, limits, timing and outcome model."""
-    from flexflip_cli.backends.mock import (
-        FaultInjector, MockArm, MockCamera, MockJudge, MockLocalizer, MockRegulators, VirtualClock,
-    )  # fmt: skip
-
-    timing = profile.section("timing")
-    rates = dict(profile.section("faults"))
-    if fault_rates:
-        rates.update(fault_rates)
-    faults = FaultInjector(rates, seed=seed)
-    clock = VirtualClock()
-    return Rig(
-        arm=MockArm(clock, profile.observe_pose(), overhead_s=timing["move_overhead_s"], faults=faults, seed=seed, record_calls=False),
-        regulators=MockRegulators(profile.pressures.ceiling_mpa, faults=faults, seed=seed, record_calls=False),
-        camera=MockCamera(clock, faults=faults),
-        localizer=MockLocalizer(clock, profile.nominal_strip(), localize_s=timing["localize_s"], seed=seed, faults=faults),
-        judge=MockJudge(outcome_model(profile), clock, seed=seed, judge_s=timing["judge_s"]),
-        clock=clock,
-    )
-
-
-def outcome_model(profile: Profile) -> Any:
-    """The mock judge's model: the calibrated surrogate, or the mechanics simulator."""
-    from flexflip_cli.backends.surrogate import SurrogateOutcome
-
-    if profile.outcome_model == "mechanics":
-        from flexflip_cli.mechanics.simulator import MechanicsOutcome
-        from flexflip_cli.profile import mechanics_config
-
-        return MechanicsOutcome(mechanics_config(profile))
-    return SurrogateOutcome.from_mapping(profile.section("surrogate"))
-
-

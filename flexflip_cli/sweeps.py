@@ -10,7 +10,8 @@ from flexflip_cli.errors import SafetyError
 from flexflip_cli.events import DEFAULT_NOTIFY_TIMEOUT_S, Event, EventLog, Notifier, fan_out
 from flexflip_cli.grid import GridSpec, plan_order
 from flexflip_cli.profile import Profile, load_profile, profile_from_manifest
-from flexflip_cli.runner import Rig, StopControl, Sweep, SweepProgress, SweepResult, build_mock_rig, check_plan, estimate_rig_time
+from flexflip_cli.rig import Rig, build_rig
+from flexflip_cli.runner import StopControl, Sweep, SweepProgress, SweepResult, check_plan, estimate_rig_time
 from flexflip_cli.sentinel import SentinelMonitor, SentinelSpec, design_chart, insert_sentinels
 from flexflip_cli.store import RunStore
 
@@ -128,7 +129,7 @@ def estimate_adaptive(prof: Profile, spec: GridSpec, settings: AdaptiveSettings,
     """Trials and rig time of an adaptive sweep, by simulating it on the profile's outcome model."""
     from flexflip_cli.adaptive.planner import simulate
     from flexflip_cli.grid import PlannedTrial
-    from flexflip_cli.runner import outcome_model
+    from flexflip_cli.rig import outcome_model
 
     sim = simulate(spec, settings.checked(spec), seed, outcome_model(prof))
     trials = [PlannedTrial(i, 0, 0, float(x), float(z), float(t)) for i, (x, z, t) in enumerate(sim.trials[:, :3])]
@@ -179,15 +180,6 @@ def check_preconditions(prof: Profile) -> None:
     from flexflip_cli.backends.real import check_preconditions as check_devices
 
     check_devices(prof)
-
-
-def build_rig(prof: Profile, seed: int) -> Rig:
-    """The mock rig when every device is a mock; the real backends otherwise."""
-    if prof.is_mock:
-        return build_mock_rig(prof, seed)
-    from flexflip_cli.backends.real import build_real_rig
-
-    return build_real_rig(prof)
 
 
 def run_stored(

@@ -93,3 +93,38 @@ def test_the_arm_and_safety_tables_have_one_set_of_defaults():
     assert arm_config(prof) == ArmConfig.from_mapping({"host": arm["host"]})
     assert safety_config(prof) == SafetyConfig.from_mapping(safety)
     assert arm_config(prof).rtde_frequency_hz is None  # ur_rtde chooses, as the example table says
+
+
+def _refusal(build) -> str | None:
+    try:
+        build()
+    except ProfileError as exc:
+        return str(exc)
+    return None
+
+
+@given(st.sampled_from(["connect_timeout_s", "speed_mm_s", "accel_mm_s2", "approach_speed_mm_s", "rtde_frequency_hz"]),
+       st.floats(-10.0, 6000.0))
+def test_the_profile_and_the_real_arm_refuse_the_same_arm_values_in_the_same_words(key, value):
+    """One schema for [arm]: what the real arm's settings refuse, every profile refuses (mock
+    ones too), with the same message; what they accept, the profile accepts."""
+    from flexflip_cli.backends.hw_config import ArmConfig
+
+    d = raw(PAPER_PROFILE)
+    d["safety"]["max_speed_mm_s"] = 1e9  # the profile's own speed cap is not the arm's bound
+    d["arm"][key] = value
+    arm = _refusal(lambda: ArmConfig.from_mapping({"host": "h", key: value}))
+    for devices in ({"arm": "ur_rtde"}, {"arm": "mock"}):
+        prof = _refusal(lambda: parse_profile({**d, "devices": {**d.get("devices", {}), **devices}}))
+        assert prof == arm
+
+
+@given(st.lists(st.floats(-500, 500), min_size=3, max_size=3), st.lists(st.floats(-500, 500), min_size=3, max_size=3),
+       st.floats(-100, 100), st.floats(0, 300))
+def test_the_profile_and_the_real_arm_refuse_the_same_safety_limits(lo, hi, table_z, min_height):
+    from flexflip_cli.backends.hw_config import SafetyConfig
+
+    safety = {"workspace_min_mm": lo, "workspace_max_mm": hi, "table_z_mm": table_z, "min_tcp_height_mm": min_height}
+    d = raw()
+    d["safety"] = {**d["safety"], **safety}
+    assert _refusal(lambda: parse_profile(d)) == _refusal(lambda: SafetyConfig.from_mapping(safety))

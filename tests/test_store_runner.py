@@ -10,7 +10,8 @@ from flexflip_cli.errors import HardwareError, Interrupted, StoreError
 from flexflip_cli.analysis.methods import fit_law
 from flexflip_cli.grid import plan_order
 from flexflip_cli.profile import load_profile
-from flexflip_cli.runner import StopControl, build_mock_rig
+from flexflip_cli.rig import build_mock_rig
+from flexflip_cli.runner import StopControl
 from flexflip_cli.store import RunStore, read_attempts, read_trials
 from helpers import PAPER_PROFILE, small_grid, tree
 

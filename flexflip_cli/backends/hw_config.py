@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -144,6 +144,19 @@ class _Table:
             raise ProfileError(f"{self.key(unknown[0])}: unknown key")
 
 
+def bound_problem(f: float, *, gt: float | None = None, ge: float | None = None,
+                  le: float | None = None) -> str | None:
+    """What is wrong with a number against its bounds ("must be > 0, got -5"); None if nothing.
+    The one wording of a bound, for these settings and the profile's schema alike."""
+    if gt is not None and not f > gt:
+        return f"must be > {gt:g}, got {f:g}"
+    if ge is not None and not f >= ge:
+        return f"must be >= {ge:g}, got {f:g}"
+    if le is not None and not f <= le:
+        return f"must be <= {le:g}, got {f:g}"
+    return None
+
+
 def _check_num(v: Any, key: str, *, gt: float | None = None, ge: float | None = None,
                le: float | None = None) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -151,12 +164,9 @@ def _check_num(v: Any, key: str, *, gt: float | None = None, ge: float | None = 
     f = float(v)
     if not math.isfinite(f):
         raise ProfileError(f"{key}: must be finite, got {v!r}")
-    if gt is not None and not f > gt:
-        raise ProfileError(f"{key}: must be > {gt:g}, got {f:g}")
-    if ge is not None and not f >= ge:
-        raise ProfileError(f"{key}: must be >= {ge:g}, got {f:g}")
-    if le is not None and not f <= le:
-        raise ProfileError(f"{key}: must be <= {le:g}, got {f:g}")
+    problem = bound_problem(f, gt=gt, ge=ge, le=le)
+    if problem:
+        raise ProfileError(f"{key}: {problem}")
     return f
 
 
@@ -171,6 +181,28 @@ ARM_DEFAULTS: dict[str, Any] = {
     "rtde_frequency_hz": None,  # None: ur_rtde chooses (500 Hz on e-Series, 125 Hz on CB3)
 }
 SAFETY_DEFAULTS: dict[str, Any] = {"table_z_mm": 0.0}
+# Their bounds (exclusive lower, inclusive upper): UR's tool speed limit is 1 m/s (5 m/s²
+# acceleration) in normal mode; ur_rtde's RTDE frequency is at most 500 Hz (e-Series).
+ARM_BOUNDS: dict[str, tuple[float, float]] = {
+    "connect_timeout_s": (0.0, 60.0),
+    "speed_mm_s": (0.0, 1000.0),
+    "accel_mm_s2": (0.0, 5000.0),
+    "approach_speed_mm_s": (0.0, 1000.0),
+    "rtde_frequency_hz": (0.0, 500.0),
+}
+
+
+def safety_limits_problem(workspace_min_mm: Sequence[float], workspace_max_mm: Sequence[float],
+                          table_z_mm: float, min_tcp_height_mm: float, where: str = "safety") -> str | None:
+    """What makes a set of limits impossible (a box inside out, a floor above the box); None if
+    nothing. The one rule, for the profile's schema and the real arm's settings alike."""
+    for i, (axis, lo, hi) in enumerate(zip("xyz", workspace_min_mm, workspace_max_mm)):
+        if not lo < hi:
+            return f"{where}.workspace_min_mm: {axis} min {lo:g} is not below {where}.workspace_max_mm[{i}] ({hi:g})"
+    if table_z_mm + min_tcp_height_mm > workspace_max_mm[2]:
+        return (f"{where}.min_tcp_height_mm: table_z_mm + min_tcp_height_mm "
+                f"({table_z_mm + min_tcp_height_mm:g}) is above workspace_max_mm z ({workspace_max_mm[2]:g})")
+    return None
 
 
 @dataclass(frozen=True)
@@ -188,16 +220,19 @@ class ArmConfig:
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any], where: str = "arm") -> ArmConfig:
         t = _Table(d, where)
-        a = ARM_DEFAULTS
+        a, b = ARM_DEFAULTS, ARM_BOUNDS
+
+        def bounded(key: str) -> Any:
+            return t.num(key, a[key], gt=b[key][0], le=b[key][1])
+
         cfg = cls(
             host=t.string("host"),
-            connect_timeout_s=t.num("connect_timeout_s", a["connect_timeout_s"], gt=0.0, le=60.0),
-            # UR's tool speed limit is 1 m/s (5 m/s² acceleration) in normal mode.
-            speed_mm_s=t.num("speed_mm_s", a["speed_mm_s"], gt=0.0, le=1000.0),
-            accel_mm_s2=t.num("accel_mm_s2", a["accel_mm_s2"], gt=0.0, le=5000.0),
-            approach_speed_mm_s=t.num("approach_speed_mm_s", a["approach_speed_mm_s"], gt=0.0, le=1000.0),
+            connect_timeout_s=bounded("connect_timeout_s"),
+            speed_mm_s=bounded("speed_mm_s"),
+            accel_mm_s2=bounded("accel_mm_s2"),
+            approach_speed_mm_s=bounded("approach_speed_mm_s"),
             tcp_offset=t.nums("tcp_offset", 6, a["tcp_offset"]),
-            rtde_frequency_hz=t.num("rtde_frequency_hz", a["rtde_frequency_hz"], gt=0.0, le=500.0),
+            rtde_frequency_hz=bounded("rtde_frequency_hz"),
         )
         t.finish()
         return cfg
@@ -236,12 +271,6 @@ class SafetyConfig:
         t = _Table(d, where)
         lo = t.nums("workspace_min_mm", 3)
         hi = t.nums("workspace_max_mm", 3)
-        for i, axis in enumerate("xyz"):
-            if not lo[i] < hi[i]:
-                raise ProfileError(
-                    f"{t.key('workspace_max_mm')}[{i}]: {axis} max must be > min "
-                    f"({hi[i]:g} <= {lo[i]:g})"
-                )
         cfg = cls(
             workspace_min_mm=lo,
             workspace_max_mm=hi,
@@ -249,11 +278,9 @@ class SafetyConfig:
             min_tcp_height_mm=t.num("min_tcp_height_mm", ge=0.0),
         )
         t.finish()
-        if cfg.table_z_mm + cfg.min_tcp_height_mm > hi[2]:
-            raise ProfileError(
-                f"{t.key('min_tcp_height_mm')}: table_z_mm + min_tcp_height_mm "
-                f"({cfg.table_z_mm + cfg.min_tcp_height_mm:g}) is above workspace_max_mm z"
-            )
+        problem = safety_limits_problem(lo, hi, cfg.table_z_mm, cfg.min_tcp_height_mm, where)
+        if problem:
+            raise ProfileError(problem)
         return cfg
 
 

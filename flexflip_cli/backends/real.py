@@ -1,13 +1,16 @@
-"""Build the real devices a profile names. Hardware libraries are imported by each backend,
-lazily, so nothing here needs ur_rtde, pyserial or OpenCV until a real device is built."""
+"""The real devices a profile names: their validated settings, their preconditions, and each
+device built (the rig itself is assembled in rig.py). Hardware libraries are imported by each
+backend, lazily, so nothing here needs ur_rtde, pyserial or OpenCV until a real device is built."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from flexflip_cli.backends.hw_config import ArmConfig, DigitalInputConfig, RegulatorConfig, SafetyConfig
-from flexflip_cli.errors import FlexflipError, HardwareError, InputError
-from flexflip_cli.profile import Profile
+from flexflip_cli.errors import HardwareError, InputError
+
+if TYPE_CHECKING:  # the profile validates its device tables with these functions: no import back
+    from flexflip_cli.profile import Profile
 
 _ARM_KEYS = ("host", "connect_timeout_s", "speed_mm_s", "accel_mm_s2", "approach_speed_mm_s", "tcp_offset", "rtde_frequency_hz")
 _SAFETY_KEYS = ("workspace_min_mm", "workspace_max_mm", "table_z_mm", "min_tcp_height_mm")
@@ -98,56 +101,13 @@ def check_preconditions(prof: Profile) -> None:
             probe_rtde(host, prof.section("arm")["connect_timeout_s"])
 
 
-def build_real_rig(prof: Profile):
-    """The rig a real profile names; any device that fails to come up leaves the others closed."""
-    from flexflip_cli.backends.mock import RealClock
-    from flexflip_cli.runner import Rig
-
-    devices = prof.devices
-    opened: list[Any] = []
-    try:
-        arm = _build_arm(prof) if devices["arm"] != "mock" else _mock_part(prof, "arm")
-        opened.append(arm)
-        regs = _build_regulators(prof) if devices["regulators"] != "mock" else _mock_part(prof, "regulators")
-        opened.append(regs)
-        camera_cfg = tag_cfg = None
-        if devices["camera"] != "mock" or devices["localizer"] != "mock":
-            camera_cfg, tag_cfg = vision_configs(prof)
-        if devices["camera"] != "mock":
-            from flexflip_cli.vision.camera import OpenCvCamera
-
-            camera = OpenCvCamera(camera_cfg)
-        else:
-            camera = _mock_part(prof, "camera")
-        opened.append(camera)
-        if devices["localizer"] != "mock":
-            from flexflip_cli.vision.localize import AprilTagLocalizer
-
-            localizer = AprilTagLocalizer(
-                tag_cfg, camera_cfg, expected_strip=prof.nominal_strip(), table_z_mm=prof.section("safety")["table_z_mm"]
-            )
-        else:
-            localizer = _mock_part(prof, "localizer")
-        judge = _build_judge(prof, arm, camera, localizer)
-        return Rig(arm, regs, camera, localizer, judge, RealClock())
-    except FlexflipError:
-        _close_all(opened)
-        raise
-    except Exception as exc:  # a backend library failing in its own way is still a hardware error
-        _close_all(opened)
-        raise HardwareError(f"could not bring up the rig: {exc}") from exc
-    except BaseException:  # a stop signal (Interrupted) while devices come up
-        _close_all(opened)
-        raise
-
-
-def _build_arm(prof: Profile):
+def build_arm(prof: Profile):
     from flexflip_cli.backends.ur import UrArm
 
     return UrArm(arm_config(prof), safety_config(prof))
 
 
-def _build_regulators(prof: Profile):
+def build_regulators(prof: Profile):
     cfg = regulator_config(prof)
     if cfg.backend == "serial":
         from flexflip_cli.backends.serial_regulators import SerialRegulators
@@ -158,7 +118,7 @@ def _build_regulators(prof: Profile):
     return UrAnalogRegulators(cfg, connect_timeout_s=prof.section("arm")["connect_timeout_s"])
 
 
-def _build_judge(prof: Profile, arm, camera, localizer):
+def build_judge(prof: Profile, arm, camera, localizer):
     kind = prof.devices["judge"]
     if kind == "vision":
         from flexflip_cli.vision.judge import VisionJudge
@@ -176,22 +136,4 @@ def _build_judge(prof: Profile, arm, camera, localizer):
         if receive is None:
             raise HardwareError("the digital_input judge needs the UR arm backend (its RTDE receive interface)")
         return DigitalInputJudge.from_config(receive, DigitalInputConfig.from_mapping(prof.section("judge").get("digital_input", {}), "judge.digital_input"))
-    return _mock_part(prof, "judge")
-
-
-def _mock_part(prof: Profile, kind: str):
-    from flexflip_cli.runner import build_mock_rig
-
-    return getattr(build_mock_rig(prof, 0), kind)
-
-
-def _close_all(devices: list[Any]) -> None:
-    for d in devices:
-        try:
-            if hasattr(d, "vent"):
-                d.vent()
-            if hasattr(d, "stop"):
-                d.stop()
-            d.close()
-        except Exception:  # noqa: BLE001 - best effort while already failing
-            pass
+    raise InputError(f"judge {kind!r} is not a real device")

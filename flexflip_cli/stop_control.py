@@ -1,0 +1,122 @@
+"""What a stop signal does to a sweep: Ctrl-C once finishes the trial, twice (or SIGTERM) stops now.
+
+`StopControl` installs the handlers for a sweep; `signals_held` (the rig's safing) and
+`StopControl.critical` (each journal write) hold an immediate stop back until their block is
+done, so a signal never cuts a stop, a vent or a commit short.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator
+
+from flexflip_cli.errors import Interrupted
+
+# The StopControl whose handlers are installed, if any: `signals_held` defers its immediate stop.
+_ACTIVE_CONTROL: StopControl | None = None
+
+
+@contextmanager
+def signals_held() -> Iterator[None]:
+    """Hold an immediate stop (second Ctrl-C, SIGTERM) until the block is done.
+
+    Python runs signal handlers in the main thread whichever thread the signal reached, so
+    blocking the signal in one thread is not enough; the installed StopControl defers instead.
+    """
+    control = _ACTIVE_CONTROL
+    if control is None:
+        yield
+        return
+    with control.critical():
+        yield
+
+
+class StopControl:
+    """Ctrl-C policy: the first finishes the current trial and stops; the second stops now.
+
+    SIGTERM stops now. While a journal write is in progress (`critical`), an immediate stop is
+    held back until the write has committed, so no row is ever half-recorded.
+    """
+
+    def __init__(self, notify: Callable[[str], None] | None = None) -> None:
+        self.stop_requested = False
+        self.abort_requested = False
+        self._critical = 0
+        self._pending = False  # an immediate stop held back by a critical section
+        self._notify = notify or (lambda msg: print(msg, file=sys.stderr))
+        self._section = _CriticalSection(self)
+
+    def request_stop(self) -> None:
+        self.stop_requested = True
+
+    def request_abort(self) -> None:
+        if self.abort_requested:
+            # Already stopping now: a further signal must not cut short the safing that follows.
+            self._notify("flexflip: already stopping; making the rig safe and recording the run")
+            return
+        self.abort_requested = True
+        if self._critical == 0:
+            raise Interrupted("interrupted: stopping now, rig made safe; resume with --resume")
+        self._pending = True
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        if not self.stop_requested:
+            self.stop_requested = True
+            self._notify("flexflip: finishing the current trial, then stopping (Ctrl-C again to stop now)")
+            return
+        self.request_abort()
+
+    def _on_sigterm(self, signum: int, frame: Any) -> None:
+        self.stop_requested = True
+        self.request_abort()
+
+    @contextmanager
+    def installed(self) -> Iterator[StopControl]:
+        """Install the handlers for the duration of a sweep (main thread only)."""
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        global _ACTIVE_CONTROL
+        old_int = signal.signal(signal.SIGINT, self._on_sigint)
+        old_term = signal.signal(signal.SIGTERM, self._on_sigterm)
+        previous, _ACTIVE_CONTROL = _ACTIVE_CONTROL, self
+        try:
+            yield self
+        finally:
+            _ACTIVE_CONTROL = previous
+            signal.signal(signal.SIGINT, old_int)
+            signal.signal(signal.SIGTERM, old_term)
+
+    def critical(self) -> _CriticalSection:
+        """A block during which an immediate stop is held back (blocks may nest)."""
+        return self._section
+
+    def _enter_critical(self) -> None:
+        self._critical += 1
+
+    def _leave_critical(self, failed: bool) -> None:
+        self._critical -= 1
+        # An error leaving the block goes on as it is; a held stop acts at the next clean exit.
+        if self._critical == 0 and self._pending and not failed:
+            self._pending = False
+            raise Interrupted("interrupted: rig made safe; resume with --resume")
+
+
+class _CriticalSection:
+    """`StopControl.critical()`: a plain context manager, entered twice per trial (a generator-
+    based one would cost more than the rest of the bookkeeping of a mock trial)."""
+
+    __slots__ = ("_control",)
+
+    def __init__(self, control: StopControl) -> None:
+        self._control = control
+
+    def __enter__(self) -> None:
+        self._control._enter_critical()
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        self._control._leave_critical(exc_type is not None)
