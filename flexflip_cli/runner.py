@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Protocol
 
 from flexflip_cli.backends.base import Arm, Judgement, StripFix, TrialContext
 from flexflip_cli.errors import HardwareError, Interrupted, LocalizationError, SafetyError, SafetyStop
@@ -20,7 +20,9 @@ from flexflip_cli.profile import PlanCheck, Profile
 # The rig and the stop policy have modules of their own; their names are the runner's too.
 from flexflip_cli.rig import Rig, build_mock_rig, outcome_model  # noqa: F401
 from flexflip_cli.stop_control import StopControl, signals_held  # noqa: F401
-from flexflip_cli.store import RunStore, TrialRow, utc_now
+
+if TYPE_CHECKING:  # the journal is imported where a sweep runs, not where a plan is checked
+    from flexflip_cli.store import RunStore
 
 
 class PlannedBatch(Protocol):
@@ -285,6 +287,8 @@ class Sweep:
 
     def _emit(self, kind: str, reason: str = "", **details: Any) -> None:
         done, total = self._progress
+        from flexflip_cli.store import utc_now
+
         self.on_event(Event(kind, utc_now(), reason, {"done": done, "total": total, **details}))
 
     def run(self) -> SweepResult:
@@ -313,6 +317,7 @@ class Sweep:
 
     def _run(self) -> SweepResult:
         from flexflip_cli.run_state import this_process
+        from flexflip_cli.store import TrialRow, utc_now
 
         store, rig, control = self.store, self.rig, self.control
         wall0 = time.monotonic()
@@ -507,6 +512,8 @@ class Sweep:
         it (store.py), so the marked trial may also have been about to start when the process
         ended: either way it is run again.
         """
+        from flexflip_cli.store import utc_now
+
         current = self.store.state().get("current_trial", "")
         if current and int(current) not in done:
             with self.control.critical():

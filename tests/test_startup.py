@@ -46,8 +46,11 @@ def test_help_imports_no_numpy(tmp_path):
 
 
 def test_planning_on_the_papers_rig_computes_no_mechanics(tmp_path):
-    """The profile has [hand] and [mechanics] tables: validated, but no scipy for that."""
-    assert heavy(imported(tmp_path, "plan", "--profile", PAPER_PROFILE, *ONE_TRIAL)) == {"numpy"}
+    """The profile has [hand] and [mechanics] tables: validated, but no scipy for that; and a
+    plan writes no run, so the journal's modules stay unloaded too."""
+    mods = imported(tmp_path, "plan", "--profile", PAPER_PROFILE, *ONE_TRIAL)
+    assert heavy(mods) == {"numpy"}
+    assert not mods & {"sqlite3", "psutil", "pandas"}
 
 
 def test_a_mock_sweep_imports_no_analysis_or_plotting_library(tmp_path):
