@@ -273,3 +273,31 @@ def test_plan_adaptive_predicts_the_mock_sweep_it_simulates(tmp_path):
     assert df["duration_s"].sum() == pytest.approx(est["estimated_rig_time_s"], rel=0.02)
     final = read_batches(tmp_path / "run")[-1]
     assert final["reason"] == est["reason"] and final["law"] == est["law"]
+
+
+def test_fit_plot_and_report_draw_where_an_adaptive_runs_trials_went(tmp_path):
+    """fit --plot and report on an adaptive run add the two adaptive figures; the batch map has a
+    panel per tested x whose titles count every trial of the run."""
+    import re
+
+    from flexflip_cli.adaptive.figures import figure_trials_by_batch
+
+    run = tmp_path / "run"
+    r = flexflip("sweep", "--adaptive", "--x", "50:70:10", "--z", "120:130:1", "--theta", "0:12:2",
+                 "--batch", "10", "--max-trials", "40", "--out", run, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    r = flexflip("fit", run, "--plot", tmp_path / "figs")
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    names = {p.name for p in (tmp_path / "figs").iterdir()}
+    assert {f"adaptive_{s}.{e}" for s in ("trials_by_batch", "half_widths") for e in ("png", "svg")} <= names
+    assert not [n for n in names if ".partial" in n]
+    df = read_trials(run)
+    fig = figure_trials_by_batch(df, read_batches(run))
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title().startswith("x = ")]
+    counts = {float(m.group(1)): int(m.group(2)) for m in (re.match(r"x = ([0-9.]+) mm \((\d+) trials\)", t) for t in titles)}
+    assert counts == {float(x): int(n) for x, n in df.groupby("x_mm").size().items()}
+    assert sum(counts.values()) == len(df) == 40
+    r = flexflip("report", run, "--out", tmp_path / "rep")
+    assert r.returncode == 0, r.stderr
+    html = (tmp_path / "rep" / "report.html").read_text()
+    assert "Where the trials went" in html and "half-widths" in html

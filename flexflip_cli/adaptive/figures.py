@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from flexflip_cli.analysis.figures import _save
+from flexflip_cli.analysis.figures import FORMATS, _save
 
 
 def figure_trials_by_batch(df: pd.DataFrame, decisions: list[dict[str, Any]]) -> Figure:
@@ -71,8 +71,18 @@ def write_adaptive_figures(df: pd.DataFrame, decisions: list[dict[str, Any]], ou
     """The two adaptive figures (PNG, SVG) in out_dir; nothing for a grid sweep."""
     if not decisions or "batch" not in df.columns or df["batch"].isna().all():
         return []
+    from flexflip_cli.files import atomic_outputs, storage_error
+
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise storage_error(exc, str(out_dir)) from None
     df = df[df["batch"].notna()]
-    return (_save(figure_trials_by_batch(df, decisions), out_dir, "adaptive_trials_by_batch")
-            + _save(figure_half_widths(decisions), out_dir, "adaptive_half_widths"))
+    figures = (("adaptive_trials_by_batch", lambda: figure_trials_by_batch(df, decisions)),
+               ("adaptive_half_widths", lambda: figure_half_widths(decisions)))
+    paths = [out_dir / f"{stem}.{fmt}" for stem, _ in figures for fmt in FORMATS]
+    with atomic_outputs(*paths) as temps:  # all four files or none
+        for i, (_, build) in enumerate(figures):
+            _save(build(), temps[i * len(FORMATS):(i + 1) * len(FORMATS)])
+    return paths
