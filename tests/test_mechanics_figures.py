@@ -113,3 +113,29 @@ def test_map_bad_figure_options_exit_2_and_write_nothing(tmp_path: Path, args: l
     out = tmp_path / "m.csv"
     r = CliRunner().invoke(_app(), ["theory", "map", "--nx", "5", "--nz", "3", "--out", str(out), *args])
     assert r.exit_code == 2 and r.stderr.count("\n") == 1 and not out.exists()
+
+
+def test_a_figure_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    """A write that fails half-way (the SVG after the PNG) leaves neither file nor a partial one."""
+    from matplotlib.figure import Figure
+
+    from flexflip_cli.errors import StorageError
+    from flexflip_cli.mechanics.figstyle import new_figure, save
+
+    fig = new_figure("single", 0.6)
+    fig.subplots().plot([0, 1], [0, 1])
+    real = Figure.savefig
+
+    def failing(self, fname, *args, **kwargs):
+        if kwargs.get("format") == "svg":
+            raise OSError(28, "No space left on device")
+        return real(self, fname, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", failing)
+    with pytest.raises(StorageError, match="disk is full"):
+        save(fig, tmp_path / "fig3.png")
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(Figure, "savefig", real)
+    png, svg = save(fig, tmp_path / "fig3.png")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fig3.png", "fig3.svg"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and svg.read_text().lstrip().startswith("<?xml")

@@ -40,8 +40,12 @@ def figure_paths(path: Path) -> tuple[Path, Path]:
 
 
 def save(fig: Any, path: Path) -> tuple[Path, Path]:
-    """Write the figure as PNG (300 dpi) and SVG next to each other; returns both paths."""
+    """Write the figure as PNG (300 dpi) and SVG next to each other, both whole or neither (a full
+    disk or an interrupt leaves no partial file); returns both paths."""
+    from flexflip_cli.files import atomic_outputs
+
     png, svg = figure_paths(path)
-    fig.savefig(png, dpi=300)
-    fig.savefig(svg)
+    with atomic_outputs(png, svg) as (tmp_png, tmp_svg):
+        fig.savefig(tmp_png, dpi=300, format="png")
+        fig.savefig(tmp_svg, format="svg")
     return png, svg
