@@ -16,7 +16,7 @@ from flexflip_cli.errors import FlexflipError, InputError
 
 def read_state_table(run: Path) -> dict[str, str]:
     """The journal's `state` table, read-only."""
-    from flexflip_cli.analysis.load import connect_readonly
+    from flexflip_cli.analysis.journal import connect_readonly
 
     try:
         conn = connect_readonly(Path(run) / "trials.sqlite")
@@ -54,12 +54,13 @@ def run_status_json(st: Any, live: Any, sentinel: dict[str, Any] | None) -> dict
 
 def sentinel_summary(run: Path) -> dict[str, Any] | None:
     """The sentinel's running rate and chart, replayed from the journal; None without a sentinel."""
-    from flexflip_cli.analysis.load import connect_readonly, read_manifest
-    from flexflip_cli.sentinel import SentinelMonitor, SentinelSpec
+    from flexflip_cli.analysis.journal import connect_readonly, read_manifest
 
     spec = read_manifest(run).get("sentinel")
     if not isinstance(spec, dict):
         return None
+    from flexflip_cli.sentinel import SentinelMonitor, SentinelSpec  # (numpy: only for a run with one)
+
     try:
         conn = connect_readonly(Path(run) / "trials.sqlite")
         try:
@@ -102,10 +103,12 @@ def directory_status(run: Path, *, watch: bool, interval_s: float, as_json: bool
         if as_json:
             typer.echo(json.dumps(run_status_json(st, live, sentinel)))
         else:
-            from flexflip_cli.sentinel import format_summary
-
             text = format_status(replace(st, status=live.describe()))
-            typer.echo(text + (f"\n{format_summary(sentinel)}" if sentinel else ""))
+            if sentinel:
+                from flexflip_cli.sentinel import format_summary
+
+                text += f"\n{format_summary(sentinel)}"
+            typer.echo(text)
         updates += 1
         if not watch or live.final or (max_updates and updates >= max_updates):
             return

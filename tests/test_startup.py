@@ -68,3 +68,12 @@ def test_fit_imports_matplotlib_only_to_plot(tmp_path, plot):
     mods = imported(tmp_path, *args)
     assert ("matplotlib" in mods) == plot
     assert {"numpy", "pandas"} <= mods and not mods & {"cv2", "rtde_control", "serial"}
+
+
+def test_status_reads_the_journal_without_pandas_or_numpy(tmp_path):
+    """`status` (and so every poll of `--watch`) counts rows in SQL: no frame library for that."""
+    run = tmp_path / "run"
+    subprocess.run([sys.executable, "-m", "flexflip_cli", "sweep", "--out", run, "--no-progress", *ONE_TRIAL],
+                   env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True, capture_output=True)
+    for args in (["status", run], ["status", run, "--json"]):
+        assert heavy(imported(tmp_path, *args)) == set()

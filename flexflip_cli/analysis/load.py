@@ -3,13 +3,13 @@ pandas DataFrame. A shared run reads into the same columns as a journal (plus `w
 
 from __future__ import annotations
 
-import json
 import sqlite3
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from flexflip_cli.analysis.journal import _is_shared, connect_readonly, read_manifest  # noqa: F401
 from flexflip_cli.errors import InputError
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("x_mm", "z_mm", "theta_deg", "success")
@@ -17,16 +17,6 @@ COUNTED_OUTCOMES: frozenset[str] = frozenset({"success", "failure"})
 
 _TRUE_TEXT = {"1", "1.0", "true", "t", "yes", "y", "success"}
 _FALSE_TEXT = {"0", "0.0", "false", "f", "no", "n", "failure"}
-
-
-def connect_readonly(db_path: Path) -> sqlite3.Connection:
-    """Open a journal read-only so a live writer is never blocked or modified."""
-    # mode=ro keeps this process from ever taking a write lock; a short busy timeout lets a
-    # reader wait out a checkpoint instead of failing, without holding anything the writer needs.
-    uri = f"file:{db_path.resolve().as_posix()}?mode=ro"
-    conn = sqlite3.connect(uri, uri=True, timeout=2.0, isolation_level=None)
-    conn.row_factory = sqlite3.Row
-    return conn
 
 
 def _read_journal(run_dir: Path) -> pd.DataFrame:
@@ -76,10 +66,6 @@ def _success_column(raw: pd.Series, path: Path) -> pd.Series:
         first = raw[bad].iloc[0]
         raise InputError(f"{path}: column 'success' holds {first!r}; expected 0/1 or true/false")
     return values
-
-
-def _is_shared(source: object) -> bool:
-    return hasattr(source, "read_trials") and hasattr(source, "url")
 
 
 def load_trials(path: Path | str | object) -> pd.DataFrame:
@@ -161,21 +147,3 @@ def _flag(raw: pd.Series) -> np.ndarray:
     numeric = pd.to_numeric(raw, errors="coerce").eq(1.0).to_numpy(bool)
     text = raw.astype("string").str.strip().str.lower().isin({"true", "t", "yes", "y"}).fillna(False)
     return numeric | text.to_numpy(bool)
-
-
-def read_manifest(run_dir: Path | object) -> dict[str, object]:
-    """The run's manifest.json (or a shared run's manifest) as a dict; {} for a CSV or a run without one."""
-    if _is_shared(run_dir):
-        from flexflip_cli.shared_store import read_shared_manifest
-
-        return read_shared_manifest(run_dir)
-    path = Path(run_dir) / "manifest.json"
-    if not path.is_file():
-        return {}
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path} is not valid JSON: {exc}") from None
-    if not isinstance(manifest, dict):
-        raise InputError(f"{path} does not hold a JSON object")
-    return manifest

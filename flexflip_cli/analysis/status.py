@@ -7,7 +7,7 @@ import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
-from flexflip_cli.analysis.load import connect_readonly, read_manifest
+from flexflip_cli.analysis.journal import connect_readonly, read_manifest
 from flexflip_cli.errors import InputError
 
 
