@@ -520,6 +520,7 @@ def _register() -> None:
     app.command("locate")(cli_vision.locate_command)
     app.add_typer(cli_theory.theory_app, name="theory", help="The paper's mechanics: elastica maps, tip paths.")
     app.command("calibrate-finger")(cli_theory.calibrate_finger)
+    app.command("calibrate-model")(cli_theory.calibrate_model)
 
 
 _register()

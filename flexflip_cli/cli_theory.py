@@ -242,3 +242,75 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
     if plot is not None:
         png, svg = plot_curvature_fit(p, k, fit, plot, width)
         typer.echo(f"wrote {png} and {svg}")
+
+
+def calibrate_model(run: Path = typer.Argument(..., help="run directory whose trials the model is fitted to"),
+                    profile: Path = typer.Option(..., "--profile", help="TOML profile with [hand] and [mechanics] (the start, and what is copied)"),
+                    out: Path = typer.Option(..., "--out", help="new profile TOML with the fitted values (refused if it exists, unless --force)"),
+                    force: bool = typer.Option(False, "--force", help="replace --out if it exists"),
+                    n_boot: int = typer.Option(2000, "--n-boot", help="parametric-bootstrap replicates of the goodness of fit"),
+                    seed: int = typer.Option(0, "--seed", help="seed of the bootstrap"),
+                    as_json: bool = typer.Option(False, "--json", help="print the result as JSON")) -> None:
+    """Fit the mechanics model's hand parameters (base offset and depth, compliance, flip energy, noise) to a run
+    by maximum likelihood; write a copy of the profile with the fitted values marked `calibrated from RUN`."""
+    from datetime import datetime, timezone
+
+    from flexflip_cli.grid import check_seed
+    from flexflip_cli.mechanics.calibrate import calibrate, calibrated_profile_text
+    from flexflip_cli.profile import load_profile
+
+    try:
+        check_seed(seed)
+        if not 100 <= n_boot <= 100_000:
+            raise InputError(f"--n-boot must be between 100 and 100000, got {n_boot}")
+        _check_out(out)
+        if out.exists() and not force:
+            raise InputError(f"--out {out} exists; give a new file name, or --force to replace it")
+        if out.resolve() == profile.resolve():
+            raise InputError("--out is the --profile itself; write the calibrated copy to a new file")
+        prof = load_profile(profile)
+        text = profile.read_text(encoding="utf-8")
+        cal = calibrate(run, prof, n_boot=n_boot, seed=seed)
+        date = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+        try:
+            new_text = calibrated_profile_text(text, cal, str(run), date)
+        except ValueError as err:
+            raise InputError(f"{profile}: {err}") from None
+        # The copy must load as a profile before it replaces anything.
+        from flexflip_cli.profile import parse_profile
+
+        try:
+            parse_profile(tomllib.loads(new_text), str(out))
+        except tomllib.TOMLDecodeError as err:
+            raise InputError(f"{profile}: the calibrated copy would not be valid TOML ({err}); nothing written") from None
+    except FlexflipError as err:
+        _fail(err)
+    with atomic_outputs(out) as (tmp,):
+        tmp.write_text(new_text, encoding="utf-8")
+    if as_json:
+        doc = {**cal.to_json(), "run": str(run), "profile": str(profile), "out": str(out), "date": date}
+        typer.echo(json.dumps(_finite_or_null(doc), indent=2, allow_nan=False))
+        return
+    typer.echo(f"run        {run}: {cal.n_trials} trials, {cal.n_configs} configurations")
+    typer.echo(f"{'parameter':<20}{'start':>10}{'fitted':>10}   95 % interval ({cal.ci_method})")
+    for name, value in cal.params.items():
+        lo, hi = cal.ci95[name]
+        typer.echo(f"{name:<20}{cal.start[name]:>10.4g}{value:>10.4g}   {lo:.4g} to {hi:.4g}")
+    g = cal.gof
+    typer.echo(f"log-likelihood {cal.log_likelihood:.2f} (start {cal.log_likelihood_start:.2f})")
+    typer.echo(f"fit        deviance {g.deviance:.1f} on {g.n_configs} configurations, bootstrap p = {g.p_deviance_bootstrap:.3f} "
+               f"(Pearson X² {g.pearson_x2:.1f}, p = {g.p_pearson_bootstrap:.3f}; {g.n_boot} replicates)")
+    if not cal.converged:
+        typer.echo(f"flexflip: warning: the fit did not converge cleanly: {cal.message}", err=True)
+    typer.echo(f"wrote {out}")
+
+
+def _finite_or_null(value):
+    """NaN (an interval that could not be computed) as null in JSON."""
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    if isinstance(value, float):
+        return float(value) if math.isfinite(value) else None
+    return value

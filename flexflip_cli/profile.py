@@ -137,6 +137,8 @@ _TOP = {
     "hand": Key("table", {}),
     "mechanics": Key("table", {}),
     "judge": Key("table", {}),
+    # Written by `flexflip calibrate-model` (run, date, log-likelihood, intervals); kept as given.
+    "calibration": Key("table", {}),
 }
 
 _DEVICES = {kind: Key("str", "mock", one_of(*choices)) for kind, choices in DEVICE_CHOICES.items()}
@@ -332,6 +334,8 @@ def parse_profile(raw: dict[str, Any], source: str = "<memory>") -> Profile:
     }
     for name in ("camera", "tag", "hand", "mechanics", "judge"):
         data[name] = dict(top[name])
+    if top["calibration"]:
+        data["calibration"] = dict(top["calibration"])
     _check_consistency(data)
     prof = Profile(name=data["name"], data=data, source=source)
     # Device tables are owned by their modules; validate them now so a bad key fails at load.

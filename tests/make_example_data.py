@@ -34,6 +34,10 @@ FRAME_LOOK_AT = {"distance_mm": 300.0, "tilt_deg": 20.0, "tilt_axis_deg": 30.0, 
 TABLE_II = (("Writing paper (70 gsm)", 70, 51, 65, 78.5), ("Printing paper (80 gsm)", 80, 56, 65, 86.2),
             ("Laid paper (100 gsm)", 100, 58, 65, 89.2), ("Texture paper (140 gsm)", 140, 62, 65, 95.4),
             ("Kraft paper (160 gsm)", 160, 59, 65, 90.7), ("Color cardboard (200 gsm)", 200, 61, 65, 93.8))
+# The planted hand of data/planted_hand.toml: paper_ur10.toml with these [hand] / [mechanics]
+# values (the profile has 29, 42.4, 4, 0.6, 1.0, 0.5), for `calibrate-model` to recover.
+PLANTED_HAND = {"base_offset_mm": 31.5, "base_depth_mm": 41.0, "compliance_mm": 5.5, "flip_energy_n_mm": 1.2,
+                "position_noise_mm": 0.7, "angle_noise_deg": 0.8}
 
 
 def write_grid() -> None:
@@ -103,6 +107,25 @@ def write_frame() -> None:
         "t_cam_tag_mm": list(truth.t_mm), "R_cam_tag": truth.matrix()[:3, :3].tolist()}, indent=2) + "\n")
 
 
+def write_planted_hand() -> None:
+    """paper_ur10.toml with PLANTED_HAND's values and the mechanics outcome model (a text edit)."""
+    import re
+
+    text = (ROOT / "hardware_profiles" / "paper_ur10.toml").read_text()
+    for key, value in PLANTED_HAND.items():
+        text, n = re.subn(rf"^{key} = [0-9.]+( +)#.*$", rf"{key} = {value}\g<1># planted (the truth to recover)", text,
+                          flags=re.M)
+        assert n == 1, key
+    text = text.replace('name = "paper_ur10"', 'name = "paper_ur10_planted_hand"', 1)
+    text = text.replace('outcome_model = "surrogate"   # used only by --dry-run',
+                        'outcome_model = "mechanics"   # used only by --dry-run', 1)
+    head = ("# The paper's rig with a planted hand: the [hand] / [mechanics] values marked \"planted\" differ from\n"
+            "# paper_ur10.toml's. A dry run of it is a recorded run whose truth is known, for\n"
+            "# `flexflip calibrate-model RUN --profile hardware_profiles/paper_ur10.toml` to recover (README,\n"
+            "# Mechanics). Written by tests/make_example_data.py.\n")
+    (DATA / "planted_hand.toml").write_text(head + text)
+
+
 if __name__ == "__main__":
     DATA.mkdir(exist_ok=True)
     write_grid()
@@ -110,3 +133,4 @@ if __name__ == "__main__":
     write_recorded_run()
     write_finger()
     write_frame()
+    write_planted_hand()
