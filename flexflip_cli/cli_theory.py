@@ -283,6 +283,8 @@ def calibrate_model(run: Path = typer.Argument(..., help="run directory whose tr
             parse_profile(tomllib.loads(new_text), str(out))
         except tomllib.TOMLDecodeError as err:
             raise InputError(f"{profile}: the calibrated copy would not be valid TOML ({err}); nothing written") from None
+        if out.exists() and not force:  # made by someone else while the fit ran
+            raise InputError(f"--out {out} appeared while the fit ran; nothing written (--force replaces it)")
     except FlexflipError as err:
         _fail(err)
     with atomic_outputs(out) as (tmp,):

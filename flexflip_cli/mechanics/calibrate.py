@@ -24,8 +24,8 @@ Why not Monte Carlo of `decide` itself: its indicator makes the likelihood a ste
 the parameters. Here every parameter enters smoothly (a blur width, slice weights, a read-out
 position, a fractional row cut for the compliance, Φ for the flip energy), so a quasi-Newton
 optimiser (L-BFGS-B) and a finite-difference Hessian apply. The discretisation (cells of
-`grid_mm`, slices of `slice_deg`) is the approximation; `check_against_simulation` in the tests
-compares it with the simulator's own frequencies.
+`grid_mm`, slices of `slice_deg`) is the approximation; tests/test_calibrate_model.py compares
+its probabilities with the simulator's own success frequencies.
 """
 
 from __future__ import annotations
@@ -316,7 +316,8 @@ def fit_calibration(lik: OutcomeLikelihood, start: dict[str, float], *, n_boot: 
     Intervals: Wald intervals from the observed information (the finite-difference Hessian of the
     log-likelihood) in the fit space (log scale for the positive parameters, so an interval never
     crosses 0). Profile-likelihood intervals would re-fit five parameters at every trial value
-    (minutes); the coverage of these was measured over planted runs instead (tests, README).
+    (minutes); the coverage of these is measured over planted runs instead
+    (tests/benchmarks/bench_calibrate.py).
     """
     counts = lik.counts
     bounds = bounds or default_bounds(start, lik)
