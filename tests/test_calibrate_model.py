@@ -273,6 +273,12 @@ def test_calibrate_model_bad_input(tmp_path):
     # With --force the existing file is replaced by the calibrated copy; --json is machine-readable.
     r = flexflip("calibrate-model", mech, "--profile", PAPER_PROFILE, "--out", out, "--force", "--json", "--n-boot", "200")
     assert r.returncode == 0, r.stderr
+    # 96 trials do not pin six parameters: the intervals are null with the reason, and no numpy
+    # warning reaches the user.
+    assert "Warning" not in r.stderr, r.stderr
+    doc = json.loads(r.stdout)
+    unavailable = "not available" in doc["ci_method"]
+    assert unavailable == all(v == [None, None] for v in doc["ci95"].values())
     doc = json.loads(r.stdout)
     assert set(doc["params"]) == set(doc["ci95"]) == set(PLANTED) and doc["out"] == str(out)
     assert {"deviance", "pearson_x2", "p_deviance_bootstrap", "p_pearson_bootstrap", "n_boot"} <= set(doc["gof"])

@@ -343,10 +343,10 @@ def fit_calibration(lik: OutcomeLikelihood, start: dict[str, float], *, n_boot: 
     ci: dict[str, tuple[float, float]] = {}
     method = "wald (observed information, log scale for positive parameters)"
     try:
-        cov = np.linalg.inv(hess)
-        se = np.sqrt(np.diag(cov))
-        if not np.all(np.isfinite(se)) or np.any(np.diag(cov) <= 0):
+        var = np.diag(np.linalg.inv(hess))
+        if not np.all(np.isfinite(var)) or np.any(var <= 0):  # checked before the root: no warning
             raise np.linalg.LinAlgError("observed information not positive definite")
+        se = np.sqrt(var)
     except np.linalg.LinAlgError:
         se = np.full(len(names), np.nan)
         method += ": not available, the observed information is singular at the fit"
