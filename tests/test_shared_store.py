@@ -461,14 +461,16 @@ def test_sweep_store_refuses_an_existing_run_name(pg_server):
 def test_sweep_store_then_analysis_pull_and_push_round_trip(pg_server, tmp_path):
     url = pg_server.url
     name = f"cli-{uuid.uuid4().hex[:8]}"
-    grid = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:4", "--repeats", "2"]
+    # θ every 2°: each worker draws its own outcomes (its seed includes its id); with θ every 4°,
+    # 4 mock seeds in 30 left too few feasible cells for a fit, with every 2° none in 90.
+    grid = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:2", "--repeats", "2"]
     r = flexflip("sweep", "--store", url, "--run", name, "--profile", rig_profile(tmp_path, "rigA"), *grid, "--no-progress")
     assert r.returncode == 0, r.stderr
     shared = load_trials(SharedRun(url, name))
-    assert len(shared) == 96 and set(shared["rig_profile"]) == {"rigA"}
+    assert len(shared) == 168 and set(shared["rig_profile"]) == {"rigA"}
 
     st = flexflip("status", "--store", url, "--run", name)
-    assert st.returncode == 0 and "status: finished" in st.stdout and "96/96" in st.stdout and "rigA@" in st.stdout
+    assert st.returncode == 0 and "status: finished" in st.stdout and "168/168" in st.stdout and "rigA@" in st.stdout
     fit = flexflip("fit", "--store", url, "--run", name, "--json")
     assert fit.returncode == 0, fit.stderr
 
@@ -484,7 +486,7 @@ def test_sweep_store_then_analysis_pull_and_push_round_trip(pg_server, tmp_path)
 
     csv = tmp_path / "t.csv"
     assert flexflip("export", "--store", url, "--run", name, "--csv", csv).returncode == 0
-    assert len(csv.read_text().splitlines()) == 97
+    assert len(csv.read_text().splitlines()) == 169
 
     pushed = f"{name}-copy"
     assert flexflip("push", out, "--store", url, "--run", pushed).returncode == 0
