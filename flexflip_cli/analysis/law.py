@@ -25,6 +25,10 @@ class ConfigCounts:
     k: np.ndarray
 
     @property
+    def n_trials(self) -> int:
+        return int(self.n.sum())
+
+    @property
     def rate(self) -> np.ndarray:
         """Observed success rate per configuration (0–1)."""
         return self.k / self.n

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage, optimize, special, stats
 
+from flexflip_cli.analysis.law import ConfigCounts, count_configs
 from flexflip_cli.mechanics.config import MechanicsConfig
 
 # The parameters fitted, the profile table each lives in, and their units.
@@ -55,26 +56,8 @@ PATH_NODES = 240  # the simulator's path resolution
 EPS = 1e-9
 
 
-@dataclass(frozen=True)
-class Counts:
-    """Per-configuration trials and successes of a run (success / failure outcomes only)."""
-
-    x_mm: np.ndarray
-    z_mm: np.ndarray
-    theta_deg: np.ndarray
-    n: np.ndarray
-    k: np.ndarray
-
-    @classmethod
-    def from_trials(cls, df: Any) -> Counts:
-        """From a trial frame with x_mm, z_mm, theta_deg and success (counted trials only)."""
-        g = df.groupby(["x_mm", "z_mm", "theta_deg"], sort=True)["success"].agg(["size", "sum"]).reset_index()
-        return cls(g["x_mm"].to_numpy(float), g["z_mm"].to_numpy(float), g["theta_deg"].to_numpy(float),
-                   g["size"].to_numpy(float), g["sum"].to_numpy(float))
-
-    @property
-    def n_trials(self) -> int:
-        return int(self.n.sum())
+# Per-configuration trials and successes of a run: the analysis' own counts.
+Counts = ConfigCounts
 
 
 @dataclass
@@ -453,7 +436,7 @@ def run_counts(run_dir: Any, config_profile: Any) -> tuple[Counts, dict[str, Any
     df = counted_trials(load_trials(run_dir))
     if df.empty:
         raise InputError(f"{run_dir} has no success / failure trials to calibrate to")
-    return Counts.from_trials(df), manifest
+    return count_configs(df), manifest
 
 
 def calibrate(run_dir: Any, profile: Any, *, n_boot: int = 2000, seed: int = 0) -> Calibration:
