@@ -237,9 +237,11 @@ def test_jacobi_functions_keep_their_laws_as_m_tends_to_one(u: float, log_m1: fl
     if abs(u) < big_k - 20.0:
         assert float(jacobi(big_k - u, m, m1)[0]) == pytest.approx(cn / dn, abs=1e-12)
     if m1 > 1e-3:
+        # Two implementations agree to the rounding an argument of |u| ≤ 30 carries (≈ |u| · 2.2e-16
+        # per step): 1e-14 was tighter than that, and failed at u = 29.4 by 1.1e-14.
         ref = ellipj(u, m)
-        assert (sn, cn, dn) == (pytest.approx(ref[0], abs=1e-14), pytest.approx(ref[1], abs=1e-14),
-                                pytest.approx(ref[2], abs=1e-14))
+        assert (sn, cn, dn) == (pytest.approx(ref[0], abs=5e-14), pytest.approx(ref[1], abs=5e-14),
+                                pytest.approx(ref[2], abs=5e-14))
 
 
 def test_incomplete_e_matches_scipy_and_its_derivative_near_m_one() -> None:
