@@ -34,7 +34,9 @@ app = typer.Typer(
     rich_markup_mode=None,  # help texts as written: "[hand]" is a profile table, not markup
 )
 
-EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_STORAGE, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+from flexflip_cli.cli_common import EXIT_HARDWARE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, EXIT_STORAGE  # noqa: F401
+from flexflip_cli.cli_common import ask_to_continue as _ask_to_continue
+from flexflip_cli.cli_common import hms as _hms
 
 
 def _print_version(value: bool) -> None:
@@ -161,14 +163,6 @@ def _sentinel(text: str | None, options: dict[str, Any]):
     from flexflip_cli.sentinel import SentinelSpec
 
     return SentinelSpec.parse(text, **{k: v for k, v in options.items() if v is not None})
-
-
-def _hms(seconds: float) -> str:
-    seconds = max(0, int(round(seconds)))
-    d, rem = divmod(seconds, 86400)
-    h, rem = divmod(rem, 3600)
-    m, s = divmod(rem, 60)
-    return (f"{d}d " if d else "") + f"{h:d}:{m:02d}:{s:02d}"
 
 
 # --- plan ---------------------------------------------------------------------------------
@@ -398,14 +392,6 @@ def _report_result(store, result) -> None:
     if result.status != "finished":
         typer.echo(f"flexflip: {result.message or 'not finished'}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED)
-
-
-def _ask_to_continue(reason: str) -> bool:
-    """The `pause` policy: ask the operator at a terminal; without one, stop."""
-    if not sys.stdin.isatty():
-        return False
-    typer.echo(f"flexflip: paused: {reason}", err=True)
-    return typer.confirm("Rig is safe. Fix the cause, then continue?", default=False, err=True)
 
 
 @app.command()

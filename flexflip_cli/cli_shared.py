@@ -54,7 +54,7 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> 
     """Join `ref` with `prof` and work it; prints like `sweep`, exit 130 if stopped."""
     from flexflip_cli import sweeps
     from flexflip_cli.rig import build_rig
-    from flexflip_cli.cli import EXIT_INTERRUPTED, _ask_to_continue, _hms
+    from flexflip_cli.cli_common import EXIT_INTERRUPTED, hms as _hms, ask_to_continue as _ask_to_continue
     from flexflip_cli.shared_worker import open_worker, run_worker, worker_seed
 
     sweeps.check_preconditions(prof)  # before joining the run and before anything moves

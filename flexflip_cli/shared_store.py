@@ -124,6 +124,10 @@ class SharedRun:
         """The final trial rows, in run order, as the SQLite journal's DataFrame (plus worker, batch)."""
         return read_table(self, "trials")
 
+    def read_manifest(self) -> dict[str, Any]:
+        """The run's manifest, as `manifest.json` holds a local run's."""
+        return read_shared_manifest(self)
+
 
 def redact(url: str) -> str:
     """The URL without its password, for messages."""
@@ -975,7 +979,7 @@ def push_run(run_dir, ref: SharedRun) -> int:
 
     import pandas as pd
 
-    from flexflip_cli.analysis.load import connect_readonly
+    from flexflip_cli.analysis.journal import connect_readonly
     from flexflip_cli.store import JOURNAL, read_manifest, utc_now
 
     check_run_name(ref.name)

@@ -694,7 +694,7 @@ def _read_table(path: Path, query: str) -> pd.DataFrame:
     """One query of a run's journal, read-only, so a sweep writing it is never disturbed."""
     import pandas as pd
 
-    from flexflip_cli.analysis.load import connect_readonly
+    from flexflip_cli.analysis.journal import connect_readonly
 
     read_manifest(path)
     db = Path(path) / JOURNAL
@@ -724,7 +724,7 @@ def read_attempts(path: Path) -> pd.DataFrame:
 def read_batches(path: Path) -> list[dict[str, Any]]:
     """An adaptive run's design decisions in batch order (empty for a grid sweep, an older run, or
     anything that is not a run's journal)."""
-    from flexflip_cli.analysis.load import connect_readonly
+    from flexflip_cli.analysis.journal import connect_readonly
 
     if not (Path(path) / JOURNAL).is_file():
         return []

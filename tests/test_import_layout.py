@@ -1,6 +1,6 @@
-"""The package's import graph: no circle at module level anywhere, and none at all (imports
-inside functions counted too) between the runner, the profile, the rig and the backends, as the
-design card asks. Read from the source with `ast`, so a lazy import that closes a circle is
+"""The package's import graph: no circle anywhere, imports inside functions counted too (a lazy
+import that closes a circle still couples the modules both ways), and in particular none between
+the runner, the profile, the rig and the backends, as the design card asks. Read from the source with `ast`, so a lazy import that closes a circle is
 found before it ever bites; a fresh interpreter then imports every module first, alone."""
 
 from __future__ import annotations
@@ -100,6 +100,14 @@ def test_the_circle_finder_finds_a_planted_circle_and_no_false_one():
 
 def test_no_module_level_import_circle_in_the_package():
     assert circles(graph(module_level_only=True)) == []
+
+
+def test_no_import_circle_in_the_package_even_through_imports_inside_functions():
+    g = graph(module_level_only=False)
+    assert circles(g) == []
+    # the graph is the real one: the CLI reaches the command modules and the analysis its journal
+    assert "flexflip_cli.cli_shared" in g["flexflip_cli.cli"]
+    assert "flexflip_cli.analysis.journal" in g["flexflip_cli.analysis.load"]
 
 
 CORE = ("flexflip_cli.runner", "flexflip_cli.profile", "flexflip_cli.rig", "flexflip_cli.sweeps",

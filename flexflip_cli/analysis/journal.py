@@ -22,15 +22,13 @@ def connect_readonly(db_path: Path) -> sqlite3.Connection:
 
 
 def _is_shared(source: object) -> bool:
-    return hasattr(source, "read_trials") and hasattr(source, "url")
+    return hasattr(source, "read_trials") and hasattr(source, "read_manifest") and hasattr(source, "url")
 
 
 def read_manifest(run_dir: Path | object) -> dict[str, object]:
     """The run's manifest.json (or a shared run's manifest) as a dict; {} for a CSV or a run without one."""
     if _is_shared(run_dir):
-        from flexflip_cli.shared_store import read_shared_manifest
-
-        return read_shared_manifest(run_dir)
+        return run_dir.read_manifest()  # a shared_store.SharedRun reads its own from the store
     path = Path(run_dir) / "manifest.json"
     if not path.is_file():
         return {}

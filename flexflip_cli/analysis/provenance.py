@@ -34,7 +34,7 @@ def source_of_trials(path, df=None) -> str:
     """Source of a run directory (its manifest) or a CSV (its `outcome_source` column, if any)."""
     from pathlib import Path
 
-    from flexflip_cli.analysis.load import read_manifest
+    from flexflip_cli.analysis.journal import read_manifest
 
     if not isinstance(path, (str, Path)):  # a shared run: its manifest lives in the store
         return source_of_manifest(read_manifest(path))
