@@ -73,11 +73,11 @@ def fit(
             from flexflip_cli.analysis.figures import write_figures
 
             paths = write_figures(df, result.law, plot)
-            if run is not None and Path(run).is_dir():
+            if not isinstance(source, Path) or source.is_dir():  # a run directory or a shared run
                 from flexflip_cli.adaptive.figures import write_adaptive_figures
                 from flexflip_cli.store import read_batches
 
-                paths += write_adaptive_figures(df, read_batches(run), plot)
+                paths += write_adaptive_figures(df, read_batches(source), plot)
     except FlexflipError as exc:
         raise _fail(exc) from None
     typer.echo(json.dumps(result.to_json(), indent=2) if as_json else format_report(result))

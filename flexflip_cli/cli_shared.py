@@ -65,11 +65,15 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> 
     except BaseException:
         store.close()
         raise
-    from flexflip_cli.progress import progress_display
+    if store.manifest.get("adaptive"):
+        display = sweeps.design_progress_display(enabled=progress)
+    else:
+        from flexflip_cli.progress import progress_display
 
-    with progress_display(enabled=progress) as on_progress:
+        display = _no_decisions(progress_display(enabled=progress))
+    with display as (on_progress, on_decision):
         result = run_worker(store, prof, rig, on_progress=on_progress, on_pause=_ask_to_continue,
-                            real_time_factor=real_time_factor)
+                            real_time_factor=real_time_factor, planner=sweeps.planner_for(store, on_decision))
     c = result.counts
     judged = c.get("success", 0) + c.get("failure", 0)
     rate = f"{100 * c.get('success', 0) / judged:.1f} %" if judged else "n/a"
@@ -84,14 +88,27 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> 
         raise typer.Exit(EXIT_INTERRUPTED)
 
 
-def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: bool) -> None:
-    """`sweep --store URL --run NAME`: create the shared run (plan checked first), then work it."""
+@contextmanager
+def _no_decisions(display):
+    """A grid sweep's progress display, shaped as the adaptive one (it has no decisions to show)."""
+    with display as on_progress:
+        yield on_progress, None
+
+
+def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: bool, adaptive=None) -> None:
+    """`sweep --store URL --run NAME [--adaptive]`: create the shared run (plan, or every candidate
+    of an adaptive one, checked first), then work it."""
     from flexflip_cli import sweeps
     from flexflip_cli.shared_store import create_shared_run
 
-    trials, manifest = sweeps.plan_run(prof, spec, order, seed, label=label, command="sweep")
+    if adaptive is not None:
+        trials, manifest = [], sweeps.adaptive_manifest(prof, spec, adaptive, seed, label=label)
+        what = f"adaptive, at most {adaptive.max_trials} trials"
+    else:
+        trials, manifest = sweeps.plan_run(prof, spec, order, seed, label=label, command="sweep")
+        what = f"{len(trials)} trials"
     create_shared_run(ref, manifest, trials)
-    typer.echo(f"run        {ref} created ({len(trials)} trials); more rigs: flexflip worker --store URL --run {ref.name} --profile P",
+    typer.echo(f"run        {ref} created ({what}); more rigs: flexflip worker --store URL --run {ref.name} --profile P",
                err=True)
     work_shared(ref, prof, progress=progress)
 

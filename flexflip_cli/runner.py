@@ -349,7 +349,9 @@ class Sweep:
                     planned_out[0] = True
                     total[0] = len(plan)
                     return
-                yield from batch.trials
+                # The batch as the store hands it out: in plan order here; on a shared store, claimed
+                # one by one by every worker (whichever of them planned it), until none is left.
+                yield from store.remaining_trials(batch.trials, done)
         self._progress = (n_done, total[0])
         resuming = bool(done) or bool(fault_attempts) or store.state().get("status", "created") != "created"
 

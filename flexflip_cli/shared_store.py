@@ -128,6 +128,10 @@ class SharedRun:
         """The run's manifest, as `manifest.json` holds a local run's."""
         return read_shared_manifest(self)
 
+    def read_batches(self) -> list[dict[str, Any]]:
+        """An adaptive design's decisions in batch order (empty for a grid sweep)."""
+        return list(read_table(self, "batches")["decision"])
+
 
 def redact(url: str) -> str:
     """The URL without its password, for messages."""
@@ -594,22 +598,32 @@ class SharedRunStore:
 
     # --- batches of an adaptive design (the same calls as the SQLite store's) --------------
 
-    def append_batch(self, number: int, trials: list[PlannedTrial], decision: dict[str, Any]) -> None:
+    def append_batch(self, number: int, trials: list[PlannedTrial], decision: dict[str, Any]) -> bool:
         """Append one batch's trials to the plan with its design decision, in one transaction.
 
-        (run, batch) is a primary key: if two workers plan the same batch, one append wins and the
-        other gets StoreError, and simply goes on claiming what the winner planned."""
+        Every worker of an adaptive run whose queue runs dry plans the next batch (from the same
+        journal and seed, so the same batch). (run, batch) is a primary key: one append wins, the
+        others return False and go on claiming what the winner planned. A batch whose number is
+        new but whose trial indices are taken is refused (StoreError)."""
         psycopg = _psycopg()
         try:
             with self._db(), self.conn.transaction():
+                # Serialises the planners of one run: the loser waits here, then finds the batch.
+                self.conn.execute("SELECT 1 FROM flexflip_runs WHERE run = %s FOR UPDATE", (self.ref.name,))
+                taken = self.conn.execute("SELECT 1 FROM flexflip_batches WHERE run = %s AND batch = %s",
+                                          (self.ref.name, number)).fetchone()
+                if taken:
+                    return False
                 n_before = self.conn.execute("SELECT COUNT(*) FROM flexflip_plan WHERE run = %s", (self.ref.name,)).fetchone()[0]
                 self.conn.execute(
                     "INSERT INTO flexflip_batches (run, batch, n_trials_before, created_at, decision) VALUES (%s, %s, %s, %s, %s)",
-                    (self.ref.name, number, n_before, _utc_now(), json.dumps(decision, default=float)),
+                    (self.ref.name, number, n_before, _utc_now(),
+                     json.dumps({**decision, "planned_by": self.worker}, default=float)),
                 )
                 _insert_plan(self.conn, self.ref.name, trials, number)
         except psycopg.errors.UniqueViolation:
-            raise StoreError(f"run {self.ref.name!r}: batch {number} (or one of its trial indices) is already planned") from None
+            raise StoreError(f"run {self.ref.name!r}: a trial index of batch {number} is already planned") from None
+        return True
 
     def batches(self) -> list[dict[str, Any]]:
         """The adaptive design's decisions, in batch order (empty for a grid sweep)."""

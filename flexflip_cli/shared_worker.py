@@ -97,7 +97,10 @@ def open_worker(ref: SharedRun, prof: Profile, *, notify: Callable[[str], None] 
     notify = notify or (lambda msg: print(msg, file=sys.stderr))
     store = SharedRunStore(ref, RigIdentity.of(prof.data), 1.0, notify=notify)
     try:
-        plan = store.plan()
+        # An adaptive run's later batches may choose any candidate of its grid: check them all now.
+        from flexflip_cli.sweeps import adaptive_candidates
+
+        plan = store.plan() + adaptive_candidates(store.manifest)
         check = check_plan(prof, plan)
         if not check.ok:
             raise SafetyError(
@@ -125,8 +128,12 @@ def run_worker(
     on_pause: Callable[[str], bool] | None = None,
     notify: Callable[[str], None] | None = None,
     real_time_factor: float = 0.0,
+    planner: Any = None,
 ) -> SweepResult:
-    """Work the shared run until no trial is left (or a stop); the rig is safe and closed however it ends."""
+    """Work the shared run until no trial is left (or a stop); the rig is safe and closed however it ends.
+
+    With the planner of an adaptive run, the worker whose queue runs dry plans the next batch
+    (see `SharedRunStore.append_batch`), so the run goes on as long as any worker does."""
     control = control or StopControl()
     notify = notify or (lambda msg: print(msg, file=sys.stderr))
     store.notify = notify
@@ -137,7 +144,8 @@ def run_worker(
         with control.installed():
             while True:
                 try:
-                    result = Sweep(store, prof, guarded, control=control, on_progress=on_progress, on_pause=on_pause).run()
+                    result = Sweep(store, prof, guarded, control=control, on_progress=on_progress, on_pause=on_pause,
+                                   planner=planner).run()
                 except StoreUnavailable as exc:
                     problems = rig.make_safe()  # the runner did it too; once more costs nothing
                     notify(f"flexflip: {exc}; rig made safe" + (f" (but: {'; '.join(problems)})" if problems else ""))

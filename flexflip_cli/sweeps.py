@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 from flexflip_cli.errors import SafetyError
 from flexflip_cli.events import DEFAULT_NOTIFY_TIMEOUT_S, Event, EventLog, Notifier, fan_out
-from flexflip_cli.grid import GridSpec, plan_order
+from flexflip_cli.grid import GridSpec, PlannedTrial, plan_order
 from flexflip_cli.profile import Profile, load_profile, profile_from_manifest
 from flexflip_cli.rig import Rig, build_rig
 from flexflip_cli.runner import StopControl, Sweep, SweepProgress, SweepResult, check_plan, estimate_rig_time
@@ -103,13 +103,19 @@ def create_adaptive_run(
     out: Path, prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int, *, label: str = ""
 ) -> RunStore:
     """An adaptive run: every candidate configuration checked now, the plan grown batch by batch."""
+    return RunStore.create(out, adaptive_manifest(prof, spec, settings, seed, label=label), [], sync=journal_sync(prof))
+
+
+def adaptive_manifest(prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int, *, label: str = "") -> dict[str, Any]:
+    """The manifest of a new adaptive run (a run directory's or a shared run's), its settings and
+    every candidate configuration checked against the profile's limits first."""
     settings.checked(spec)
     candidates = plan_order(_one_repeat(spec), "serpentine", 0)
     check = check_plan(prof, candidates)
     if not check.ok:
         raise SafetyError(f"{len(check.violations)} limit violation(s), first: {check.violations[0]} (see `flexflip plan`)")
     per_trial = estimate_rig_time(prof, candidates) / max(1, len(candidates))
-    manifest = {
+    return {
         "command": "sweep",
         "label": label,
         "seed": seed,
@@ -122,13 +128,11 @@ def create_adaptive_run(
         "n_trials": settings.max_trials,
         "estimated_rig_time_s": round(per_trial * settings.max_trials, 1),
     }
-    return RunStore.create(out, manifest, [], sync=journal_sync(prof))
 
 
 def estimate_adaptive(prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int) -> dict[str, Any]:
     """Trials and rig time of an adaptive sweep, by simulating it on the profile's outcome model."""
     from flexflip_cli.adaptive.planner import simulate
-    from flexflip_cli.grid import PlannedTrial
     from flexflip_cli.rig import outcome_model
 
     sim = simulate(spec, settings.checked(spec), seed, outcome_model(prof))
@@ -149,6 +153,13 @@ def _one_repeat(spec: GridSpec) -> GridSpec:
     from dataclasses import replace
 
     return replace(spec, repeats=1)
+
+
+def adaptive_candidates(manifest: dict[str, Any]) -> list[PlannedTrial]:
+    """Every configuration an adaptive run may choose (one per grid point); [] for a grid sweep."""
+    if not manifest.get("adaptive"):
+        return []
+    return plan_order(_one_repeat(GridSpec.from_mapping(manifest["grid"])), "serpentine", 0)
 
 
 def planner_for(store: RunStore, on_decision: Callable[[dict[str, Any]], None] | None = None) -> AdaptivePlanner | None:

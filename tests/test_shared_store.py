@@ -241,10 +241,12 @@ def test_batches_appended_while_the_design_is_open_are_worked(pg_server, tmp_pat
     planner = SharedRunStore(ref, RigIdentity.of(prof.data), 30.0)
     try:
         assert len(planner.judged_trials()) == 8
-        planner.append_batch(2, [PlannedTrial(11, 200, 0, 50.0, 121.0, 2.0)], {"why": "test", "n": 1})
-        with pytest.raises(StoreError):
-            planner.append_batch(2, [PlannedTrial(12, 201, 0, 50.0, 122.0, 2.0)], {"why": "again"})
-        assert planner.batches() == [{"why": "test", "n": 1}]
+        assert planner.append_batch(2, [PlannedTrial(11, 200, 0, 50.0, 121.0, 2.0)], {"why": "test", "n": 1})
+        # Another worker planning batch 2 too: its append is dropped, the first one's kept.
+        assert not planner.append_batch(2, [PlannedTrial(12, 201, 0, 50.0, 122.0, 2.0)], {"why": "again"})
+        with pytest.raises(StoreError):  # a new batch reusing a planned trial index is refused
+            planner.append_batch(3, [PlannedTrial(11, 202, 0, 50.0, 123.0, 2.0)], {"why": "clash"})
+        assert planner.batches() == [{"why": "test", "n": 1, "planned_by": planner.worker}]
     finally:
         planner.close()
     set_design_open(ref, False)
@@ -260,7 +262,7 @@ def test_batches_appended_while_the_design_is_open_are_worked(pg_server, tmp_pat
     conn = sqlite3.connect(out / "trials.sqlite")
     import json
 
-    assert [json.loads(r[0]) for r in conn.execute("SELECT decision FROM batches")] == [{"why": "test", "n": 1}]
+    assert [json.loads(r[0])["why"] for r in conn.execute("SELECT decision FROM batches")] == ["test"]
     assert conn.execute("SELECT COUNT(*) FROM plan WHERE batch = 1").fetchone()[0] == 3
     conn.close()
 
@@ -292,6 +294,110 @@ def test_a_batch_outside_a_rigs_limits_is_left_in_the_queue_for_another_rig(pg_s
                notify=messages.append)
     assert_each_planned_trial_once(url, ref.name)
     assert query(url, "SELECT rig_profile FROM flexflip_trials WHERE run = %s AND trial_index = 4", ref.name) == [("lenient",)]
+
+
+# --- an adaptive design on a shared run: whichever worker's queue runs dry plans the next batch
+
+
+ADAPTIVE_GRID = GridSpec(AxisRange(50, 70, 10), AxisRange(120, 132, 4), AxisRange(0, 20, 2), 1)
+
+
+def new_adaptive_run(url: str, *, seed: int = 3, max_trials: int = 70, batch: int = 10) -> tuple[SharedRun, object]:
+    from flexflip_cli.adaptive.planner import AdaptiveSettings
+
+    settings = AdaptiveSettings(max_trials=max_trials, batch=batch)
+    ref = SharedRun(url, f"adaptive-{uuid.uuid4().hex[:10]}")
+    create_shared_run(ref, sweeps.adaptive_manifest(load_profile(), ADAPTIVE_GRID, settings, seed), [])
+    return ref, settings
+
+
+def test_two_workers_share_an_adaptive_design_each_batch_planned_once_as_the_journal_implies(pg_server, tmp_path):
+    """Two rigs work one adaptive run (real `flexflip worker` processes, paced so both take part):
+    every batch is planned once, by either of them, and is the batch the design gives for the
+    trials judged before it (replayed here from the store), so no worker's view can fork it."""
+    import numpy as np
+
+    from flexflip_cli.adaptive.planner import candidates_for, decide
+
+    url = pg_server.url
+    ref, settings = new_adaptive_run(url)
+    profiles = {name: rig_profile(tmp_path, name, peak=0.95) for name in ("rigA", "rigB")}
+    first = start_worker(url, ref.name, profiles["rigA"], factor=0.01)
+    worker_id(url, ref.name, first.pid)
+    # rigA waits (frozen) until rigB has joined, so both take part however slow rigB's start-up;
+    # a claim rigA held meanwhile expires and goes to rigB, as any stalled rig's would.
+    os.kill(first.pid, signal.SIGSTOP)
+    try:
+        second = start_worker(url, ref.name, profiles["rigB"], factor=0.01)
+        worker_id(url, ref.name, second.pid)
+    finally:
+        os.kill(first.pid, signal.SIGCONT)
+    for proc in (first, second):
+        out, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-2000:]
+        assert re.search(r"^batch +\d+: ", err, re.M), err  # each worker shows the decisions it makes
+    assert_each_planned_trial_once(url, ref.name)
+    rigs = dict(query(url, "SELECT rig_profile, COUNT(*) FROM flexflip_trials WHERE run = %s GROUP BY 1", ref.name))
+    assert set(rigs) == {"rigA", "rigB"}, rigs
+    workers = {w for (w,) in query(url, "SELECT worker FROM flexflip_workers WHERE run = %s", ref.name)}
+
+    store = SharedRunStore(ref, RigIdentity.of(load_profile().data), 30.0)
+    try:
+        decisions, plan = store.batches(), store.plan()
+        judged = np.asarray(store.judged_trials(), float)
+    finally:
+        store.close()
+    assert [d["batch"] for d in decisions] == list(range(len(decisions))), "a batch number missing or twice"
+    assert decisions[-1]["stop"] and not any(d["stop"] for d in decisions[:-1])
+    assert {d.pop("planned_by") for d in decisions} <= workers  # the journal says who planned each
+    assert len(plan) <= settings.max_trials
+    per_batch = [sum(1 for t in plan if t.batch == d["batch"]) for d in decisions]
+    assert per_batch == [d["n_chosen"] for d in decisions]
+    assert [d["n_trials_before"] for d in decisions] == [sum(per_batch[:k]) for k in range(len(decisions))]
+    # Replay: batch k from the trials of the batches before it (the mock rig has no faults here).
+    cand = candidates_for(ADAPTIVE_GRID)
+    batch_of = np.array([t.batch for t in sorted(plan, key=lambda t: t.trial_index)])
+    for k, recorded in enumerate(decisions):
+        before = judged[batch_of < k]
+        previous = decisions[k - 1]["law"] if k else None
+        again = decide(settings, cand, before, recorded["n_trials_before"], k, 3, previous)
+        assert [[float(v) for v in cand.configs[i]] for i in again.configs] == recorded["configs"], k
+        assert again.stop == recorded["stop"]
+
+
+def test_sweep_adaptive_on_a_store_then_status_fit_and_figures(pg_server, tmp_path):
+    url = pg_server.url
+    name = f"cli-adaptive-{uuid.uuid4().hex[:8]}"
+    grid = ["--x", "50:70:10", "--z", "120:132:4", "--theta", "0:20:2"]
+    r = flexflip("sweep", "--adaptive", "--store", url, "--run", name, "--profile", rig_profile(tmp_path, "rigA"),
+                 *grid, "--batch", "10", "--max-trials", "50", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "adaptive, at most 50 trials" in r.stderr and "batch   1:" in r.stderr
+    n = query(url, "SELECT COUNT(*) FROM flexflip_trials WHERE run = %s", name)[0][0]
+    assert 20 <= n <= 50
+    assert query(url, "SELECT COUNT(*) FROM flexflip_trials WHERE run = %s AND batch IS NULL", name)[0][0] == 0
+    st = flexflip("status", "--store", url, "--run", name)
+    assert st.returncode == 0 and "status: finished" in st.stdout
+    fit = flexflip("fit", "--store", url, "--run", name, "--plot", tmp_path / "fig", "--json")
+    assert fit.returncode == 0, fit.stderr
+    assert {p.stem for p in (tmp_path / "fig").glob("*.png")} >= {"adaptive_trials_by_batch", "adaptive_half_widths"}
+
+
+def test_bad_adaptive_store_input_exits_2_and_writes_nothing(pg_server, tmp_path):
+    url = pg_server.url
+    ref, _ = new_adaptive_run(url)
+    before = _tables(url)
+    for args in (["--order", "random"], ["--batch", "10", "--max-trials", "5"], ["--target-slope", "0"],
+                 ["--z", "126:126:1"]):
+        r = flexflip("sweep", "--adaptive", "--store", url, "--run", "never-made", *args, "--no-progress")
+        assert r.returncode == 2, (args, r.stderr)
+        _one_error_line(r)
+    # A rig whose limits refuse some candidate of the design's grid cannot join it: later
+    # batches may choose any of them (z = 120 mm is below a TCP height of 124 mm).
+    strict = rig_profile(tmp_path, "strict", min_tcp_height_mm=124.0)
+    r = flexflip("worker", "--store", url, "--run", ref.name, "--profile", strict, "--no-progress")
+    assert r.returncode == 2 and "limit violation" in _one_error_line(r)
+    assert _tables(url) == before
 
 
 # --- the server goes away mid-sweep -----------------------------------------------------
