@@ -39,12 +39,13 @@ def prepare_profile(path: Path | None, dry_run: bool, outcome_model: str | None 
 
 
 def journal_sync(prof: Profile) -> str:
-    """FULL (fsync every commit) on a real rig; NORMAL on mocks, where a commit still survives
-    a killed process (WAL) and only a power cut could lose the last rows."""
+    """FULL (fsync every commit) on a real rig; NORMAL on mocks and dry runs, where a commit still
+    survives a killed process (WAL) and only a power cut could lose the last rows — simulated
+    trials a rerun with the same seed gives again, not robot hours."""
     choice = prof.section("runner")["journal_sync"]
     if choice != "auto":
         return choice
-    return "normal" if prof.is_mock else "full"
+    return "normal" if prof.is_mock or prof.dry_run else "full"
 
 
 def create_run(
