@@ -19,6 +19,7 @@ on one side), `curvature` (a centre line curved in z) and `peak_z` (a peak that 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -52,6 +53,10 @@ _LOG_W_BOUNDS = (math.log(0.05), math.log(60.0))
 _EXT_BOUNDS = {"skew": (-3.0, 3.0), "curvature": (-0.5, 0.5), "peak_z": (-3.0, 3.0)}
 _Z_UNIT_MM = 10.0  # peak_z is per 10 mm of z, so its scale matches the other parameters
 _BLOCK_ELEMENTS = 1 << 18  # probabilities of many draws, this many cells at a time (cache-sized)
+
+
+def _exp_minus(v: np.ndarray) -> np.ndarray:
+    return np.exp(-v)
 
 
 @dataclass(frozen=True)
@@ -206,26 +211,31 @@ class _Design:
     def _terms(self, beta: np.ndarray):
         d = self.d
         a, c, floor, beta_shape = beta[0], beta[1], beta[2], math.exp(beta[3])
-        skew, curv, peak_z = (self._ext(beta, e) for e in EXTENSIONS)
-        if "peak_z" in self.active:
+        active = self.active
+        if "peak_z" in active:
+            peak_z = self._ext(beta, "peak_z")
             q = special.expit(self.B @ beta[4:4 + d] + peak_z * self.zc / _Z_UNIT_MM)
         else:
             q = self._per_x(beta[4:4 + d], special.expit)
-        if "curvature" in self.active:
+        if "curvature" in active:
+            curv = self._ext(beta, "curvature")
             r = self.theta - (a * self.zc + c + curv * self.zc * self.zc)
         else:
             r = self.theta - (a * self.zc + c)
-        if "skew" in self.active:
+        if "skew" in active:
+            skew = self._ext(beta, "skew")
             side = np.where(r >= 0.0, 0.5, -0.5)
             inv_w = np.exp(-(self.B @ beta[4 + d:4 + 2 * d] + skew * side))
         else:
             side = None
-            inv_w = self._per_x(beta[4 + d:4 + 2 * d], lambda v: np.exp(-v))
-        s = np.abs(r) * inv_w
+            inv_w = self._per_x(beta[4 + d:4 + 2 * d], _exp_minus)
+        s = np.abs(r)
+        s *= inv_w
         s_pow = s ** beta_shape
         e = np.exp(-0.5 * s_pow)
         band = q * e
-        p = floor + (1.0 - floor) * band
+        p = (1.0 - floor) * band
+        p += floor
         return p, band, q, e, s, s_pow, r, side, floor, beta_shape
 
     def probability(self, beta: np.ndarray) -> np.ndarray:
@@ -257,15 +267,26 @@ class _Design:
             q = special.expit(betas[:, 4:4 + d] @ self.B.T + peak_z * self.zc / _Z_UNIT_MM)
         else:
             q = rows_per_x(betas[:, 4:4 + d], special.expit)
-        r = self.theta - (a * self.zc + c + curv * self.zc * self.zc)
+        if "curvature" in self.active:
+            r = self.theta - (a * self.zc + c + curv * self.zc * self.zc)
+        else:
+            r = self.theta - (a * self.zc + c)
         if "skew" in self.active:
             inv_w = np.exp(-(betas[:, 4 + d:4 + 2 * d] @ self.B.T
                              + skew * np.where(r >= 0.0, 0.5, -0.5)))
         else:
-            inv_w = rows_per_x(betas[:, 4 + d:4 + 2 * d], lambda v: np.exp(-v))
-        s = np.abs(r) * inv_w
-        band = q * np.exp(-0.5 * s ** shape)
-        return floor + (1.0 - floor) * band
+            inv_w = rows_per_x(betas[:, 4 + d:4 + 2 * d], _exp_minus)
+        # band = q·exp(−½ s^β) with s = |r|/w, then P = γ + (1 − γ)·band, in place: a block
+        # holds a quarter of a million cells, and each pass over them is what this costs.
+        band = np.abs(r, out=r)
+        band *= inv_w
+        band **= shape
+        band *= -0.5
+        np.exp(band, out=band)
+        band *= q
+        band *= 1.0 - floor
+        band += floor
+        return band
 
     def _partials(self, beta: np.ndarray):
         """P and its partial derivatives per configuration, by parameter group."""
@@ -296,28 +317,51 @@ class _Design:
         p = np.clip(self.probability(beta), _P_EPS, 1.0 - _P_EPS)
         return -float(np.sum(self.k * np.log(p) + (self.n - self.k) * np.log1p(-p)))
 
+    @functools.cached_property
+    def _n_fail(self) -> np.ndarray:
+        return self.n - self.k
+
     def nll_and_grad(self, beta: np.ndarray) -> tuple[float, np.ndarray]:
-        # The optimiser's hot path: the gradient is assembled from g = ∂nll/∂P and the partials
-        # of _partials without forming the Jacobian (a sum per x with a per-x basis).
+        # The optimiser's hot path (about a thousand calls a fit): the gradient is assembled
+        # from g = ∂nll/∂P and the partials of _partials without forming the Jacobian (a sum
+        # per x with a per-x basis), with as few array passes as the formulas allow.
         p, band, q, e, s, s_pow, r, side, floor, bs = self._terms(beta)
-        p = np.clip(p, _P_EPS, 1.0 - _P_EPS)
-        n_fail = self.n - self.k
-        nll = -float(np.dot(self.k, np.log(p)) + np.dot(n_fail, np.log1p(-p)))
-        g = n_fail / (1.0 - p) - self.k / p
+        np.minimum(np.maximum(p, _P_EPS, out=p), 1.0 - _P_EPS, out=p)  # np.clip, cheaper
+        k, n_fail = self.k, self._n_fail
+        one_minus_p = 1.0 - p
+        nll = -float(np.dot(k, np.log(p)) + np.dot(n_fail, np.log1p(-p)))
+        g = n_fail / one_minus_p
+        g -= k / p
         scale = 1.0 - floor
-        g_half_pow = g * ((0.5 * bs * scale) * s_pow * band)   # g·∂P/∂log w
+        g_half_pow = (0.5 * bs * scale) * s_pow
+        g_half_pow *= band
+        g_half_pow *= g                                        # g·∂P/∂log w
         with np.errstate(divide="ignore", invalid="ignore"):
-            g_dr = np.where(r != 0, -g_half_pow / r, 0.0)      # g·∂P/∂r
+            g_dr = np.negative(g_half_pow)
+            g_dr /= r                                          # g·∂P/∂r
             log_s = np.log(s)
-        log_s[s <= 0] = 0.0
-        g_deta = g * (scale * band * (1.0 - q))                # g·∂P/∂η
-        head = [-np.dot(g_dr, self.zc), -g_dr.sum(), g.sum() - np.dot(g, band),
-                -np.dot(g_half_pow, log_s)]
-        ext = {"skew": lambda: np.dot(g_half_pow, side),
-               "curvature": lambda: -np.dot(g_dr, self.zc * self.zc),
-               "peak_z": lambda: np.dot(g_deta, self.zc) / _Z_UNIT_MM}
-        grad = np.concatenate([head, self._sum_per_basis(g_deta), self._sum_per_basis(g_half_pow),
-                               [ext[name]() for name in self.active]])
+        if not s.all():  # s = |r|/w is 0 on the centre line, where ∂P/∂r = 0
+            g_dr[r == 0] = 0.0
+            log_s[s <= 0] = 0.0
+        g_deta = scale * band
+        g_deta *= 1.0 - q
+        g_deta *= g                                            # g·∂P/∂η
+        d = self.d
+        grad = np.empty(self.n_params)
+        grad[0] = -np.dot(g_dr, self.zc)
+        grad[1] = -g_dr.sum()
+        grad[2] = g.sum() - np.dot(g, band)
+        grad[3] = -np.dot(g_half_pow, log_s)
+        grad[4:4 + d] = self._sum_per_basis(g_deta)
+        grad[4 + d:4 + 2 * d] = self._sum_per_basis(g_half_pow)
+        for name in self.active:
+            if name == "skew":
+                value = np.dot(g_half_pow, side)
+            elif name == "curvature":
+                value = -np.dot(g_dr, self.zc * self.zc)
+            else:
+                value = np.dot(g_deta, self.zc) / _Z_UNIT_MM
+            grad[self.ext_index(name)] = value
         return nll, grad
 
     def _sum_per_basis(self, values: np.ndarray) -> np.ndarray:
