@@ -101,15 +101,24 @@ def _num(value: float) -> float | None:
     return float(value) if math.isfinite(value) else None
 
 
-def _pearson(k: np.ndarray, n: np.ndarray, p: np.ndarray, bin_of: np.ndarray,
+def _pearson(obs: np.ndarray, n: np.ndarray, p: np.ndarray, bin_of: np.ndarray,
              n_bins: int) -> np.ndarray:
-    """Pearson X² per leading row of k (…, n_cfg) over bins of predicted rate."""
-    k2 = np.atleast_2d(k)
-    obs = np.stack([np.bincount(bin_of, weights=row, minlength=n_bins) for row in k2])
+    """Pearson X² per row of `obs` (…, n_bins), the observed successes per bin of predicted
+    rate, against the cells (n, p) that `bin_of` assigns to those bins."""
+    obs = np.atleast_2d(obs)
     exp = np.bincount(bin_of, weights=n * p, minlength=n_bins)
     var = np.bincount(bin_of, weights=n * p * (1.0 - p), minlength=n_bins)
     use = var > 1e-9
     return (((obs[:, use] - exp[use]) ** 2) / var[use]).sum(axis=1)
+
+
+def _successes_per_group(k: np.ndarray, group: np.ndarray, n_groups: int) -> np.ndarray:
+    """Sum of each row of k (rows, n_cfg) per group of configurations: (rows, n_groups), in one
+    bincount over every row. k holds whole numbers, so the sums are exact in any order."""
+    k = np.atleast_2d(k)
+    rows = np.arange(k.shape[0])[:, None] * n_groups
+    return np.bincount((rows + group).ravel(), weights=k.ravel(),
+                       minlength=k.shape[0] * n_groups).reshape(k.shape[0], n_groups)
 
 
 def _tail(observed: float, simulated: np.ndarray) -> float:
@@ -138,13 +147,18 @@ def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCh
     rng = np.random.default_rng(seed)
     sims = rng.binomial(configs.n[None, :], p[None, :], size=(N_SIM, p.size)).astype(float)
     x_index = np.searchsorted(configs.grid_x_mm, configs.x_mm)
+    # Successes per (x, bin), observed and in each simulated set, all counted at once.
+    group, n_groups = x_index * n_bins + bin_of, configs.grid_x_mm.size * n_bins
+    obs_bins = _successes_per_group(configs.k.astype(float), group, n_groups)
+    sim_bins = _successes_per_group(sims, group, n_groups)
     per_x = []
     total_obs = np.zeros(1)
     total_sim = np.zeros(N_SIM)
     for j, x in enumerate(configs.grid_x_mm):
         sel = x_index == j
-        obs = _pearson(configs.k[sel].astype(float), configs.n[sel], p[sel], bin_of[sel], n_bins)
-        sim = _pearson(sims[:, sel], configs.n[sel], p[sel], bin_of[sel], n_bins)
+        at_x = slice(j * n_bins, (j + 1) * n_bins)
+        obs = _pearson(obs_bins[:, at_x], configs.n[sel], p[sel], bin_of[sel], n_bins)
+        sim = _pearson(sim_bins[:, at_x], configs.n[sel], p[sel], bin_of[sel], n_bins)
         total_obs = total_obs + obs
         total_sim = total_sim + sim
         p_value = _tail(obs[0], sim)

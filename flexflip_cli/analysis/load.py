@@ -45,6 +45,11 @@ def _success_column(raw: pd.Series, path: Path) -> pd.Series:
     """Map 0/1, true/false (any case) and blanks to 1.0 / 0.0 / NaN."""
     if pd.api.types.is_bool_dtype(raw):
         return raw.astype(float)
+    if isinstance(raw.dtype, np.dtype) and raw.dtype.kind in "iu":
+        # NumPy integers (no missing values): 0/1 is two reductions, not three passes.
+        ints = raw.to_numpy()
+        if ints.size == 0 or (ints.min() >= 0 and ints.max() <= 1):
+            return pd.Series(ints.astype(float), index=raw.index, name=raw.name, copy=False)
     if pd.api.types.is_numeric_dtype(raw):
         array = raw.to_numpy(float, na_value=np.nan)
         bad = ~((array == 0.0) | (array == 1.0) | np.isnan(array))
@@ -90,7 +95,10 @@ def load_trials(path: Path | str | object) -> pd.DataFrame:
     if "outcome" not in df.columns:
         # A bare CSV of (x, z, θ, success): every row with a success value is a counted trial.
         # Categorical: three strings and a code per row, not a million strings.
-        codes = np.where(df["success"] == 1.0, 0, np.where(df["success"] == 0.0, 1, 2)).astype(np.int8)
+        success = df["success"].to_numpy()
+        codes = np.full(success.size, 2, dtype=np.int8)            # excluded, unless
+        codes -= (success == 0.0).view(np.int8)                    # failure: 1
+        codes -= (success == 1.0).view(np.int8) * np.int8(2)       # success: 0
         df["outcome"] = pd.Categorical.from_codes(codes, categories=["success", "failure", "excluded"])
     return df
 
@@ -132,12 +140,21 @@ def counted_trials(df: pd.DataFrame, *, include_sentinel: bool = False) -> pd.Da
 def counted_mask(df: pd.DataFrame, *, include_sentinel: bool = False) -> np.ndarray:
     """Boolean row mask of `counted_trials` (no copy of the frame)."""
     success = df["success"].to_numpy(float, na_value=np.nan)
-    keep = df["outcome"].isin(COUNTED_OUTCOMES).to_numpy(bool) & ((success == 0.0) | (success == 1.0))
+    keep = _counted_outcome(df["outcome"]) & ((success == 0.0) | (success == 1.0))
     for column in ("x_mm", "z_mm", "theta_deg"):
         keep &= ~np.isnan(df[column].to_numpy(float, na_value=np.nan))
     if not include_sentinel and "sentinel" in df.columns:
         keep &= ~_flag(df["sentinel"])
     return keep
+
+
+def _counted_outcome(outcome: pd.Series) -> np.ndarray:
+    """Boolean: the outcome is success or failure. A categorical column (a bare CSV's, see
+    load_trials) is decided per category and gathered by code, not compared row by row."""
+    if isinstance(outcome.dtype, pd.CategoricalDtype):
+        counted = np.append(outcome.cat.categories.isin(COUNTED_OUTCOMES), False)  # code −1: missing
+        return counted[outcome.cat.codes.to_numpy()]
+    return outcome.isin(COUNTED_OUTCOMES).to_numpy(bool)
 
 
 def _flag(raw: pd.Series) -> np.ndarray:

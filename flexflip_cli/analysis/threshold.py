@@ -117,8 +117,11 @@ def draw_feasible(rng: np.random.Generator, n: np.ndarray, p: np.ndarray,
     low, high = p < p_low, p > p_high
     u = rng.random(p.shape)
     feasible = high & (u < 1.0 - _CERTAIN)
-    doubt = (low & (u < _CERTAIN)) | (high & ~feasible)
-    if doubt.any():  # U alone does not decide: compare it with π itself
+    # U alone does not decide where U < 1e-12 below p_low or U ≥ 1 − 1e-12 above p_high: a few
+    # in a million draws, so those U are looked for first and the sides only where there are.
+    rare = (u < _CERTAIN) | (u >= 1.0 - _CERTAIN)
+    doubt = ((low & (u < _CERTAIN)) | (high & ~feasible)) if rare.any() else rare
+    if doubt.any():  # compare U with π itself
         mm, bb = np.broadcast_to(m, p.shape)[doubt], np.broadcast_to(b, p.shape)[doubt]
         feasible[doubt] = u[doubt] < special.betainc(mm, bb, p[doubt])
     edge = ~(low | high)
