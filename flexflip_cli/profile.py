@@ -21,7 +21,7 @@ from flexflip_cli.backends.hw_config import (
 )  # fmt: skip
 from flexflip_cli.backends.surrogate import SurrogateOutcome
 from flexflip_cli.errors import ProfileError, SafetyError
-from flexflip_cli.geometry import Pose, hand_in_strip
+from flexflip_cli.geometry import Pose, hand_targets
 
 DEVICE_CHOICES = {
     "arm": ("mock", "ur_rtde"),
@@ -303,9 +303,8 @@ class Profile:
 
     def target_poses(self, base_strip: Pose, x_mm: float, z_mm: float, theta_deg: float) -> tuple[Pose, Pose]:
         """(pre-approach, target) TCP poses in the base frame for one configuration."""
-        target = base_strip @ hand_in_strip(x_mm, z_mm, theta_deg)
-        up = base_strip.axis(2) * self.data["arm"]["pre_approach_mm"]  # along the strip's Z
-        return target.offset(*up.tolist()), target
+        # The pre-approach pose is the target lifted along the strip's Z.
+        return hand_targets(base_strip, x_mm, z_mm, theta_deg, self.data["arm"]["pre_approach_mm"])
 
     def pose_violations(self, pose: Pose, what: str = "pose") -> list[str]:
         """Every way `pose` breaks the workspace box or the minimum TCP height; [] if none."""

@@ -7,11 +7,13 @@ then the attempt is recorded, then the error goes on. Nothing here imports a har
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Protocol
 
 from flexflip_cli.backends.base import Arm, Judgement, StripFix, TrialContext
+from flexflip_cli.backends.hw_config import pose_limit_problems
 from flexflip_cli.errors import HardwareError, Interrupted, LocalizationError, SafetyError, SafetyStop
 from flexflip_cli.events import Event
 from flexflip_cli.geometry import Pose
@@ -187,6 +189,11 @@ class Sweep:
         self._relocalize_every = self.runner_cfg["relocalize_every"]
         self._readback_tolerance_mpa = profile.section("regulators")["readback_tolerance_mpa"]
         self._max_offset_mm = profile.section("strip")["max_offset_mm"]
+        safety = profile.section("safety")
+        self._pose_limits = (safety["workspace_min_mm"], safety["workspace_max_mm"], safety["table_z_mm"],
+                             safety["min_tcp_height_mm"])  # fmt: skip
+        ceiling = self.pressures.ceiling_mpa
+        self._ceiling_mpa = ceiling if math.isfinite(ceiling) else -1.0  # not finite: every set goes to the check
         self._strip: StripFix | None = None
         self._since_localized = 0
 
@@ -204,10 +211,13 @@ class Sweep:
         return fix
 
     def _check_targets(self, pre: Pose, target: Pose) -> None:
+        arm, limits = self.rig.arm, self._pose_limits
+        safe = {"approach": arm.is_pose_safe(pre), "target": arm.is_pose_safe(target)}
+        if safe["approach"] and safe["target"] and not (
+                pose_limit_problems(target.t_mm, *limits) or pose_limit_problems(pre.t_mm, *limits)):
+            return  # the common case, without building messages
         problems = self.profile.pose_violations(target, "target") + self.profile.pose_violations(pre, "approach")
-        for pose, what in ((pre, "approach"), (target, "target")):
-            if not self.rig.arm.is_pose_safe(pose):
-                problems.append(f"{what}: outside the robot's safety limits")
+        problems += [f"{what}: outside the robot's safety limits" for what, ok in safe.items() if not ok]
         if problems:
             # The plan passed with the nominal strip: the strip must have moved. Never move.
             raise LocalizationError("; ".join(problems))
@@ -221,7 +231,8 @@ class Sweep:
     def _set(self, channel: int, p_mpa: float) -> None:
         if self.control.abort_requested:
             self._may_command(f"pressure on channel {channel}")
-        self.pressures.check(p_mpa, _CHANNEL_NAMES.get(channel) or f"channel {channel}")
+        if not 0.0 <= p_mpa <= self._ceiling_mpa:  # NaN fails it too; the check says why
+            self.pressures.check(p_mpa, _CHANNEL_NAMES.get(channel) or f"channel {channel}")
         self.rig.regulators.set_pressure(channel, p_mpa)
 
     def _readback(self, channel: int, expected_mpa: float) -> float | None:

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from flexflip_cli import __version__
 from flexflip_cli.errors import FlexflipError, StorageError, StoreError
@@ -161,14 +161,15 @@ class RigIdentity:
         return (self.profile, self.profile_hash, self.host)
 
 
-# Evidence may hold numpy numbers; one encoder for every row (json.dumps with `default` builds
-# a new one per call).
+# Evidence may hold numpy numbers; one encoder of each kind for every row (json.dumps builds a
+# new one per call).
 _EVIDENCE_JSON = json.JSONEncoder(default=float)
+_PHASES_JSON = json.JSONEncoder()
 
 
-@dataclass(frozen=True)
-class TrialRow:
-    """The final record of one trial."""
+class TrialRow(NamedTuple):
+    """The final record of one trial (a named tuple: a sweep makes one per trial, at a fifth of
+    the cost of a frozen dataclass)."""
 
     trial: PlannedTrial
     outcome: str
@@ -186,14 +187,16 @@ class TrialRow:
 
     def values(self) -> tuple:
         t = self.trial
-        success = 1 if self.outcome == "success" else 0 if self.outcome == "failure" else None
+        outcome = self.outcome
+        success = 1 if outcome == "success" else 0 if outcome == "failure" else None
         tcp = self.tcp_mm or (None, None, None)
+        phase_s, evidence = self.phase_s, self.evidence
         return (
-            t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, self.outcome,
+            t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, outcome,
             self.failure_mode, success, self.reason, self.started_at, self.duration_s, self.wall_s,
             self.attempt, *tcp, self.p1_readback_mpa, self.p2_readback_mpa,
-            json.dumps(self.phase_s) if self.phase_s is not None else None,
-            _EVIDENCE_JSON.encode(self.evidence) if self.evidence is not None else None,
+            _PHASES_JSON.encode(phase_s) if phase_s is not None else None,
+            _EVIDENCE_JSON.encode(evidence) if evidence is not None else None,
             t.batch,
         )  # fmt: skip
 
@@ -564,7 +567,7 @@ class _Transaction:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             try:
-                self.conn.commit()
+                self.conn.execute("COMMIT")  # a cached statement (commit() prepares one each time)
                 return
             except sqlite3.Error as commit_exc:
                 exc = commit_exc

@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from flexflip_cli.geometry import Pose, hand_in_strip, rotvec_matrix
+from flexflip_cli.geometry import Pose, hand_in_strip, hand_targets, rotvec_matrix
 
 finite = st.floats(-1e3, 1e3)
 # Rotation vectors of every size: below the small-angle switch, ordinary, and near a half turn.
@@ -63,3 +63,27 @@ def test_composition_and_inverse(t1, angle, direction, t2):
     moved = ab.offset(1.0, -2.0, 3.0)
     assert np.allclose(np.subtract(moved.t_mm, ab.t_mm), (1.0, -2.0, 3.0), atol=1e-9)
     assert np.array_equal(moved.matrix()[:3, :3], ab.matrix()[:3, :3])
+
+
+@given(st.tuples(finite, finite, finite), angles, directions, st.floats(0, 150), st.floats(0, 200),
+       st.floats(-45, 45), st.floats(0, 100))
+def test_the_hand_targets_in_floats_are_the_matrix_product(t_mm, angle, direction, x_mm, z_mm, theta_deg, lift_mm):
+    strip = Pose(t_mm, rotvec(angle, direction))
+    pre, target = hand_targets(strip, x_mm, z_mm, theta_deg, lift_mm)
+    product = strip.matrix() @ hand_in_strip(x_mm, z_mm, theta_deg).matrix()
+    assert np.allclose(target.matrix(), product, atol=1e-9)
+    # The pre-approach pose: the same orientation, lifted along the strip's Z.
+    assert np.array_equal(pre.matrix()[:3, :3], target.matrix()[:3, :3])
+    assert np.allclose(np.subtract(pre.t_mm, target.t_mm), lift_mm * strip.axis(2), atol=1e-9)
+    assert np.allclose(Pose.from_ur(target.to_ur()).matrix(), product, atol=1e-9)
+
+
+@given(st.tuples(finite, finite, finite), angles, directions, st.tuples(finite, finite, finite))
+def test_a_pose_built_lazily_equals_one_built_from_its_matrix(t_mm, angle, direction, d_mm):
+    pose = Pose(t_mm, rotvec(angle, direction))
+    moved = pose.offset(*d_mm)  # before any matrix exists
+    assert moved == Pose.from_matrix(moved.matrix()) and hash(moved) == hash(Pose.from_matrix(moved.matrix()))
+    assert np.array_equal(moved.matrix()[:3, :3], pose.matrix()[:3, :3])
+    assert moved.rotvec == pose.rotvec
+    with pytest.raises(ValueError):
+        Pose((1.0, 2.0), (0.0, 0.0, 0.0))

@@ -294,6 +294,30 @@ def test_the_mock_judges_per_trial_stream_is_numpys_default_rng_of_seed_and_tria
     assert ours.random(3).tolist() == numpys.random(3).tolist()
 
 
+@given(st.one_of(st.integers(0, 2**32 - 1), st.integers(2**32, 2**70)),
+       st.lists(st.one_of(st.integers(0, 5000), st.integers(2**32 - 3000, 2**32 + 5), st.integers(0, 2**40)),
+                min_size=1, max_size=12))
+def test_the_mock_judges_reused_generator_gives_each_trial_numpys_stream(seed, trial_indices):
+    # Any order of trial indices (a resumed run, retried faults, block edges, indices past the
+    # 32-bit words the block hash handles): each draw is numpy's own for (seed, trial index).
+    from flexflip_cli.backends.mock import TrialStreams
+
+    streams = TrialStreams(seed)
+    for trial_index in trial_indices:
+        ours, numpys = streams.rng(trial_index), np.random.default_rng([seed, trial_index])
+        assert ours.normal(0.0, 0.3, 2).tolist() == numpys.normal(0.0, 0.3, 2).tolist()
+        assert [ours.random(), ours.random()] == [numpys.random(), numpys.random()]
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 8))
+def test_the_block_hash_of_the_trial_seeds_is_numpys_seed_sequence(seed, first):
+    from flexflip_cli.backends.mock import pcg64_states
+
+    for k, (state, inc) in enumerate(pcg64_states(seed, first, 8)):
+        expected = np.random.PCG64(np.random.SeedSequence([seed, first + k])).state["state"]
+        assert (state, inc) == (expected["state"], expected["inc"])
+
+
 def test_critical_sections_hold_an_immediate_stop_until_the_outermost_ends_cleanly():
     control = StopControl(notify=lambda msg: None)
     reached = []

@@ -268,10 +268,11 @@ class MockJudge:
         self.clock = clock
         self.seed = seed
         self.judge_s = judge_s
+        self._streams = TrialStreams(seed)
 
     def judge(self, ctx: TrialContext) -> Judgement:
         self.clock.sleep(self.judge_s)
-        rng = trial_rng(self.seed, ctx.trial_index)
+        rng = self._streams.rng(ctx.trial_index)
         # A model with wear (the surrogate's drift knobs) is asked as it is at this trial.
         model = self.model.at_trial(ctx.trial_index) if hasattr(self.model, "at_trial") else self.model
         return model.decide(ctx.x_mm, ctx.z_mm, ctx.theta_deg, rng)
@@ -292,3 +293,84 @@ def trial_rng(seed: int, trial_index: int) -> np.random.Generator:
     else:
         entropy = [seed, trial_index]
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy)))
+
+
+# numpy's SeedSequence (O'Neill's seed_seq_fe hash, pool of four 32-bit words) and PCG64's seeding
+# step, for `TrialStreams`; test_store_runner checks every stream against numpy's own.
+_M32 = 0xFFFFFFFF
+_M128 = (1 << 128) - 1
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+_MIX_MULT_L, _MIX_MULT_R = 0xCA01F9DD, 0x4973F715
+_PCG64_MULT = (2549297995355413924 << 64) + 4865540595714422341
+
+
+def pcg64_states(seed: int, first: int, n: int) -> list[tuple[int, int]]:
+    """PCG64's (state, inc) as seeded by `SeedSequence([seed, i])`, for i in first .. first + n − 1.
+
+    The hash is computed over all n trials at once in uint32 arithmetic (wrapping is the hash's
+    own modulo 2**32); seed and every i must be below 2**32 (one entropy word each).
+    """
+    u32 = np.uint32
+    words = [np.full(n, seed, u32), np.arange(first, first + n, dtype=np.uint64).astype(u32),
+             np.zeros(n, u32), np.zeros(n, u32)]  # fmt: skip
+    hash_const = _INIT_A
+
+    def hashmix(value: np.ndarray) -> np.ndarray:
+        nonlocal hash_const
+        value = value ^ u32(hash_const)
+        hash_const = (hash_const * _MULT_A) & _M32
+        value = value * u32(hash_const)
+        return value ^ (value >> u32(16))
+
+    pool = [hashmix(w) for w in words]
+    for src in range(4):
+        for dst in range(4):
+            if src != dst:
+                mixed = u32(_MIX_MULT_L) * pool[dst] - u32(_MIX_MULT_R) * hashmix(pool[src])
+                pool[dst] = mixed ^ (mixed >> u32(16))
+    # generate_state(4, uint64): eight words from the pool in turn, paired little-endian.
+    hash_const = _INIT_B
+    out = []
+    for k in range(8):
+        value = pool[k % 4] ^ u32(hash_const)
+        hash_const = (hash_const * _MULT_B) & _M32
+        value = value * u32(hash_const)
+        out.append((value ^ (value >> u32(16))).astype(np.uint64))
+    seed_hi, seed_lo, inc_hi, inc_lo = (out[2 * k] | (out[2 * k + 1] << np.uint64(32)) for k in range(4))
+    states = []
+    for s_hi, s_lo, i_hi, i_lo in zip(seed_hi.tolist(), seed_lo.tolist(), inc_hi.tolist(), inc_lo.tolist()):
+        # pcg_setseq_128_srandom_r: state 0, one step, add the seed, one more step.
+        inc = ((((i_hi << 64) | i_lo) << 1) | 1) & _M128
+        state = ((((inc + ((s_hi << 64) | s_lo)) & _M128) * _PCG64_MULT) + inc) & _M128
+        states.append((state, inc))
+    return states
+
+
+class TrialStreams:
+    """The generator of each trial, `np.random.default_rng([seed, trial_index])`, at a tenth of
+    the cost: one PCG64 whose state is set per trial, the states hashed for a block of trial
+    indices at a time (a sweep asks for its trial indices in order).
+
+    `rng(i)` returns the same Generator object each time: draw from it before the next call.
+    """
+
+    BLOCK = 1024
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self._bits = np.random.PCG64(0)
+        self._generator = np.random.Generator(self._bits)
+        self._first = -1
+        self._states: list[tuple[int, int]] = []
+
+    def rng(self, trial_index: int) -> np.random.Generator:
+        if not (0 <= self.seed < _UINT32_END and 0 <= trial_index < _UINT32_END):
+            return trial_rng(self.seed, trial_index)
+        k = trial_index - self._first
+        if not 0 <= k < len(self._states):
+            self._first = trial_index - trial_index % self.BLOCK
+            self._states = pcg64_states(self.seed, self._first, min(self.BLOCK, _UINT32_END - self._first))
+            k = trial_index - self._first
+        state, inc = self._states[k]
+        self._bits.state = {"bit_generator": "PCG64", "state": {"state": state, "inc": inc}, "has_uint32": 0, "uinteger": 0}
+        return self._generator
