@@ -260,7 +260,8 @@ class Sweep:
 
         pre, target = self.profile.target_poses(self._strip.base_strip, t.x_mm, t.z_mm, t.theta_deg)
         self._check_targets(pre, target)
-        self._may_command("the approach")
+        if self.control.abort_requested:
+            self._may_command("the approach")
         _approach(arm, pre, target, self.arm_cfg)
         tcp = arm.read_pose().t_mm
         t_moved = now()
@@ -284,7 +285,8 @@ class Sweep:
         self._set(1, 0.0)
         regulators.vent()
         sleep(timing["reset_s"])
-        self._may_command("the retreat")
+        if self.control.abort_requested:
+            self._may_command("the retreat")
         _retreat(arm, pre, self.observe, self.arm_cfg)
         t_reset = now()
         phases = {

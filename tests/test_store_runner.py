@@ -318,6 +318,14 @@ def test_the_block_hash_of_the_trial_seeds_is_numpys_seed_sequence(seed, first):
         assert (state, inc) == (expected["state"], expected["inc"])
 
 
+@given(st.integers(0, 2**63 - 1), st.floats(0.0, 10.0), st.integers(1, 40), st.integers(1, 120))
+def test_the_mock_devices_block_draws_are_numpys_draws_one_by_one(seed, scale, block, n):
+    from flexflip_cli.backends.mock import StandardNormals
+
+    normals, numpys = StandardNormals(np.random.default_rng([seed, 0x10C]), block), np.random.default_rng([seed, 0x10C])
+    assert [0.0 + scale * normals.draw() for _ in range(n)] == [numpys.normal(0.0, scale) for _ in range(n)]
+
+
 def test_critical_sections_hold_an_immediate_stop_until_the_outermost_ends_cleanly():
     control = StopControl(notify=lambda msg: None)
     reached = []

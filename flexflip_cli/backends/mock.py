@@ -85,6 +85,25 @@ def _fault(kind: str) -> HardwareError:
     return messages[kind]
 
 
+class StandardNormals:
+    """A generator's standard normal draws one at a time, taken from it a block at a time: the
+    same numbers in the same order as one `standard_normal()` (or `normal()`) call per draw,
+    since numpy fills a block draw by draw, without numpy's per-call cost on every draw."""
+
+    __slots__ = ("_rng", "_block", "_next")
+
+    def __init__(self, rng: np.random.Generator, block: int = 256) -> None:
+        self._rng = rng
+        self._block = block
+        self._next = iter(())
+
+    def draw(self) -> float:
+        for z in self._next:
+            return z
+        self._next = iter(self._rng.standard_normal(self._block).tolist())
+        return next(self._next)
+
+
 class MockArm:
     """A UR arm that moves instantly in state and `move_time` on the clock."""
 
@@ -174,7 +193,7 @@ class MockRegulators:
         self.pressure_mpa = {1: 0.0, 2: 0.0}
         self.calls: list[tuple[str, Any]] = []
         self.noise_mpa = noise_mpa
-        self._rng = np.random.default_rng([seed, 0x9E6])
+        self._normals = StandardNormals(np.random.default_rng([seed, 0x9E6]))
         self._record = record_calls
 
     def set_pressure(self, channel: int, p_mpa: float) -> None:
@@ -190,7 +209,8 @@ class MockRegulators:
 
     def read_pressure(self, channel: int) -> float | None:
         p = self.pressure_mpa[channel]
-        return round(max(0.0, p + float(self._rng.normal(0.0, self.noise_mpa))), 4) if p else 0.0
+        # rng.normal(0, noise) is 0.0 + noise · z (numpy's own arithmetic).
+        return round(max(0.0, p + (0.0 + self.noise_mpa * self._normals.draw())), 4) if p else 0.0
 
     def vent(self) -> None:
         if self._record:
@@ -245,13 +265,17 @@ class MockLocalizer:
         self.localize_s = localize_s
         self.noise_mm = noise_mm
         self.faults = faults or FaultInjector()
-        self._rng = np.random.default_rng([seed, 0x10C])
+        self._normals = StandardNormals(np.random.default_rng([seed, 0x10C]))
 
     def locate(self, frame: np.ndarray, base_tcp: Pose) -> StripFix:
         self.clock.sleep(self.localize_s)
         if self.faults.active:
             self.faults.maybe("tag_lost")
-        dx, dy = self._rng.normal(0.0, self.noise_mm, 2).tolist() if self.noise_mm else (0.0, 0.0)
+        if self.noise_mm:
+            normals, noise_mm = self._normals, self.noise_mm
+            dx, dy = 0.0 + noise_mm * normals.draw(), 0.0 + noise_mm * normals.draw()
+        else:
+            dx, dy = 0.0, 0.0
         pose = self.nominal.offset(dx, dy, 0.0)
         return StripFix(pose, {"tag_id": 0, "offset_mm": round(math.hypot(dx, dy), 3)})
 
@@ -362,6 +386,9 @@ class TrialStreams:
         self._generator = np.random.Generator(self._bits)
         self._first = -1
         self._states: list[tuple[int, int]] = []
+        # The state as PCG64 takes it; the inner dict is refilled per trial (the setter copies).
+        self._inner = {"state": 0, "inc": 0}
+        self._state = {"bit_generator": "PCG64", "state": self._inner, "has_uint32": 0, "uinteger": 0}
 
     def rng(self, trial_index: int) -> np.random.Generator:
         if not (0 <= self.seed < _UINT32_END and 0 <= trial_index < _UINT32_END):
@@ -371,6 +398,7 @@ class TrialStreams:
             self._first = trial_index - trial_index % self.BLOCK
             self._states = pcg64_states(self.seed, self._first, min(self.BLOCK, _UINT32_END - self._first))
             k = trial_index - self._first
-        state, inc = self._states[k]
-        self._bits.state = {"bit_generator": "PCG64", "state": {"state": state, "inc": inc}, "has_uint32": 0, "uinteger": 0}
+        inner = self._inner
+        inner["state"], inner["inc"] = self._states[k]
+        self._bits.state = self._state
         return self._generator
