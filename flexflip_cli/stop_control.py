@@ -116,7 +116,11 @@ class _CriticalSection:
         self._control = control
 
     def __enter__(self) -> None:
-        self._control._enter_critical()
+        self._control._critical += 1  # `_enter_critical`, inline
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-        self._control._leave_critical(exc_type is not None)
+        control = self._control
+        if control._pending or control._critical != 1:
+            control._leave_critical(exc_type is not None)
+        else:
+            control._critical = 0  # the common case of `_leave_critical`: nothing held back

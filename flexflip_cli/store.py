@@ -30,6 +30,7 @@ import errno
 import fcntl
 import glob
 import json
+import math
 import os
 import platform
 import shutil
@@ -165,6 +166,26 @@ class RigIdentity:
 # new one per call).
 _EVIDENCE_JSON = json.JSONEncoder(default=float)
 _PHASES_JSON = json.JSONEncoder()
+# A flat object's JSON text is '{"KEY": VALUE, ...}': a %-template per tuple of keys, for
+# `flat_json` (a sweep's trials share the few key tuples of their phase times and evidence).
+_FLAT_TEMPLATES: dict[tuple[Any, ...], str | None] = {}
+
+
+def flat_json(d: dict[str, Any], encoder: json.JSONEncoder = _PHASES_JSON) -> str:
+    """`encoder.encode(d)` (an encoder with the default separators), at half the cost for what
+    a trial row holds: an object of str keys and finite floats, whose JSON text is their repr,
+    is filled into its keys' template; anything else is the encoder's."""
+    keys = tuple(d)
+    template = _FLAT_TEMPLATES.get(keys, "")
+    if template == "" and len(_FLAT_TEMPLATES) < 256:
+        plain = all(type(k) is str for k in keys)
+        parts = (encoder.encode(k).replace("%", "%%") + ": %r" for k in keys)
+        template = _FLAT_TEMPLATES[keys] = "{" + ", ".join(parts) + "}" if plain else None
+    if template:
+        values = tuple(d.values())
+        if all(type(v) is float for v in values) and math.isfinite(sum(values)):
+            return template % values
+    return encoder.encode(d)
 
 
 class TrialRow(NamedTuple):
@@ -195,8 +216,8 @@ class TrialRow(NamedTuple):
             t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, outcome,
             self.failure_mode, success, self.reason, self.started_at, self.duration_s, self.wall_s,
             self.attempt, *tcp, self.p1_readback_mpa, self.p2_readback_mpa,
-            _PHASES_JSON.encode(phase_s) if phase_s is not None else None,
-            _EVIDENCE_JSON.encode(evidence) if evidence is not None else None,
+            flat_json(phase_s, _PHASES_JSON) if phase_s is not None else None,
+            flat_json(evidence, _EVIDENCE_JSON) if evidence is not None else None,
             t.batch,
         )  # fmt: skip
 

@@ -326,6 +326,22 @@ def test_the_mock_devices_block_draws_are_numpys_draws_one_by_one(seed, scale, b
     assert [0.0 + scale * normals.draw() for _ in range(n)] == [numpys.normal(0.0, scale) for _ in range(n)]
 
 
+@given(st.dictionaries(
+    st.one_of(st.text(max_size=6), st.sampled_from(["localize", "move", "a%sb", "%%", 'q"\\', "é\n"]), st.integers(0, 3)),
+    st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e308, 1e308), st.integers(-5, 5),
+              st.booleans(), st.none(), st.just(np.float64(0.25)), st.lists(st.floats(0, 1), max_size=2)),
+    max_size=7))
+def test_a_trial_rows_json_is_the_encoders_text(d):
+    import json
+
+    from flexflip_cli.store import _EVIDENCE_JSON, _PHASES_JSON, flat_json
+
+    for encoder in (_PHASES_JSON, _EVIDENCE_JSON):
+        assert flat_json(d, encoder) == encoder.encode(d)
+        assert flat_json(d, encoder) == flat_json(dict(d), encoder)  # from the template, once made
+    assert flat_json(d) == json.dumps(d)
+
+
 def test_critical_sections_hold_an_immediate_stop_until_the_outermost_ends_cleanly():
     control = StopControl(notify=lambda msg: None)
     reached = []
