@@ -302,7 +302,7 @@ class RunStore:
             full["plan_sha256"] = plan_digest(full, rows)
             ident = json.dumps({k: full.get(k) for k in PLAN_FIELDS}, sort_keys=True)
             conn = sqlite3.connect(tmp / JOURNAL)
-            conn.executescript(_SCHEMA)
+            conn.executescript("BEGIN;" + _SCHEMA)  # the schema, the plan and the state in one commit
             conn.executemany(_INSERT_PLAN, [_plan_values(t) for t in plan])
             conn.executemany(
                 "INSERT INTO state VALUES (?, ?)",
@@ -331,7 +331,7 @@ class RunStore:
             if isinstance(exc, OSError):
                 raise storage_error(exc, str(path)) from None
             raise
-        return cls._open_locked(path, lock_fd, sync)
+        return cls._open_locked(path, lock_fd, sync, created=True)
 
     @classmethod
     def open(cls, path: Path, *, sync: str = "full") -> RunStore:
@@ -350,7 +350,7 @@ class RunStore:
         return cls._open_locked(path, fd, sync)
 
     @classmethod
-    def _open_locked(cls, path: Path, fd: int, sync: str) -> RunStore:
+    def _open_locked(cls, path: Path, fd: int, sync: str, *, created: bool = False) -> RunStore:
         conn = None
         try:
             manifest = read_manifest(path)
@@ -363,7 +363,8 @@ class RunStore:
             _add_batch_columns(conn)
             _add_sentinel_columns(conn)
             store = cls(path, manifest, conn, fd)
-            store._check_plan_identity()
+            if not created:  # a run just created under our lock has the plan it was created with
+                store._check_plan_identity()
         except BaseException as exc:
             if conn is not None:
                 conn.close()
