@@ -81,6 +81,8 @@ class OutcomeLikelihood:
     compliance_max_mm: float = 12.0
     n_pressure: int | None = None
     _slices: dict[tuple[int, int], _Slice] = field(default_factory=dict, repr=False)
+    _blur_key: tuple[float, float, float] | None = field(default=None, repr=False)
+    _blur_cache: dict[tuple[int, int], np.ndarray] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         from flexflip_cli.mechanics.simulator import MechanicsOutcome
@@ -175,6 +177,11 @@ class OutcomeLikelihood:
         row_pass = np.clip((v["compliance_mm"] - np.arange(self.rows) * h) / h, 0.0, 1.0)
         log_e0 = math.log(v["flip_energy_n_mm"]) if v["flip_energy_n_mm"] > 0 else -np.inf
         pad = int(math.ceil(5.0 * sp / h)) + 2
+        # The blurred maps depend on σ_p, the compliance and E0 only: a step in the base offset,
+        # depth or angle noise (half of a finite-difference gradient's) reads the same maps.
+        blur_key = (sp, v["compliance_mm"], v["flip_energy_n_mm"])
+        if self._blur_key != blur_key:
+            self._blur_key, self._blur_cache = blur_key, {}
         for j in range(j_lo, j_hi + 1):
             centre = j * self.slice_deg
             if sa > 0:
@@ -191,15 +198,25 @@ class OutcomeLikelihood:
             mz = self.counts.z_mm[use] + st * v["base_offset_mm"] - ct * v["base_depth_mm"]
             for k, wk in enumerate(self._p_weights):
                 sl = self._slice(j, k)
-                flip = special.ndtr((sl.log_energy - log_e0) / FLIP_LOG_SD)
-                s_map = sl.geometry * flip * row_pass[:, None]
-                s_map = np.pad(s_map, pad)
-                blurred = ndimage.gaussian_filter(s_map, sp / h, mode="constant", truncate=4.5) if sp > 0 else s_map
+                blurred = self._blurred(j, k, sl, blur_key, log_e0, row_pass, pad)
                 rows = (-sl.zr_min - mz) / h - 0.5 + pad
                 cols = mx / h - 0.5 - sl.col0 + pad
                 val = ndimage.map_coordinates(blurred, [rows, cols], order=1, mode="constant", cval=0.0)
                 prob[use] += wk * w[use] * val
         return np.clip(prob, 0.0, 1.0)
+
+    def _blurred(self, j: int, k: int, sl: _Slice, blur_key: tuple[float, float, float], log_e0: float,
+                 row_pass: np.ndarray, pad: int) -> np.ndarray:
+        """Slice (j, k)'s success map for these σ_p, compliance and E0, blurred by the position
+        noise and padded by `pad` cells (kept until one of the three changes)."""
+        blurred = self._blur_cache.get((j, k))
+        if blurred is None:
+            sp = blur_key[0]
+            flip = special.ndtr((sl.log_energy - log_e0) / FLIP_LOG_SD)
+            s_map = np.pad(sl.geometry * flip * row_pass[:, None], pad)
+            blurred = ndimage.gaussian_filter(s_map, sp / self.grid_mm, mode="constant", truncate=4.5) if sp > 0 else s_map
+            self._blur_cache[(j, k)] = blurred
+        return blurred
 
 
 # --- the fit ---------------------------------------------------------------------------------
