@@ -341,13 +341,11 @@ def sweep(
     else:
         settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets)
         watch = _sentinel(sentinel, sentinel_options)
-        if settings is not None and watch is not None:
-            raise InputError("--sentinel goes with a grid sweep, not --adaptive (yet)")
         spec = _grid(grid, x, z, theta, repeats)
         prof = sweeps.prepare_profile(profile, dry_run, outcome_model)
         out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{prof.name}"
         if settings is not None:
-            store = sweeps.create_adaptive_run(out, prof, spec, settings, seed, label=label)
+            store = sweeps.create_adaptive_run(out, prof, spec, settings, seed, label=label, sentinel=watch)
         else:
             store = sweeps.create_run(out, prof, spec, order or "random", seed, label=label, command="sweep", sentinel=watch)
         typer.echo(f"run        {store.path}", err=True)

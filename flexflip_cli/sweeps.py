@@ -75,10 +75,7 @@ def plan_run(
     trials = plan_order(spec, order, seed)
     if sentinel is not None:
         trials = insert_sentinels(trials, sentinel)
-        extra = {**(extra or {}), "sentinel": sentinel.to_mapping()}
-        if sentinel.baseline is not None:  # designed now, so an impossible ARL writes nothing
-            chart = design_chart(sentinel.baseline, sentinel.drop, sentinel.arl)
-            extra["sentinel"]["chart"] = {"p1": chart.p1, "h": chart.h, "arl_in_control": chart.arl()}
+        extra = {**(extra or {}), "sentinel": sentinel_manifest(sentinel)}
     check = check_plan(prof, trials)
     if not check.ok:
         raise SafetyError(f"{len(check.violations)} limit violation(s), first: {check.violations[0]} (see `flexflip plan`)")
@@ -101,18 +98,27 @@ def plan_run(
 
 
 def create_adaptive_run(
-    out: Path, prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int, *, label: str = ""
+    out: Path, prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int, *, label: str = "",
+    sentinel: SentinelSpec | None = None,
 ) -> RunStore:
     """An adaptive run: every candidate configuration checked now, the plan grown batch by batch."""
-    return RunStore.create(out, adaptive_manifest(prof, spec, settings, seed, label=label), [], sync=journal_sync(prof))
+    manifest = adaptive_manifest(prof, spec, settings, seed, label=label, sentinel=sentinel)
+    return RunStore.create(out, manifest, [], sync=journal_sync(prof))
 
 
-def adaptive_manifest(prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int, *, label: str = "") -> dict[str, Any]:
+def adaptive_manifest(prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int, *, label: str = "",
+                      sentinel: SentinelSpec | None = None) -> dict[str, Any]:
     """The manifest of a new adaptive run (a run directory's or a shared run's), its settings and
-    every candidate configuration checked against the profile's limits first."""
+    every candidate configuration (and the sentinel's) checked against the profile's limits first."""
     settings.checked(spec)
     candidates = plan_order(_one_repeat(spec), "serpentine", 0)
-    check = check_plan(prof, candidates)
+    extra: dict[str, Any] = {}
+    checked = candidates
+    if sentinel is not None:
+        extra["sentinel"] = sentinel_manifest(sentinel)
+        checked = candidates + [PlannedTrial(len(candidates), -1, 0, sentinel.x_mm, sentinel.z_mm, sentinel.theta_deg,
+                                             sentinel=True)]
+    check = check_plan(prof, checked)
     if not check.ok:
         raise SafetyError(f"{len(check.violations)} limit violation(s), first: {check.violations[0]} (see `flexflip plan`)")
     per_trial = estimate_rig_time(prof, candidates) / max(1, len(candidates))
@@ -128,7 +134,18 @@ def adaptive_manifest(prof: Profile, spec: GridSpec, settings: AdaptiveSettings,
         "profile": prof.data,
         "n_trials": settings.max_trials,
         "estimated_rig_time_s": round(per_trial * settings.max_trials, 1),
+        **extra,
     }
+
+
+def sentinel_manifest(sentinel: SentinelSpec) -> dict[str, Any]:
+    """The sentinel as the manifest keeps it; its chart designed now when the baseline is given,
+    so an impossible ARL writes nothing."""
+    entry = sentinel.to_mapping()
+    if sentinel.baseline is not None:
+        chart = design_chart(sentinel.baseline, sentinel.drop, sentinel.arl)
+        entry["chart"] = {"p1": chart.p1, "h": chart.h, "arl_in_control": chart.arl()}
+    return entry
 
 
 def estimate_adaptive(prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int) -> dict[str, Any]:
@@ -171,7 +188,9 @@ def planner_for(store: RunStore, on_decision: Callable[[dict[str, Any]], None] |
     from flexflip_cli.adaptive.planner import AdaptivePlanner, AdaptiveSettings
 
     spec = GridSpec.from_mapping(store.manifest["grid"])
-    return AdaptivePlanner(spec, AdaptiveSettings.from_mapping(settings), int(store.manifest.get("seed", 0)), on_decision)
+    sentinel = store.manifest.get("sentinel")
+    return AdaptivePlanner(spec, AdaptiveSettings.from_mapping(settings), int(store.manifest.get("seed", 0)), on_decision,
+                           SentinelSpec.from_mapping(sentinel) if sentinel else None)
 
 
 def open_run(path: Path) -> tuple[RunStore, Profile]:

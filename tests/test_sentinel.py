@@ -312,3 +312,77 @@ def test_fits_and_rates_leave_the_sentinel_out(tmp_path):
     df[df["sentinel"] == 0].to_csv(plain, index=False)
     fits = [json.loads(flexflip("fit", src, "--json", "--n-boot", "50").stdout) for src in (run, plain)]
     assert fits[0]["law"] == fits[1]["law"] and fits[0]["n_trials"] == fits[1]["n_trials"] == 72
+
+
+# --- the sentinel in an adaptive sweep ---------------------------------------------------
+
+
+ADAPTIVE = ["--adaptive", "--batch", "20", "--max-trials", "200"]
+
+
+def design_and_sentinels(run) -> tuple[list, list[dict]]:
+    from flexflip_cli.store import read_batches
+
+    conn = sqlite3.connect(run / "trials.sqlite")
+    plan = conn.execute("SELECT trial_index, batch, sentinel, x_mm, z_mm, theta_deg FROM plan ORDER BY trial_index").fetchall()
+    conn.close()
+    return plan, read_batches(run)
+
+
+def test_an_adaptive_run_places_its_sentinels_as_a_grid_sweep_does_and_its_design_never_sees_them(tmp_path):
+    from flexflip_cli.adaptive.planner import AdaptiveSettings
+
+    prof = load_profile()
+    spec = GridSpec(AxisRange(50, 70, 10), AxisRange(116, 135, 1), AxisRange(0, 12, 3), 1)
+    every = 25
+    store = sweeps.create_adaptive_run(tmp_path / "run", prof, spec, AdaptiveSettings(max_trials=200, batch=20), 2,
+                                       sentinel=SentinelSpec(*SENTINEL, every=every))
+    assert sweeps.run_stored(store, prof, planner=sweeps.planner_for(store)).status == "finished"
+    plan, decisions = design_and_sentinels(tmp_path / "run")
+    flags = [bool(s) for _, _, s, *_ in plan]
+    n_design = flags.count(False)
+    assert decisions[-1]["stop"] and n_design <= 200  # --max-trials counts the design's trials only
+    assert sum(flags) == math.ceil(n_design / every) + 1 and flags[0] and flags[-1]
+    design_before = [flags[:i].count(False) for i, f in enumerate(flags) if f]
+    assert all(n % every == 0 for n in design_before[:-1]) and design_before[-1] == n_design
+    assert all((x, z, t) == SENTINEL for _, _, s, x, z, t in plan if s)
+    assert [b for _, b, *_ in plan] == sorted(b for _, b, *_ in plan)  # each sentinel inside its batch
+    # Each decision's posterior was fitted to the design's trials before it, no sentinel among them.
+    for d in decisions[1:]:
+        before = [f for (_, b, *_), f in zip(plan, flags) if b < d["batch"]]
+        assert d["law"]["n_trials"] == before.count(False)
+
+
+def test_a_worn_rig_alarms_an_adaptive_run_and_each_resume_goes_on_as_the_uninterrupted_run(tmp_path):
+    from flexflip_cli.adaptive.planner import AdaptiveSettings
+
+    profile = drift_profile(tmp_path, after=60, peak=0.3, over=30)
+    run = tmp_path / "run"
+    watch = ["--sentinel", "60,127,6.2", "--sentinel-every", "5", "--sentinel-baseline", "0.96"]
+    r = flexflip("sweep", "--profile", profile, "--out", run, "--no-progress", *GRID, *ADAPTIVE, "--seed", "2", *watch)
+    assert r.returncode == 3, r.stderr
+    alarms = [int(r.stderr.split("sentinel alarm at trial ")[1].split(":")[0])]
+    for _ in range(40):
+        r = flexflip("sweep", "--resume", run, "--no-progress")
+        if r.returncode == 0:
+            break
+        assert r.returncode == 3, r.stderr
+        alarms.append(int(r.stderr.split("sentinel alarm at trial ")[1].split(":")[0]))
+    assert r.returncode == 0 and len(alarms) >= 2 and alarms[0] > 60
+
+    prof = load_profile(profile)
+    spec = GridSpec(AxisRange(50, 70, 10), AxisRange(116, 135, 1), AxisRange(0, 12, 3), 1)
+    store = sweeps.create_adaptive_run(tmp_path / "once", prof, spec, AdaptiveSettings(max_trials=200, batch=20), 2,
+                                       sentinel=SentinelSpec(*SENTINEL, every=5, baseline=0.96))
+    result = sweeps.run_stored(store, prof, planner=sweeps.planner_for(store), on_pause=lambda why: True)
+    assert result.status == "finished"
+    assert [e["trial_index"] for e in read_events(tmp_path / "once") if e["event"] == "alarm"] == alarms
+    resumed, uninterrupted = design_and_sentinels(run), design_and_sentinels(tmp_path / "once")
+    assert resumed[0] == uninterrupted[0]
+    assert [d["configs"] for d in resumed[1]] == [d["configs"] for d in uninterrupted[1]]
+
+
+def test_a_sentinel_outside_the_limits_refuses_an_adaptive_run(tmp_path):
+    r = flexflip("sweep", "--out", tmp_path / "run", *GRID, *ADAPTIVE, "--sentinel", "60,900,6.2")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "limit violation" in r.stderr
+    assert tree(tmp_path) == []

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -223,20 +223,48 @@ class JournalReader(Protocol):
     def batches(self) -> list[dict[str, Any]]: ...
 
 
+def with_sentinels(rows: list[PlannedTrial], planned: list[PlannedTrial], sentinel: Any, batch: int,
+                   final: bool) -> list[PlannedTrial]:
+    """A batch's design trials with the sentinel's trials placed as in a grid sweep: one before
+    every `sentinel.every` design trials of the run, counted across batches, and one after the
+    last (with the design's stop). The sentinel trials are not the design's: `--max-trials`
+    counts design trials only, and the posterior never sees them."""
+    n_design = sum(1 for t in planned if not t.sentinel)
+    n_sentinel = len(planned) - n_design
+    out: list[PlannedTrial] = []
+
+    def add_sentinel() -> None:
+        nonlocal n_sentinel
+        out.append(PlannedTrial(0, -1, n_sentinel, sentinel.x_mm, sentinel.z_mm, sentinel.theta_deg, batch, sentinel=True))
+        n_sentinel += 1
+
+    for i, t in enumerate(rows):
+        if (n_design + i) % sentinel.every == 0:
+            add_sentinel()
+        out.append(t)
+    if final:
+        add_sentinel()
+    return [replace(t, trial_index=len(planned) + k) for k, t in enumerate(out)]
+
+
 class AdaptivePlanner:
-    """Chooses each next batch of an adaptive sweep from what the journal holds."""
+    """Chooses each next batch of an adaptive sweep from what the journal holds (and, with a
+    sentinel, places its trials among the design's)."""
 
     def __init__(self, grid: GridSpec, settings: AdaptiveSettings, seed: int,
-                 on_decision: Callable[[dict[str, Any]], None] | None = None) -> None:
+                 on_decision: Callable[[dict[str, Any]], None] | None = None, sentinel: Any = None) -> None:
         self.grid = grid
         self.settings = settings
         self.seed = seed
+        self.sentinel = sentinel
         self.cand = candidates_for(grid)
         self.on_decision = on_decision or (lambda d: None)
 
     @property
     def budget(self) -> int:
-        return self.settings.max_trials
+        if self.sentinel is None:
+            return self.settings.max_trials
+        return self.settings.max_trials + math.ceil(self.settings.max_trials / self.sentinel.every) + 1
 
     def next_batch(self, store: JournalReader) -> Batch | None:
         done = store.batches()
@@ -246,10 +274,14 @@ class AdaptivePlanner:
         number = len(done)
         judged = np.asarray(store.judged_trials(), float).reshape(-1, 4)
         previous = done[-1].get("law") if done else None
-        decision = decide(self.settings, self.cand, judged, len(planned), number, self.seed, previous)
+        design = [t for t in planned if not t.sentinel]
+        decision = decide(self.settings, self.cand, judged, len(design), number, self.seed, previous)
         record = decision.to_json(self.cand, self.settings)
         self.on_decision(record)
-        return Batch(number, plan_rows(decision, self.cand, planned), record)
+        rows = plan_rows(decision, self.cand, design)
+        if self.sentinel is not None:
+            rows = with_sentinels(rows, planned, self.sentinel, number, decision.stop)
+        return Batch(number, rows, record)
 
 
 def summarise(grid: GridSpec, settings: AdaptiveSettings, judged: np.ndarray, seed: int = 0) -> Summary:
