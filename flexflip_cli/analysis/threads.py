@@ -3,11 +3,28 @@
 from __future__ import annotations
 
 import functools
+import sys
+import threading
 from collections.abc import Callable
 from typing import ParamSpec, TypeVar
 
 P = ParamSpec("P")
 R = TypeVar("R")
+
+_inside = threading.local()
+_controller: tuple[int, object] | None = None  # (len(sys.modules) when made, ThreadpoolController)
+
+
+def _blas_controller():
+    """threadpoolctl's controller of the loaded BLAS libraries, made again only when modules
+    have been imported since (a new library can only come with one): making it scans every
+    loaded shared object, which cost 1–4 ms a time, paid by every fitting call."""
+    global _controller
+    if _controller is None or _controller[0] != len(sys.modules):
+        from threadpoolctl import ThreadpoolController
+
+        _controller = (len(sys.modules), ThreadpoolController())
+    return _controller[1]
 
 
 def one_blas_thread(fn: Callable[P, R]) -> Callable[P, R]:
@@ -16,13 +33,18 @@ def one_blas_thread(fn: Callable[P, R]) -> Callable[P, R]:
     The band model's optimiser and its products are far too small to split; with the default of
     a thread per core each BLAS call wakes threads that then spin, and on a machine busy with
     other work that doubled the time of a fit (L-BFGS-B's own small BLAS calls most of all).
+    A call made inside another (fit_report → band_fit → …) runs under the outer call's limit.
     """
 
     @functools.wraps(fn)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(limits=1, user_api="blas"):
+        if getattr(_inside, "limited", False):
             return fn(*args, **kwargs)
+        _inside.limited = True
+        try:
+            with _blas_controller().limit(limits=1, user_api="blas"):
+                return fn(*args, **kwargs)
+        finally:
+            _inside.limited = False
 
     return wrapper
