@@ -447,13 +447,14 @@ class Sweep:
                     consecutive = 0
                     j = out.judgement
                     outcome = j.outcome
+                    ended = rig_now()
                     row = TrialRow(
                         t, outcome, j.failure_mode, None if outcome == "success" else j.failure_mode,
-                        started_at, rig_now() - t0, time.monotonic() - w0, attempt + 1, out.tcp_mm,
+                        started_at, ended - t0, time.monotonic() - w0, attempt + 1, out.tcp_mm,
                         out.p1_readback, out.p2_readback, out.phases, j.evidence or None,
                     )  # fmt: skip
                     with control.critical():
-                        store.record_trial(row, rig_now())
+                        store.record_trial(row, ended)
                     counts[outcome] = counts.get(outcome, 0) + 1
                     n_done += 1
                     break

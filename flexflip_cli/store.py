@@ -169,6 +169,7 @@ _PHASES_JSON = json.JSONEncoder()
 # A flat object's JSON text is '{"KEY": VALUE, ...}': a %-template per tuple of keys, for
 # `flat_json` (a sweep's trials share the few key tuples of their phase times and evidence).
 _FLAT_TEMPLATES: dict[tuple[Any, ...], str | None] = {}
+_FLOAT_ONLY = frozenset({float})
 
 
 def flat_json(d: dict[str, Any], encoder: json.JSONEncoder = _PHASES_JSON) -> str:
@@ -183,7 +184,7 @@ def flat_json(d: dict[str, Any], encoder: json.JSONEncoder = _PHASES_JSON) -> st
         template = _FLAT_TEMPLATES[keys] = "{" + ", ".join(parts) + "}" if plain else None
     if template:
         values = tuple(d.values())
-        if all(type(v) is float for v in values) and math.isfinite(sum(values)):
+        if {*map(type, values)} == _FLOAT_ONLY and math.isfinite(sum(values)):
             return template % values
     return encoder.encode(d)
 

@@ -296,6 +296,8 @@ class MockJudge:
 
     def judge(self, ctx: TrialContext) -> Judgement:
         self.clock.sleep(self.judge_s)
+        if self._streams.seed != self.seed:  # the seed was changed after construction
+            self._streams = TrialStreams(self.seed)
         rng = self._streams.rng(ctx.trial_index)
         # A model with wear (the surrogate's drift knobs) is asked as it is at this trial.
         model = self.model.at_trial(ctx.trial_index) if hasattr(self.model, "at_trial") else self.model
