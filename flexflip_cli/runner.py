@@ -289,12 +289,15 @@ class Sweep:
             self._may_command("the retreat")
         _retreat(arm, pre, self.observe, self.arm_cfg)
         t_reset = now()
+        # float(f"{v:.4f}") is round(v, 4), the same float, without the printf that round() calls
+        # (test_store_runner checks they agree); a trial rounds a dozen numbers.
         phases = {
-            "localize": round(t_localized - t_start, 4), "move": round(t_moved - t_localized, 4),
-            "fix": round(t_fixed - t_moved, 4), "flex": round(t_flexed - t_fixed, 4),
-            "judge": round(t_judged - t_flexed, 4), "reset": round(t_reset - t_judged, 4),
+            "localize": float(f"{t_localized - t_start:.4f}"), "move": float(f"{t_moved - t_localized:.4f}"),
+            "fix": float(f"{t_fixed - t_moved:.4f}"), "flex": float(f"{t_flexed - t_fixed:.4f}"),
+            "judge": float(f"{t_judged - t_flexed:.4f}"), "reset": float(f"{t_reset - t_judged:.4f}"),
         }  # fmt: skip
-        return _TrialOutcome(judgement, (round(tcp[0], 3), round(tcp[1], 3), round(tcp[2], 3)), p1, p2, phases)
+        tcp_mm = (float(f"{tcp[0]:.3f}"), float(f"{tcp[1]:.3f}"), float(f"{tcp[2]:.3f}"))
+        return _TrialOutcome(judgement, tcp_mm, p1, p2, phases)
 
     # --- the loop --------------------------------------------------------------------------
 

@@ -268,6 +268,9 @@ class RunStore:
         self.rig = RigIdentity.of(manifest.get("profile") or {})
         self._rig_values = self.rig.values()
         self._tx = _Transaction(conn, path / JOURNAL)
+        # The plan as the plan table holds it, when this process wrote all of it (create, then
+        # append_batch): the sweep that follows a create does not read 9100 rows back.
+        self._plan: list[PlannedTrial] | None = None
 
     # --- creating and opening -------------------------------------------------------------
 
@@ -300,6 +303,7 @@ class RunStore:
             os.rename(tmp / f"{LOCK}.new", tmp / LOCK)
             full = full_manifest(manifest, len(plan))
             rows = [(t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg) for t in plan]
+            stored_plan = sorted((_as_stored(t) for t in plan), key=lambda t: t.trial_index)
             full["plan_sha256"] = plan_digest(full, rows)
             ident = json.dumps({k: full.get(k) for k in PLAN_FIELDS}, sort_keys=True)
             conn = sqlite3.connect(tmp / JOURNAL)
@@ -332,7 +336,9 @@ class RunStore:
             if isinstance(exc, OSError):
                 raise storage_error(exc, str(path)) from None
             raise
-        return cls._open_locked(path, lock_fd, sync, created=True)
+        store = cls._open_locked(path, lock_fd, sync, created=True)
+        store._plan = stored_plan
+        return store
 
     @classmethod
     def open(cls, path: Path, *, sync: str = "full") -> RunStore:
@@ -409,6 +415,8 @@ class RunStore:
     # --- reading ----------------------------------------------------------------------------
 
     def plan(self) -> list[PlannedTrial]:
+        if self._plan is not None:
+            return list(self._plan)
         rows = self._query(
             "SELECT trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch, COALESCE(sentinel, 0) FROM plan"
             " ORDER BY trial_index")
@@ -507,6 +515,8 @@ class RunStore:
                 "INSERT INTO batches (batch, n_trials_before, created_at, decision) VALUES (?, ?, ?, ?)",
                 (number, n_before, utc_now(), json.dumps(decision, default=float)),
             )
+        if self._plan is not None:
+            self._plan.extend(_as_stored(t) for t in trials)
         # The batch runs in plan order: each commit marks the trial after it, as for planned trials.
         self._next_trial.update({a.trial_index: b.trial_index for a, b in zip(trials, trials[1:])})
 
@@ -551,6 +561,16 @@ _INSERT_PLAN = (
 
 def _plan_values(t: PlannedTrial) -> tuple:
     return (t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, t.batch, int(t.sentinel))
+
+
+def _as_stored(t: PlannedTrial) -> PlannedTrial:
+    """`t` as `RunStore.plan` reads it back from the plan table (ints, floats, a bool)."""
+    if (type(t.trial_index) is int and type(t.config_index) is int and type(t.repeat) is int
+            and type(t.x_mm) is float and type(t.z_mm) is float and type(t.theta_deg) is float
+            and (t.batch is None or type(t.batch) is int) and type(t.sentinel) is bool):
+        return t
+    return PlannedTrial(int(t.trial_index), int(t.config_index), int(t.repeat), float(t.x_mm), float(t.z_mm),
+                        float(t.theta_deg), None if t.batch is None else int(t.batch), sentinel=bool(t.sentinel))
 
 
 def _add_batch_columns(conn: sqlite3.Connection) -> None:

@@ -58,6 +58,29 @@ def test_one_commit_per_trial_and_the_trial_in_progress_is_always_marked(tmp_pat
     assert commits <= result.done + 3  # + the session's start, its first trial's mark, its end
 
 
+def test_a_created_runs_plan_is_the_one_its_journal_gives_back(tmp_path):
+    # The store keeps the plan it wrote; it must be what reading the plan table gives, types
+    # included, also after a batch of trials made with ints, a numpy float and an int flag.
+    from flexflip_cli.grid import PlannedTrial
+
+    prof = load_profile()
+    trials, manifest = sweeps.plan_run(prof, small_grid(), "random", 3)
+    store = RunStore.create(tmp_path / "run", manifest, trials, sync="normal")
+    n = len(trials)
+    batch = [PlannedTrial(n + k, k, 0, 60 + k, np.float64(127), 3, batch=1, sentinel=k % 2)
+             for k in range(3)]
+    store.append_batch(1, batch, {"why": "test"})
+    kept = store.plan()
+    store.close()
+    reread = RunStore.open(tmp_path / "run", sync="normal")
+    try:
+        again = reread.plan()
+    finally:
+        reread.close()
+    assert kept == again and len(kept) == n + 3
+    assert [[type(v) for v in vars(t).values()] for t in kept] == [[type(v) for v in vars(t).values()] for t in again]
+
+
 def test_out_is_never_overwritten(tmp_path):
     store, prof = new_run(tmp_path / "run")
     store.close()
@@ -340,6 +363,18 @@ def test_a_trial_rows_json_is_the_encoders_text(d):
         assert flat_json(d, encoder) == encoder.encode(d)
         assert flat_json(d, encoder) == flat_json(dict(d), encoder)  # from the template, once made
     assert flat_json(d) == json.dumps(d)
+
+
+@given(st.one_of(st.floats(), st.floats(-1e4, 1e4), st.floats(-1e-3, 1e-3),
+                 st.integers(-10**7, 10**7).map(lambda k: k / 2e4)), st.integers(0, 6))
+def test_formatting_to_n_decimals_gives_the_float_round_gives(x, n):
+    # The runner and the mock devices round a trial's numbers as float(f"{x:.nf}"): the same
+    # correctly rounded decimal as round(x, n) (halves to even included), the same float.
+    ours = float(f"{x:.{n}f}")
+    if x != x:
+        assert ours != ours
+        return
+    assert ours == round(x, n) and np.signbit(ours) == np.signbit(round(x, n))
 
 
 def test_critical_sections_hold_an_immediate_stop_until_the_outermost_ends_cleanly():

@@ -209,8 +209,9 @@ class MockRegulators:
 
     def read_pressure(self, channel: int) -> float | None:
         p = self.pressure_mpa[channel]
-        # rng.normal(0, noise) is 0.0 + noise · z (numpy's own arithmetic).
-        return round(max(0.0, p + (0.0 + self.noise_mpa * self._normals.draw())), 4) if p else 0.0
+        # rng.normal(0, noise) is 0.0 + noise · z (numpy's own arithmetic); float(f"{v:.4f}") is
+        # round(v, 4) without its printf.
+        return float(f"{max(0.0, p + (0.0 + self.noise_mpa * self._normals.draw())):.4f}") if p else 0.0
 
     def vent(self) -> None:
         if self._record:
@@ -277,7 +278,7 @@ class MockLocalizer:
         else:
             dx, dy = 0.0, 0.0
         pose = self.nominal.offset(dx, dy, 0.0)
-        return StripFix(pose, {"tag_id": 0, "offset_mm": round(math.hypot(dx, dy), 3)})
+        return StripFix(pose, {"tag_id": 0, "offset_mm": float(f"{math.hypot(dx, dy):.3f}")})  # round(·, 3)
 
 
 class MockJudge:

@@ -106,7 +106,8 @@ class SurrogateOutcome:
         x = x_mm + rng.normal(0.0, self.position_noise_mm) if self.position_noise_mm else x_mm
         z = z_mm + rng.normal(0.0, self.position_noise_mm) if self.position_noise_mm else z_mm
         d, band, pocket = self.trial_probabilities(float(x), float(z), float(theta_deg))
-        evidence = {"band_offset_deg": round(d, 4), "p_band": round(band, 4), "p_pocket": round(pocket, 4)}
+        # float(f"{v:.4f}") is round(v, 4), the same float, without the printf round() calls.
+        evidence = {"band_offset_deg": float(f"{d:.4f}"), "p_band": float(f"{band:.4f}"), "p_pocket": float(f"{pocket:.4f}")}
         if rng.random() >= band:
             mode = "no_contact" if d > 0 else "stuck_on_table"
             return Judgement("failure", mode, evidence)
