@@ -154,11 +154,13 @@ def run_worker(
                     continue
                 break
         # The runner counted what it saw; the run's totals are in the store.
-        counts, done, own = store.counts(), len(store.done_indices()), store.own_count()
+        # The plan is the store's: an adaptive run's batches may have been planned by other workers.
+        counts, done, own, total = store.counts(), len(store.done_indices()), store.own_count(), len(store.plan())
         status, message = "finished", f"{own} trial(s) by this rig"
-        if control.stop_requested and done < result.total:
+        if control.stop_requested and done < total:
             status, message = "stopped", f"stopped after the current trial ({own} by this rig); start the worker again to go on"
-        return replace(result, status=status, done=done, counts=counts, message=message, wall_s=time.monotonic() - wall0)
+        return replace(result, status=status, done=done, total=total, counts=counts, message=message,
+                       wall_s=time.monotonic() - wall0)
     finally:
         try:
             rig.close()

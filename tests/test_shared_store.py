@@ -332,11 +332,16 @@ def test_two_workers_share_an_adaptive_design_each_batch_planned_once_as_the_jou
         worker_id(url, ref.name, second.pid)
     finally:
         os.kill(first.pid, signal.SIGCONT)
+    printed = {}
     for proc in (first, second):
         out, err = proc.communicate(timeout=600)
         assert proc.returncode == 0, err[-2000:]
-        assert re.search(r"^batch +\d+: ", err, re.M), err  # each worker shows the decisions it makes
+        worker = re.match(r"worker +(\S+) ", err).group(1)
+        printed[worker] = err
     assert_each_planned_trial_once(url, ref.name)
+    n_planned = query(url, "SELECT COUNT(*) FROM flexflip_plan WHERE run = %s", ref.name)[0][0]
+    for err in printed.values():  # each says the run's own total, whoever planned its batches
+        assert f"finished: {n_planned}/{n_planned} trials of the run done" in err, err
     rigs = dict(query(url, "SELECT rig_profile, COUNT(*) FROM flexflip_trials WHERE run = %s GROUP BY 1", ref.name))
     assert set(rigs) == {"rigA", "rigB"}, rigs
     workers = {w for (w,) in query(url, "SELECT worker FROM flexflip_workers WHERE run = %s", ref.name)}
@@ -344,24 +349,30 @@ def test_two_workers_share_an_adaptive_design_each_batch_planned_once_as_the_jou
     store = SharedRunStore(ref, RigIdentity.of(load_profile().data), 30.0)
     try:
         decisions, plan = store.batches(), store.plan()
-        judged = np.asarray(store.judged_trials(), float)
     finally:
         store.close()
+    # What the planner of batch k saw: every judged trial of the batches before it (faults left out).
+    judged = np.asarray(query(url, "SELECT x_mm, z_mm, theta_deg, success, batch FROM flexflip_trials"
+                                   " WHERE run = %s AND success IS NOT NULL ORDER BY trial_index", ref.name), float)
+    outcomes = dict(query(url, "SELECT outcome, COUNT(*) FROM flexflip_trials WHERE run = %s GROUP BY 1", ref.name))
     assert [d["batch"] for d in decisions] == list(range(len(decisions))), "a batch number missing or twice"
     assert decisions[-1]["stop"] and not any(d["stop"] for d in decisions[:-1])
-    assert {d.pop("planned_by") for d in decisions} <= workers  # the journal says who planned each
+    # The journal says who planned each batch, and that worker printed the decision.
+    assert workers == set(printed)
+    for d in decisions:
+        planner = d.pop("planned_by")
+        assert re.search(rf"^batch +{d['batch']}: ", printed[planner], re.M), (d["batch"], planner)
     assert len(plan) <= settings.max_trials
     per_batch = [sum(1 for t in plan if t.batch == d["batch"]) for d in decisions]
     assert per_batch == [d["n_chosen"] for d in decisions]
     assert [d["n_trials_before"] for d in decisions] == [sum(per_batch[:k]) for k in range(len(decisions))]
-    # Replay: batch k from the trials of the batches before it (the mock rig has no faults here).
+    # Replay: batch k from the judged trials of the batches before it.
     cand = candidates_for(ADAPTIVE_GRID)
-    batch_of = np.array([t.batch for t in sorted(plan, key=lambda t: t.trial_index)])
     for k, recorded in enumerate(decisions):
-        before = judged[batch_of < k]
+        before = judged[judged[:, 4] < k, :4]
         previous = decisions[k - 1]["law"] if k else None
         again = decide(settings, cand, before, recorded["n_trials_before"], k, 3, previous)
-        assert [[float(v) for v in cand.configs[i]] for i in again.configs] == recorded["configs"], k
+        assert [[float(v) for v in cand.configs[i]] for i in again.configs] == recorded["configs"], (k, outcomes)
         assert again.stop == recorded["stop"]
 
 
