@@ -22,7 +22,8 @@ from make_example_data import PLANTED_HAND as PLANTED
 # data/planted_hand.toml: paper_ur10.toml with PLANTED's values, each away from the profile's
 # (29, 42.4, 4, 0.6, 1.0, 0.5) by several of the intervals' widths a 9100-trial run gives.
 PLANTED_PROFILE = ROOT / "data" / "planted_hand.toml"
-SMALL = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:4", "--repeats", "2"]
+# One θ: the fit's maps are made per angle slice, so a run of 24 trials fits in a few seconds.
+TINY = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "6", "--repeats", "2"]
 
 
 @pytest.mark.slow
@@ -235,10 +236,10 @@ def _one_line_error(r):
 def test_calibrate_model_bad_input(tmp_path):
     mech = tmp_path / "mech"
     r = flexflip("sweep", "--profile", PAPER_PROFILE, "--dry-run", "--outcome-model", "mechanics", "--out", mech,
-                 "--no-progress", *SMALL)
+                 "--no-progress", *TINY)
     assert r.returncode == 0, r.stderr
     surrogate = tmp_path / "surr"
-    assert flexflip("sweep", "--out", surrogate, "--no-progress", *SMALL).returncode == 0
+    assert flexflip("sweep", "--out", surrogate, "--no-progress", *TINY).returncode == 0
     out = tmp_path / "new.toml"
 
     line = _one_line_error(flexflip("calibrate-model", tmp_path / "nope", "--profile", PAPER_PROFILE, "--out", out))
@@ -273,7 +274,7 @@ def test_calibrate_model_bad_input(tmp_path):
     # With --force the existing file is replaced by the calibrated copy; --json is machine-readable.
     r = flexflip("calibrate-model", mech, "--profile", PAPER_PROFILE, "--out", out, "--force", "--json", "--n-boot", "200")
     assert r.returncode == 0, r.stderr
-    # 96 trials do not pin six parameters: the intervals are null with the reason, and no numpy
+    # 24 trials do not pin six parameters: the intervals are null with the reason, and no numpy
     # warning reaches the user.
     assert "Warning" not in r.stderr, r.stderr
     doc = json.loads(r.stdout)
@@ -282,5 +283,5 @@ def test_calibrate_model_bad_input(tmp_path):
     doc = json.loads(r.stdout)
     assert set(doc["params"]) == set(doc["ci95"]) == set(PLANTED) and doc["out"] == str(out)
     assert {"deviance", "pearson_x2", "p_deviance_bootstrap", "p_pearson_bootstrap", "n_boot"} <= set(doc["gof"])
-    assert doc["n_trials"] == 96 and doc["gof"]["n_boot"] == 200
-    assert tomllib.loads(out.read_text())["calibration"]["n_trials"] == 96
+    assert doc["n_trials"] == 24 and doc["gof"]["n_boot"] == 200
+    assert tomllib.loads(out.read_text())["calibration"]["n_trials"] == 24
