@@ -244,22 +244,26 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
         typer.echo(f"wrote {png} and {svg}")
 
 
-def calibrate_model(run: Path = typer.Argument(..., help="run directory whose trials the model is fitted to"),
+def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directory whose trials the model is fitted to"),
                     profile: Path = typer.Option(..., "--profile", help="TOML profile with [hand] and [mechanics] (the start, and what is copied)"),
                     out: Path = typer.Option(..., "--out", help="new profile TOML with the fitted values (refused if it exists, unless --force)"),
                     force: bool = typer.Option(False, "--force", help="replace --out if it exists"),
                     n_boot: int = typer.Option(2000, "--n-boot", help="parametric-bootstrap replicates of the goodness of fit"),
                     seed: int = typer.Option(0, "--seed", help="seed of the bootstrap"),
-                    as_json: bool = typer.Option(False, "--json", help="print the result as JSON")) -> None:
+                    as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+                    store: Optional[str] = typer.Option(None, "--store", help="shared run store postgresql://USER@HOST:PORT/DB (with --run, in place of RUN)"),
+                    run_name: Optional[str] = typer.Option(None, "--run", help="shared run name (with --store)")) -> None:
     """Fit the mechanics model's hand parameters (base offset and depth, compliance, flip energy, noise) to a run
     by maximum likelihood; write a copy of the profile with the fitted values marked `calibrated from RUN`."""
     from datetime import datetime, timezone
 
+    from flexflip_cli.cli_shared import pulled_copy, source_of
     from flexflip_cli.grid import check_seed
     from flexflip_cli.mechanics.calibrate import calibrate, calibrated_profile_text
     from flexflip_cli.profile import load_profile
 
     try:
+        source = source_of(run, store, run_name)
         check_seed(seed)
         if not 100 <= n_boot <= 100_000:
             raise InputError(f"--n-boot must be between 100 and 100000, got {n_boot}")
@@ -270,7 +274,9 @@ def calibrate_model(run: Path = typer.Argument(..., help="run directory whose tr
             raise InputError("--out is the --profile itself; write the calibrated copy to a new file")
         prof = load_profile(profile)
         text = profile.read_text(encoding="utf-8")
-        cal = calibrate(run, prof, n_boot=n_boot, seed=seed)
+        with pulled_copy(source) as run_dir:  # a shared run: pulled into a temporary run directory
+            cal = calibrate(run_dir, prof, n_boot=n_boot, seed=seed)
+        run = source  # what the copy and the output name: the directory, or the shared run
         date = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
         try:
             new_text = calibrated_profile_text(text, cal, str(run), date)

@@ -7,6 +7,7 @@ differ in name (so each trial row says which rig ran it) and in their surrogate'
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -409,6 +410,29 @@ def test_bad_adaptive_store_input_exits_2_and_writes_nothing(pg_server, tmp_path
     r = flexflip("worker", "--store", url, "--run", ref.name, "--profile", strict, "--no-progress")
     assert r.returncode == 2 and "limit violation" in _one_error_line(r)
     assert _tables(url) == before
+
+
+def test_calibrate_model_fits_a_shared_run_as_it_fits_the_run_pulled_from_the_store(pg_server, tmp_path):
+    from tests.helpers import PAPER_PROFILE
+
+    url, name = pg_server.url, f"mech-{uuid.uuid4().hex[:8]}"
+    grid = ["--x", "40:80:20", "--z", "127", "--theta", "6", "--repeats", "4"]
+    r = flexflip("sweep", "--store", url, "--run", name, "--profile", PAPER_PROFILE, "--dry-run", "--outcome-model",
+                 "mechanics", *grid, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    fit = ["--profile", PAPER_PROFILE, "--json", "--n-boot", "100"]
+    shared = flexflip("calibrate-model", "--store", url, "--run", name, "--out", tmp_path / "a.toml", *fit)
+    assert shared.returncode == 0, shared.stderr
+    assert flexflip("pull", "--store", url, "--run", name, "--out", tmp_path / "pulled").returncode == 0
+    local = flexflip("calibrate-model", tmp_path / "pulled", "--out", tmp_path / "b.toml", *fit)
+    assert local.returncode == 0, local.stderr
+    a, b = json.loads(shared.stdout), json.loads(local.stdout)
+    assert a["n_trials"] == b["n_trials"] == 12 and a["params"] == b["params"] and a["gof"] == b["gof"]
+    assert a["run"] == str(SharedRun(url, name)) and name in (tmp_path / "a.toml").read_text()
+    # RUN or --store/--run, one of them.
+    for args in ([], [tmp_path / "pulled", "--store", url, "--run", name]):
+        r = flexflip("calibrate-model", *args, "--out", tmp_path / "c.toml", "--profile", PAPER_PROFILE)
+        assert r.returncode == 2 and "--store" in _one_error_line(r) and not (tmp_path / "c.toml").exists()
 
 
 # --- the server goes away mid-sweep -----------------------------------------------------
