@@ -190,6 +190,23 @@ def _mock_raw():
 
 
 @pytest.mark.slow
+def alarm_trial(stderr: str) -> int:
+    """The trial index of the sentinel alarm a stopped sweep reported."""
+    return int(stderr.split("sentinel alarm at trial ")[1].split(":")[0])
+
+
+def alarms_over_resumes(run, limit: int = 40) -> list[int]:
+    """`sweep --resume` until the run finishes (exit 0); the trial of each alarm (exit 3) on the way."""
+    alarms = []
+    for _ in range(limit):
+        r = flexflip("sweep", "--resume", run, "--no-progress")
+        if r.returncode == 0:
+            return alarms
+        assert r.returncode == 3, r.stderr
+        alarms.append(alarm_trial(r.stderr))
+    raise AssertionError(f"the run did not finish in {limit} resumes")
+
+
 def test_a_worn_mock_rig_raises_the_alarm_and_the_run_resumes(tmp_path):
     profile = drift_profile(tmp_path, after=100, peak=0.3, over=50)
     run = tmp_path / "run"
@@ -200,20 +217,14 @@ def test_a_worn_mock_rig_raises_the_alarm_and_the_run_resumes(tmp_path):
     alarm_lines = [ln for ln in r.stderr.splitlines() if "sentinel alarm" in ln]
     assert len(alarm_lines) == 1 and alarm_lines[0].startswith("flexflip: sentinel alarm at trial ")
     assert "x 60 mm, z 127 mm, θ 6.2°" in alarm_lines[0] and "resume" in alarm_lines[0]
-    first = int(alarm_lines[0].split("at trial ")[1].split(":")[0])
+    first = alarm_trial(alarm_lines[0])
     assert first > 100                                     # not before the wear starts
     st = json.loads(flexflip("status", run, "--json").stdout)
     assert st["state"] == "stopped" and "sentinel alarm" in st["reason"] and st["sentinel"]["alarms"] == 1
     assert "sentinel  x 60 z 127 θ 6.2:" in flexflip("status", run).stdout
     # Resumed again and again, it alarms where an uninterrupted run that always continues does.
-    alarms_resumed = [first]
-    for _ in range(40):
-        r = flexflip("sweep", "--resume", run, "--no-progress")
-        if r.returncode == 0:
-            break
-        assert r.returncode == 3, r.stderr
-        alarms_resumed.append(int(r.stderr.split("sentinel alarm at trial ")[1].split(":")[0]))
-    assert r.returncode == 0 and len(alarms_resumed) >= 2
+    alarms_resumed = [first] + alarms_over_resumes(run)
+    assert len(alarms_resumed) >= 2
     uninterrupted = tmp_path / "uninterrupted"
     prof = load_profile(profile)
     spec = GridSpec(AxisRange(50, 70, 10), AxisRange(116, 135, 1), AxisRange(0, 12, 3), 1)
@@ -361,14 +372,8 @@ def test_a_worn_rig_alarms_an_adaptive_run_and_each_resume_goes_on_as_the_uninte
     watch = ["--sentinel", "60,127,6.2", "--sentinel-every", "5", "--sentinel-baseline", "0.96"]
     r = flexflip("sweep", "--profile", profile, "--out", run, "--no-progress", *GRID, *ADAPTIVE, "--seed", "2", *watch)
     assert r.returncode == 3, r.stderr
-    alarms = [int(r.stderr.split("sentinel alarm at trial ")[1].split(":")[0])]
-    for _ in range(40):
-        r = flexflip("sweep", "--resume", run, "--no-progress")
-        if r.returncode == 0:
-            break
-        assert r.returncode == 3, r.stderr
-        alarms.append(int(r.stderr.split("sentinel alarm at trial ")[1].split(":")[0]))
-    assert r.returncode == 0 and len(alarms) >= 2 and alarms[0] > 60
+    alarms = [alarm_trial(r.stderr)] + alarms_over_resumes(run)
+    assert len(alarms) >= 2 and alarms[0] > 60
 
     prof = load_profile(profile)
     spec = GridSpec(AxisRange(50, 70, 10), AxisRange(116, 135, 1), AxisRange(0, 12, 3), 1)
