@@ -22,7 +22,7 @@ sentinel outcomes in order rebuilds the monitor exactly as it was.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Iterable
 
 import numpy as np
@@ -88,22 +88,30 @@ class SentinelSpec:
         return f"x {self.x_mm:g} mm, z {self.z_mm:g} mm, θ {self.theta_deg:g}°"
 
 
-def insert_sentinels(plan: list[PlannedTrial], spec: SentinelSpec) -> list[PlannedTrial]:
-    """The plan with a sentinel trial before every `every` grid trials and one after the last."""
+def insert_sentinels(plan: list[PlannedTrial], spec: SentinelSpec, *, before: list[PlannedTrial] = (),
+                     final: bool = True, batch: int | None = None) -> list[PlannedTrial]:
+    """The plan with a sentinel trial before every `every` non-sentinel trials and one after the last.
+
+    `before` is what is already planned (an adaptive run's earlier batches): the count and the
+    trial indices go on from it; `final=False` leaves out the closing sentinel (the design goes
+    on); new sentinel trials carry `batch`.
+    """
+    n_trials = sum(1 for t in before if not t.sentinel)
+    n_sent = len(before) - n_trials
     out: list[PlannedTrial] = []
-    n_sent = 0
 
     def sentinel() -> None:
         nonlocal n_sent
-        out.append(PlannedTrial(len(out), -1, n_sent, spec.x_mm, spec.z_mm, spec.theta_deg, sentinel=True))
+        out.append(PlannedTrial(0, -1, n_sent, spec.x_mm, spec.z_mm, spec.theta_deg, batch, sentinel=True))
         n_sent += 1
 
     for i, t in enumerate(plan):
-        if i % spec.every == 0:
+        if (n_trials + i) % spec.every == 0:
             sentinel()
-        out.append(PlannedTrial(len(out), t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg))
-    sentinel()
-    return out
+        out.append(t)
+    if final:
+        sentinel()
+    return [replace(t, trial_index=len(before) + k) for k, t in enumerate(out)]
 
 
 # --- the chart -----------------------------------------------------------------------------

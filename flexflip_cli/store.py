@@ -770,9 +770,9 @@ def read_attempts(path: Path) -> pd.DataFrame:
 def read_batches(path: Path) -> list[dict[str, Any]]:
     """An adaptive run's design decisions in batch order (empty for a grid sweep, an older run, or
     anything that is not a run's journal); a shared run (`SharedRun`) reads its own from the store."""
-    from flexflip_cli.analysis.journal import connect_readonly
+    from flexflip_cli.analysis.journal import _is_shared, connect_readonly
 
-    if hasattr(path, "read_batches"):
+    if _is_shared(path):
         return path.read_batches()
 
     if not (Path(path) / JOURNAL).is_file():

@@ -111,7 +111,7 @@ def adaptive_manifest(prof: Profile, spec: GridSpec, settings: AdaptiveSettings,
     """The manifest of a new adaptive run (a run directory's or a shared run's), its settings and
     every candidate configuration (and the sentinel's) checked against the profile's limits first."""
     settings.checked(spec)
-    candidates = plan_order(_one_repeat(spec), "serpentine", 0)
+    candidates = candidate_trials(spec)
     extra: dict[str, Any] = {}
     checked = candidates
     if sentinel is not None:
@@ -173,11 +173,14 @@ def _one_repeat(spec: GridSpec) -> GridSpec:
     return replace(spec, repeats=1)
 
 
+def candidate_trials(spec: GridSpec) -> list[PlannedTrial]:
+    """Every configuration an adaptive design on `spec` may choose, one trial each."""
+    return plan_order(_one_repeat(spec), "serpentine", 0)
+
+
 def adaptive_candidates(manifest: dict[str, Any]) -> list[PlannedTrial]:
-    """Every configuration an adaptive run may choose (one per grid point); [] for a grid sweep."""
-    if not manifest.get("adaptive"):
-        return []
-    return plan_order(_one_repeat(GridSpec.from_mapping(manifest["grid"])), "serpentine", 0)
+    """Every configuration a run's adaptive design may choose; [] for a grid sweep."""
+    return candidate_trials(GridSpec.from_mapping(manifest["grid"])) if manifest.get("adaptive") else []
 
 
 def planner_for(store: RunStore, on_decision: Callable[[dict[str, Any]], None] | None = None) -> AdaptivePlanner | None:

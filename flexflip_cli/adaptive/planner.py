@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -223,30 +223,6 @@ class JournalReader(Protocol):
     def batches(self) -> list[dict[str, Any]]: ...
 
 
-def with_sentinels(rows: list[PlannedTrial], planned: list[PlannedTrial], sentinel: Any, batch: int,
-                   final: bool) -> list[PlannedTrial]:
-    """A batch's design trials with the sentinel's trials placed as in a grid sweep: one before
-    every `sentinel.every` design trials of the run, counted across batches, and one after the
-    last (with the design's stop). The sentinel trials are not the design's: `--max-trials`
-    counts design trials only, and the posterior never sees them."""
-    n_design = sum(1 for t in planned if not t.sentinel)
-    n_sentinel = len(planned) - n_design
-    out: list[PlannedTrial] = []
-
-    def add_sentinel() -> None:
-        nonlocal n_sentinel
-        out.append(PlannedTrial(0, -1, n_sentinel, sentinel.x_mm, sentinel.z_mm, sentinel.theta_deg, batch, sentinel=True))
-        n_sentinel += 1
-
-    for i, t in enumerate(rows):
-        if (n_design + i) % sentinel.every == 0:
-            add_sentinel()
-        out.append(t)
-    if final:
-        add_sentinel()
-    return [replace(t, trial_index=len(planned) + k) for k, t in enumerate(out)]
-
-
 class AdaptivePlanner:
     """Chooses each next batch of an adaptive sweep from what the journal holds (and, with a
     sentinel, places its trials among the design's)."""
@@ -280,7 +256,11 @@ class AdaptivePlanner:
         self.on_decision(record)
         rows = plan_rows(decision, self.cand, design)
         if self.sentinel is not None:
-            rows = with_sentinels(rows, planned, self.sentinel, number, decision.stop)
+            # Placed as in a grid sweep, counted across batches; the design never sees them
+            # (--max-trials and the posterior count design trials only).
+            from flexflip_cli.sentinel import insert_sentinels
+
+            rows = insert_sentinels(rows, self.sentinel, before=planned, final=decision.stop, batch=number)
         return Batch(number, rows, record)
 
 
