@@ -71,6 +71,39 @@ class _Slice:
 
 
 @dataclass
+class _Layout:
+    """The slices of angles j_lo … j_hi (each with every pressure, in that order) side by side in
+    one map, each between `pad` columns of zeros: layer i = (angle j_lo + i // K, pressure i % K)
+    starts at column off[i]; its own map's column m is column off[i] + pad + m."""
+
+    j_lo: int
+    j_hi: int
+    pad: int
+    off: np.ndarray  # per layer (float, for the read-out)
+    width: np.ndarray  # per layer: its columns and both paddings
+    zr_min: np.ndarray  # per layer
+    col0: np.ndarray  # per layer (float)
+    geometry: np.ndarray  # rows × all columns (0 in the padding)
+    log_energy: np.ndarray  # rows × all columns (−∞ in the padding)
+
+
+@dataclass
+class _Pairs:
+    """The (angle slice j, configuration) pairs an angle noise σ_a weighs in, slice-major."""
+
+    sigma: float
+    j_lo: int
+    j_hi: int
+    j: np.ndarray  # slice, from j_lo
+    config: np.ndarray  # index into the counts
+    weight: np.ndarray  # the noise's mass in the slice
+    cos: np.ndarray  # of the slice's angle
+    sin: np.ndarray
+    x: np.ndarray  # the configuration's commanded x and z (mm)
+    z: np.ndarray
+
+
+@dataclass
 class OutcomeLikelihood:
     """P(success) of the mechanics model at a run's configurations as a smooth function of FITTED."""
 
@@ -81,8 +114,10 @@ class OutcomeLikelihood:
     compliance_max_mm: float = 12.0
     n_pressure: int | None = None
     _slices: dict[tuple[int, int], _Slice] = field(default_factory=dict, repr=False)
+    _layout_cache: _Layout | None = field(default=None, repr=False)
+    _pairs_cache: _Pairs | None = field(default=None, repr=False)
     _blur_key: tuple[float, float, float] | None = field(default=None, repr=False)
-    _blur_cache: dict[tuple[int, int], np.ndarray] = field(default_factory=dict, repr=False)
+    _blur_map: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         from flexflip_cli.mechanics.simulator import MechanicsOutcome
@@ -167,56 +202,85 @@ class OutcomeLikelihood:
         """P(success) at each configuration of `counts` for these FITTED values."""
         v = {name: float(values[name]) for name in FITTED}
         h = self.grid_mm
-        sa, sp = v["angle_noise_deg"], v["position_noise_mm"]
-        th = self.counts.theta_deg
-        reach = 4.5 * sa + self.slice_deg  # beyond 4.5 σ a slice's weight is below 1e-5
-        j_lo = int(math.floor((th.min() - reach) / self.slice_deg))
-        j_hi = int(math.ceil((th.max() + reach) / self.slice_deg))
-        prob = np.zeros(th.size)
-        # Rows whose depth below first contact is within the compliance (fractional at the cut).
-        row_pass = np.clip((v["compliance_mm"] - np.arange(self.rows) * h) / h, 0.0, 1.0)
-        log_e0 = math.log(v["flip_energy_n_mm"]) if v["flip_energy_n_mm"] > 0 else -np.inf
+        sp = v["position_noise_mm"]
+        pairs = self._pairs(v["angle_noise_deg"])
         pad = int(math.ceil(5.0 * sp / h)) + 2
-        # The blurred maps depend on σ_p, the compliance and E0 only: a step in the base offset,
-        # depth or angle noise (half of a finite-difference gradient's) reads the same maps.
-        blur_key = (sp, v["compliance_mm"], v["flip_energy_n_mm"])
-        if self._blur_key != blur_key:
-            self._blur_key, self._blur_cache = blur_key, {}
-        for j in range(j_lo, j_hi + 1):
-            centre = j * self.slice_deg
-            if sa > 0:
-                w = (special.ndtr((centre + 0.5 * self.slice_deg - th) / sa)
-                     - special.ndtr((centre - 0.5 * self.slice_deg - th) / sa))
-            else:
-                w = (np.abs(th - centre) <= 0.5 * self.slice_deg).astype(float)
-            use = np.flatnonzero(w > 1e-12)
-            if use.size == 0:
-                continue
-            t = math.radians(centre)
-            ct, st = math.cos(t), math.sin(t)
-            mx = self.counts.x_mm[use] - ct * v["base_offset_mm"] - st * v["base_depth_mm"]
-            mz = self.counts.z_mm[use] + st * v["base_offset_mm"] - ct * v["base_depth_mm"]
-            for k, wk in enumerate(self._p_weights):
-                sl = self._slice(j, k)
-                blurred = self._blurred(j, k, sl, blur_key, log_e0, row_pass, pad)
-                rows = (-sl.zr_min - mz) / h - 0.5 + pad
-                cols = mx / h - 0.5 - sl.col0 + pad
-                val = ndimage.map_coordinates(blurred, [rows, cols], order=1, mode="constant", cval=0.0)
-                prob[use] += wk * w[use] * val
+        lay = self._layout(pairs.j_lo, pairs.j_hi, pad)
+        blurred = self._blurred(lay, sp, v["compliance_mm"], v["flip_energy_n_mm"])
+        mx = pairs.x - pairs.cos * v["base_offset_mm"] - pairs.sin * v["base_depth_mm"]
+        mz = pairs.z + pairs.sin * v["base_offset_mm"] - pairs.cos * v["base_depth_mm"]
+        layer = pairs.j * self._p_weights.size  # the layer of (slice, pressure 0)
+        prob = np.zeros(self.counts.theta_deg.size)
+        for k, wk in enumerate(self._p_weights):
+            at = layer + k
+            rows = (-lay.zr_min[at] - mz) / h - 0.5 + pad
+            cols = mx / h - 0.5 - lay.col0[at] + pad
+            # A read outside its own layer is 0 (as beyond the edge of a map of its own); the
+            # outer two rows and columns of every layer are 0, so one inside interpolates as there.
+            inside = (rows >= 0.0) & (rows <= blurred.shape[0] - 1) & (cols >= 0.0) & (cols <= lay.width[at] - 1)
+            val = ndimage.map_coordinates(blurred, [np.where(inside, rows, -2.0), cols + lay.off[at]],
+                                          order=1, mode="constant", cval=0.0)
+            prob += np.bincount(pairs.config, weights=wk * pairs.weight * val, minlength=prob.size)
         return np.clip(prob, 0.0, 1.0)
 
-    def _blurred(self, j: int, k: int, sl: _Slice, blur_key: tuple[float, float, float], log_e0: float,
-                 row_pass: np.ndarray, pad: int) -> np.ndarray:
-        """Slice (j, k)'s success map for these σ_p, compliance and E0, blurred by the position
-        noise and padded by `pad` cells (kept until one of the three changes)."""
-        blurred = self._blur_cache.get((j, k))
-        if blurred is None:
-            sp = blur_key[0]
-            flip = special.ndtr((sl.log_energy - log_e0) / FLIP_LOG_SD)
-            s_map = np.pad(sl.geometry * flip * row_pass[:, None], pad)
-            blurred = ndimage.gaussian_filter(s_map, sp / self.grid_mm, mode="constant", truncate=4.5) if sp > 0 else s_map
-            self._blur_cache[(j, k)] = blurred
-        return blurred
+    def _pairs(self, sa: float) -> _Pairs:
+        """The (angle slice, configuration) pairs of angle noise σ_a with weight above 1e-12: the
+        Gaussian mass of the noise in the slice. Kept until σ_a changes."""
+        if self._pairs_cache is not None and self._pairs_cache.sigma == sa:
+            return self._pairs_cache
+        d, th = self.slice_deg, self.counts.theta_deg
+        reach = 4.5 * sa + d  # beyond 4.5 σ a slice's weight is below 1e-5
+        j_lo = int(math.floor((th.min() - reach) / d))
+        j_hi = int(math.ceil((th.max() + reach) / d))
+        centre = np.arange(j_lo, j_hi + 1) * d
+        angles, which = np.unique(th, return_inverse=True)  # a sweep has a few angles
+        if sa > 0:
+            w = (special.ndtr((centre[:, None] + 0.5 * d - angles[None, :]) / sa)
+                 - special.ndtr((centre[:, None] - 0.5 * d - angles[None, :]) / sa))
+        else:
+            w = (np.abs(angles[None, :] - centre[:, None]) <= 0.5 * d).astype(float)
+        js, cs = np.nonzero((w > 1e-12)[:, which])  # slice-major: each configuration's sum runs in slice order
+        t = np.radians(centre)
+        self._pairs_cache = _Pairs(sa, j_lo, j_hi, js, cs, w[js, which[cs]], np.cos(t)[js], np.sin(t)[js],
+                                   self.counts.x_mm[cs], self.counts.z_mm[cs])
+        return self._pairs_cache
+
+    def _layout(self, j_lo: int, j_hi: int, pad: int) -> _Layout:
+        """The slices of angles j_lo..j_hi side by side, padded by `pad` (kept while they stay)."""
+        lay = self._layout_cache
+        if lay is not None and (lay.j_lo, lay.j_hi, lay.pad) == (j_lo, j_hi, pad):
+            return lay
+        slices = [self._slice(j, k) for j in range(j_lo, j_hi + 1) for k in range(self._p_weights.size)]
+        width = np.array([s.geometry.shape[1] + 2 * pad for s in slices])
+        off = np.concatenate([[0], np.cumsum(width)[:-1]])
+        geometry = np.zeros((self.rows, int(width.sum())))
+        log_energy = np.full(geometry.shape, -np.inf)
+        for s, o in zip(slices, off):
+            geometry[:, o + pad:o + pad + s.geometry.shape[1]] = s.geometry
+            log_energy[:, o + pad:o + pad + s.geometry.shape[1]] = s.log_energy
+        self._layout_cache = _Layout(j_lo, j_hi, pad, off.astype(float), width, np.array([s.zr_min for s in slices]),
+                                     np.array([s.col0 for s in slices], dtype=float), geometry, log_energy)
+        self._blur_key = None
+        return self._layout_cache
+
+    def _blurred(self, lay: _Layout, sp: float, compliance: float, e0: float) -> np.ndarray:
+        """The layout's success maps for these σ_p, compliance and E0, blurred by the position
+        noise, `pad` rows of zeros above and below (kept until one of the three changes: a step in
+        the base offset, depth or angle noise, half of a finite-difference gradient's, reads the
+        same maps). The paddings keep the layers apart: the blur reaches less than `pad` cells."""
+        key = (sp, compliance, e0)
+        if self._blur_key != key:
+            h = self.grid_mm
+            # Rows deeper than the compliance are zero: left out (the padding stands for them).
+            used = max(1, min(self.rows, int(math.ceil(compliance / h))))
+            row_pass = np.clip((compliance - np.arange(used) * h) / h, 0.0, 1.0)
+            log_e0 = math.log(e0) if e0 > 0 else -np.inf
+            flip = special.ndtr((lay.log_energy[:used] - log_e0) / FLIP_LOG_SD)
+            s_map = np.pad(lay.geometry[:used] * flip * row_pass[:, None], ((lay.pad, lay.pad), (0, 0)))
+            if sp > 0:
+                s_map = ndimage.gaussian_filter(s_map, sp / h, mode="constant", truncate=4.5)
+            self._blur_key, self._blur_map = key, s_map
+        return self._blur_map
 
 
 # --- the fit ---------------------------------------------------------------------------------
