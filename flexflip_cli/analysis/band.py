@@ -378,7 +378,14 @@ class _Design:
 
     def minimise(self, start: np.ndarray, fixed: dict[int, float] | None = None,
                  maxiter: int = 3000):
-        """L-BFGS-B from `start`; `fixed` pins parameters (index → value) by equal bounds."""
+        """L-BFGS-B from `start`; `fixed` pins parameters (index → value) by equal bounds.
+
+        The optimiser works on the parameters scaled by the square root of their expected
+        information at the start (Jacobi preconditioning; bounds scale with them and stay a
+        box): the raw parameters differ in curvature by orders of magnitude (a line's slope per
+        mm against a width's log), which made L-BFGS-B take several hundred steps and stop
+        short on flat valleys. The result's x, fun and jac are in the raw parameters.
+        """
         bounds = self.bounds()
         x0 = np.asarray(start, dtype=float).copy()
         for i, value in (fixed or {}).items():
@@ -387,9 +394,27 @@ class _Design:
         lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
         hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
         x0 = np.clip(x0, lo, hi)
-        return optimize.minimize(self.nll_and_grad, x0, jac=True, method="L-BFGS-B",
-                                 bounds=bounds, options={"maxiter": maxiter, "ftol": 1e-11,
-                                                         "gtol": 1e-6, "maxcor": 20})
+        scale = self._scale(x0)
+
+        def scaled(v: np.ndarray) -> tuple[float, np.ndarray]:
+            value, grad = self.nll_and_grad(v / scale)
+            grad /= scale
+            return value, grad
+
+        res = optimize.minimize(scaled, x0 * scale, jac=True, method="L-BFGS-B",
+                                bounds=list(zip(lo * scale, hi * scale)),
+                                options={"maxiter": maxiter, "ftol": 1e-11, "gtol": 1e-6,
+                                         "maxcor": 20})
+        # Back to the raw parameters; a pinned one exactly at its value.
+        res.x = np.where(lo == hi, lo, np.clip(res.x / scale, lo, hi))
+        res.jac = np.asarray(res.jac) * scale
+        return res
+
+    def _scale(self, beta: np.ndarray) -> np.ndarray:
+        """√(expected information) of each parameter at β (1 where it is not positive)."""
+        info = np.diag(self.fisher_information(beta))
+        ok = np.isfinite(info) & (info > 0)
+        return np.where(ok, np.sqrt(np.where(ok, info, 1.0)), 1.0)
 
 
 @dataclass(frozen=True)
@@ -569,15 +594,27 @@ def _covariance(design: _Design, beta: np.ndarray, floor_fixed: bool) -> np.ndar
 
 
 def _profile_ci(design: _Design, beta_hat: np.ndarray, nll_hat: float, index: int,
-                se: float, fixed: dict[int, float] | None = None) -> tuple[tuple[float, float], bool]:
+                cov: np.ndarray, fixed: dict[int, float] | None = None,
+                ) -> tuple[tuple[float, float], bool]:
     """Profile-likelihood 95 % interval of parameter `index`: 2Δℓ = χ²₁(0.95) on each side.
 
     Each end is found by the secant method on the signed root of the deviance, which is close
-    to linear in the parameter, so two or three constrained fits usually settle it.
+    to linear in the parameter, so two or three constrained fits usually settle it. Each
+    constrained fit starts where the Laplace approximation puts the other parameters given
+    this one (β̂ + cov[:, i] / cov[i, i] · (v − β̂ᵢ), moved on from the last fit): with the
+    line pivoted far from the data (the intercept at z = 0) slope and intercept are almost
+    collinear, and moving the intercept alone would start the fit with the band off the data.
     """
     est = float(beta_hat[index])
     target = math.sqrt(_CHI2_95)
+    var = float(cov[index, index])
+    se = math.sqrt(var) if math.isfinite(var) and var > 0 else math.nan
     step0 = se if math.isfinite(se) and se > 0 else max(abs(est) * 0.01, 0.01)
+    shift = cov[:, index] / var if math.isfinite(se) and se > 0 else np.zeros(beta_hat.size)
+    shift = np.where(np.isfinite(shift), shift, 0.0)
+    shift[index] = 1.0
+    for i in (fixed or {}):
+        shift[i] = 0.0
     lo_b, hi_b = design.bounds()[index]
     ok = True
     ends = []
@@ -587,7 +624,8 @@ def _profile_ci(design: _Design, beta_hat: np.ndarray, nll_hat: float, index: in
 
         def signed_root(v: float) -> float:
             nonlocal warm
-            res = design.minimise(warm, {**(fixed or {}), index: v})
+            start = warm + shift * (v - warm[index])
+            res = design.minimise(start, {**(fixed or {}), index: v})
             if np.all(np.isfinite(res.x)):
                 warm = res.x
             return math.sqrt(max(2.0 * (res.fun - nll_hat), 0.0))
@@ -628,7 +666,7 @@ def _line_profile(configs: ConfigCounts, model: BandModel, z_ref_mm: float | Non
     cov = _covariance(design, beta, fixed_floor)
     index = 0 if z_ref_mm is None else 1
     se = math.sqrt(max(cov[index, index], 0.0))
-    ci, ok = _profile_ci(design, beta, nll_hat, index, se, fixed)
+    ci, ok = _profile_ci(design, beta, nll_hat, index, cov, fixed)
     if ok:
         return LineProfile(float(beta[index]), ci, "profile likelihood")
     return LineProfile(float(beta[index]), (beta[index] - _Z95 * se, beta[index] + _Z95 * se),
@@ -689,7 +727,7 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
         slope_ci, intercept_ci, mid_ci = (p.ci95 for p in profiles)
         ci_method = ", ".join(sorted({p.method for p in profiles}))
         if floor_identified:
-            floor_ci, _ = _profile_ci(design, beta, nll, 2, math.sqrt(max(cov[2, 2], 0.0)))
+            floor_ci, _ = _profile_ci(design, beta, nll, 2, cov)
         rng = np.random.default_rng(seed)
         draws = _laplace_draws(design, beta, cov, n_draws, rng)
         p_draws = cell_design.probabilities(draws)
