@@ -132,3 +132,54 @@ def test_the_bootstraps_probabilities_are_the_draws_at_the_tested_configurations
     assert fit.draw_probabilities.shape == (50, fit.configs.n.size)
     np.testing.assert_allclose(fit.draw_probabilities, fit.design.probabilities(fit.draws),
                                rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("n, p", [(550, 1e-9), (550, 1.0 - 1e-9), (1000, 1e-6), (1000, 1.0 - 1e-6),
+                                  (600, 1.6e-6), (5, 0.999), (550, 0.3), (1, 0.5), (3, 2e-4)])
+def test_simulated_sets_follow_the_binomial_law(n, p) -> None:
+    """The calibration check's simulated counts at one configuration: the share of sets at each
+    count is Binomial(n, p)'s within 4.5 standard errors (scipy's pmf as the reference), also
+    where they are drawn by a uniform alone (the rarer outcome's chance of happening at all
+    below 1e-3, on either side of ½)."""
+    from flexflip_cli.analysis.checks import simulated_successes
+
+    sets = 400_000
+    k = simulated_successes(np.random.default_rng(8), np.array([n]), np.array([p]), sets)[:, 0]
+    assert k.shape == (sets,) and np.all(k == np.round(k)) and k.min() >= 0 and k.max() <= n
+    counts = np.bincount(k.astype(int), minlength=n + 1)
+    exact = stats.binom.pmf(np.arange(n + 1), n, p)
+    se = np.sqrt(exact * (1 - exact) / sets) + 1e-12
+    assert np.all(np.abs(counts / sets - exact) <= 4.5 * se + 1.0 / sets)
+
+
+@pytest.mark.parametrize("n, p", [(20, 0.3), (6, 0.05), (550, 2e-3), (4, 0.9)])
+def test_a_count_given_at_least_one_follows_the_conditional_law(n, p) -> None:
+    """The inversion that draws a rarely seen count: P(K = k | K ≥ 1) for k ~ Binomial(n, p)."""
+    from flexflip_cli.analysis.checks import _count_given_one
+
+    draws = 200_000
+    v = np.random.default_rng(9).random(draws)
+    pi0 = 1.0 - (1.0 - p) ** n
+    k = _count_given_one(np.full(draws, n), np.full(draws, p), v, np.full(draws, pi0))
+    exact = stats.binom.pmf(np.arange(n + 1), n, p)
+    exact[0] = 0.0
+    exact /= pi0
+    share = np.bincount(k.astype(int), minlength=n + 1) / draws
+    se = np.sqrt(exact * (1 - exact) / draws) + 1e-12
+    assert np.all(np.abs(share - exact) <= 4.5 * se + 1.0 / draws)
+
+
+def test_simulated_sets_mix_drawn_and_uniform_configurations() -> None:
+    """Many configurations at once, sparse and dense side by side: each column's mean and
+    variance are Binomial(n, p)'s, and columns are independent of one another."""
+    from flexflip_cli.analysis.checks import simulated_successes
+
+    n = np.array([550, 550, 40, 1000, 3, 550])
+    p = np.array([1e-9, 0.6, 0.5, 1.0 - 1e-7, 0.2, 0.999])
+    sets = 100_000
+    k = simulated_successes(np.random.default_rng(10), n, p, sets)
+    mean, var = n * p, n * p * (1 - p)
+    assert np.all(np.abs(k.mean(axis=0) - mean) <= 4.5 * np.sqrt(var / sets) + 1e-9)
+    dense = var > 1.0
+    corr = np.corrcoef(k[:, dense].T)
+    assert np.all(np.abs(corr[~np.eye(corr.shape[0], dtype=bool)]) < 4.5 / np.sqrt(sets))

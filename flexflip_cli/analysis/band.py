@@ -247,9 +247,40 @@ class _Design:
         betas = np.atleast_2d(np.asarray(betas, dtype=float))
         out = np.empty((betas.shape[0], self.theta.size))
         rows = max(1, _BLOCK_ELEMENTS // max(self.theta.size, 1))
+        block = self._probability_block if self.active else self._probability_block_factored
         for start in range(0, betas.shape[0], rows):
-            out[start:start + rows] = self._probability_block(betas[start:start + rows])
+            out[start:start + rows] = block(betas[start:start + rows])
         return out
+
+    @functools.cached_property
+    def _factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The distinct (z, θ) pairs and the distinct x basis rows of the configurations, and
+        each configuration's index into both: (zc, θ, zθ index, basis rows, x index)."""
+        zt, zt_index = np.unique(np.column_stack([self.zc, self.theta]), axis=0, return_inverse=True)
+        rows, x_index = np.unique(self.B, axis=0, return_inverse=True)
+        return zt[:, 0], zt[:, 1], zt_index.ravel(), rows, x_index.ravel()
+
+    def _probability_block_factored(self, betas: np.ndarray) -> np.ndarray:
+        """_probability_block without extensions, by factors: the residual r and |r|^β depend
+        on (z, θ) alone and q and w on x alone, so the power (the costliest pass) is taken over
+        the distinct (z, θ) pairs and only s^β = |r|^β · w^−β, its exponential and the affine
+        map to P run over every configuration."""
+        d = self.d
+        zc, theta, zt_index, basis_rows, x_index = self._factors
+        a, c, floor = betas[:, 0:1], betas[:, 1:2], betas[:, 2:3]
+        shape = np.exp(betas[:, 3:4])
+        r_pow = np.abs(theta - (a * zc + c))
+        r_pow **= shape
+        # −½ w^−β and (1 − γ)·q per distinct x, gathered per configuration.
+        half_w_pow = -0.5 * np.exp(-shape * (betas[:, 4 + d:4 + 2 * d] @ basis_rows.T))
+        peak = special.expit(betas[:, 4:4 + d] @ basis_rows.T)
+        peak *= 1.0 - floor
+        band = np.take(r_pow, zt_index, axis=1)
+        band *= np.take(half_w_pow, x_index, axis=1)
+        np.exp(band, out=band)
+        band *= np.take(peak, x_index, axis=1)
+        band += floor
+        return band
 
     def _probability_block(self, betas: np.ndarray) -> np.ndarray:
         d = self.d

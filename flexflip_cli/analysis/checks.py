@@ -131,6 +131,58 @@ def _tail(observed: float, simulated: np.ndarray) -> float:
     return float(stats.chi2.sf(observed / scale, dof))
 
 
+_SPARSE = 1e-3  # below this chance of seeing the rarer outcome at all, a count is drawn by U alone
+
+
+def simulated_successes(rng: np.random.Generator, n: np.ndarray, p: np.ndarray,
+                        n_sets: int) -> np.ndarray:
+    """Successes of `n_sets` simulated repeats of every configuration: (n_sets, n_cfg) floats,
+    each an independent Binomial(n, p) draw, as rng.binomial would give them, drawn cheaply.
+
+    Per configuration, the rarer outcome (success where p ≤ ½, failure above) happens at least
+    once with chance π₀ = 1 − (1 − min(p, 1 − p))ⁿ. Where π₀ ≤ 1e-3 (far off the band, or on
+    a peak near 1) a uniform U decides: the count of rarer outcomes is 0 where U ≥ π₀, else it
+    is drawn from its law given ≥ 1 by inversion with U / π₀ (itself uniform). Elsewhere the
+    counts are binomial draws, configuration by configuration (numpy keeps the set-up of its
+    binomial sampler while n and p stay the same).
+    """
+    n = np.asarray(n, dtype=np.int64)
+    p = np.asarray(p, dtype=float)
+    flip = p > 0.5
+    rare_p = np.where(flip, 1.0 - p, p)
+    pi0 = -np.expm1(n * np.log1p(-rare_p))
+    sparse = pi0 <= _SPARSE
+    out = np.empty((p.size, n_sets))
+    dense = ~sparse
+    out[dense] = rng.binomial(n[dense, None], p[dense, None], size=(int(dense.sum()), n_sets))
+    if sparse.any():
+        cells = np.flatnonzero(sparse)
+        u = rng.random((cells.size, n_sets))
+        seen = u < pi0[cells, None]
+        counts = np.zeros(u.shape)
+        if seen.any():
+            row, col = np.nonzero(seen)
+            c = cells[row]
+            counts[row, col] = _count_given_one(n[c], rare_p[c], u[row, col] / pi0[c], pi0[c])
+        out[cells] = np.where(flip[cells, None], n[cells, None] - counts, counts)
+    return out.T
+
+
+def _count_given_one(n: np.ndarray, p: np.ndarray, v: np.ndarray, pi0: np.ndarray) -> np.ndarray:
+    """Inverse of the Binomial(n, p) law given K ≥ 1 at uniform v: the least k ≥ 1 with
+    P(K > k) ≤ (1 − v)·P(K ≥ 1)."""
+    level = (1.0 - v) * pi0
+    k = np.ones(n.size)
+    undecided = np.ones(n.size, dtype=bool)
+    while undecided.any():  # rarely more than one round: K ≥ 2 has chance ≲ n·p / 2 here
+        above = stats.binom.sf(k[undecided], n[undecided], p[undecided]) > level[undecided]
+        idx = np.flatnonzero(undecided)
+        k[idx[above]] += 1.0
+        undecided[idx[~above]] = False
+        undecided &= k < n
+    return k
+
+
 def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCheck, ...],
                                                              CalibrationCheck]:
     """Per-x and overall calibration tests of the fitted band."""
@@ -145,7 +197,7 @@ def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCh
     bin_of = rate_bin + n_rate_bins * z_third
     n_bins = 3 * n_rate_bins
     rng = np.random.default_rng(seed)
-    sims = rng.binomial(configs.n[None, :], p[None, :], size=(N_SIM, p.size)).astype(float)
+    sims = simulated_successes(rng, configs.n, p, N_SIM)
     x_index = np.searchsorted(configs.grid_x_mm, configs.x_mm)
     # Successes per (x, bin), observed and in each simulated set, all counted at once.
     group, n_groups = x_index * n_bins + bin_of, configs.grid_x_mm.size * n_bins
