@@ -183,3 +183,21 @@ def test_simulated_sets_mix_drawn_and_uniform_configurations() -> None:
     dense = var > 1.0
     corr = np.corrcoef(k[:, dense].T)
     assert np.all(np.abs(corr[~np.eye(corr.shape[0], dtype=bool)]) < 4.5 / np.sqrt(sets))
+
+
+@pytest.mark.parametrize("n, p", [(5, 0.1), (5, 0.95), (40, 0.3), (40, 0.85)])
+def test_feasibility_draws_in_doubt_beside_a_decided_outcome(monkeypatch, n, p) -> None:
+    """Where U alone decides the outcome except within _CERTAIN of one end, those few draws are
+    compared with π itself: with the margin widened to 5 % (so that they are many) the share
+    reaching the threshold is still P(k/n ≥ 0.6) exactly, within 4.5 standard errors."""
+    from flexflip_cli.analysis import threshold as thr
+
+    monkeypatch.setattr(thr, "_CERTAIN", 0.05)
+    draws = 200_000
+    feasible = thr.draw_feasible(np.random.default_rng(12), np.array([n, n]),
+                                 np.full((draws, 2), p), 0.6)
+    k = np.arange(n + 1)
+    exact = float(stats.binom.pmf(k, n, p)[k / n >= 0.6].sum())
+    assert min(exact, 1 - exact) < 0.05  # the outcome is one U decides outside the margin
+    se = np.sqrt(exact * (1 - exact) / (2 * draws))
+    assert abs(feasible.mean() - exact) <= 4.5 * se

@@ -256,9 +256,17 @@ class _Design:
     def _factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The distinct (z, θ) pairs and the distinct x basis rows of the configurations, and
         each configuration's index into both: (zc, θ, zθ index, basis rows, x index)."""
-        zt, zt_index = np.unique(np.column_stack([self.zc, self.theta]), axis=0, return_inverse=True)
-        rows, x_index = np.unique(self.B, axis=0, return_inverse=True)
-        return zt[:, 0], zt[:, 1], zt_index.ravel(), rows, x_index.ravel()
+        z_values, z_code = np.unique(self.zc, return_inverse=True)
+        t_values, t_code = np.unique(self.theta, return_inverse=True)
+        pairs, zt_index = np.unique(z_code * t_values.size + t_code, return_inverse=True)
+        if self.x_index is not None:  # per-x basis: row j of the identity picks coefficient j
+            x_index, rows = self.x_index, np.eye(self.d)
+        else:  # polynomial basis: the linear term tells the x values apart
+            _, first, x_index = np.unique(self.B[:, min(1, self.d - 1)], return_index=True,
+                                          return_inverse=True)
+            rows = self.B[first]
+        return (z_values[pairs // t_values.size], t_values[pairs % t_values.size],
+                zt_index.ravel(), rows, np.asarray(x_index).ravel())
 
     def _probability_block_factored(self, betas: np.ndarray) -> np.ndarray:
         """_probability_block without extensions, by factors: the residual r and |r|^β depend

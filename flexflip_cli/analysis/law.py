@@ -52,7 +52,7 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
     # Each coordinate factorised (hashing, as a groupby does) and the three codes made one key:
     # a million trials on a grid hold a few thousand keys, so counting them is a bincount
     # rather than a three-column groupby of the whole frame.
-    codes, values = zip(*(pd.factorize(c) for c in coords))
+    codes, values = zip(*(_codes(c) for c in coords))
     sizes = [v.size for v in values]
     key = (codes[0].astype(np.int64) * sizes[1] + codes[1]) * sizes[2] + codes[2]
     success = _floats(df["success"]) if every else _floats(df["success"])[keep]
@@ -69,6 +69,23 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
     order = np.lexsort((t, z, x))  # configurations sorted by x, then z, then θ
     return ConfigCounts(x_mm=x[order], z_mm=z[order], theta_deg=t[order],
                         n=n[order].astype(np.int64), k=k[order].round().astype(np.int64))
+
+
+_WHOLE_SPAN = 1 << 16  # whole-number coordinates spanning at most this many values: codes by subtraction
+
+
+def _codes(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(code per element, the values the codes stand for): values[codes] == the input. Whole
+    numbers over a short span (a grid in mm or degrees) are coded by subtracting the least of
+    them, some codes then unused; anything else by pd.factorize (hashing, as a groupby does)."""
+    if values.size:
+        lo, hi = float(values.min()), float(values.max())  # NaN compares False below
+        if hi - lo < _WHOLE_SPAN and -2.0 ** 52 < lo and hi < 2.0 ** 52:
+            whole = values.astype(np.int64)
+            if np.array_equal(whole, values):
+                whole -= int(lo)
+                return whole, np.arange(int(lo), int(hi) + 1, dtype=float)
+    return pd.factorize(values)
 
 
 def _floats(column: pd.Series) -> np.ndarray:

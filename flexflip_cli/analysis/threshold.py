@@ -101,33 +101,47 @@ def draw_feasible(rng: np.random.Generator, n: np.ndarray, p: np.ndarray,
 
     The rule sees only whether a replicate's rate reaches the threshold: a Bernoulli(π), with
     π = P(k ≥ m) = I_p(m, n − m + 1) increasing in p. Per configuration, p_low and p_high are
-    where π = 1e-12 and 1 − π = 1e-12. Below p_low the outcome is U < π with U uniform, decided
-    as False for every U ≥ 1e-12 (π is computed only for a smaller U); above p_high likewise;
-    between them (the band's edges, a few per cent of the draws) k is drawn.
+    where π = 1e-12 and 1 − π = 1e-12. Between them (the band's edges, a few per cent of the
+    draws) k is drawn. Elsewhere the outcome is U < π for a uniform U, which U alone decides
+    (False below p_low, True above p_high) unless U falls within 1e-12 of the end it does not
+    decide: each such element is one with chance 1e-12, so how many there are is drawn
+    (Binomial(count, 1e-12), nearly always 0), then which ones, then their U within that
+    1e-12, compared with π itself.
     """
     n = np.asarray(n, dtype=np.int64)
     m = np.ceil(threshold * n).astype(np.int64)
     m = np.where((m - 1) / n >= threshold, m - 1, m)  # the least k with k / n ≥ threshold, in
     m = np.where(m / n < threshold, m + 1, m)         # the same floating-point division
     m = np.clip(m, 1, n).astype(float)
-    nf, b = n.astype(float), n - m + 1.0
+    b = n - m + 1.0
     p_low = _shrink_into(special.betaincinv(m, b, _CERTAIN), m, b, lambda pi: pi <= _CERTAIN, -1)
     p_high = _shrink_into(special.betaincinv(m, b, 1.0 - _CERTAIN), m, b,
                           lambda pi: 1.0 - pi <= _CERTAIN, +1)
-    low, high = p < p_low, p > p_high
-    u = rng.random(p.shape)
-    feasible = high & (u < 1.0 - _CERTAIN)
-    # U alone does not decide where U < 1e-12 below p_low or U ≥ 1 − 1e-12 above p_high: a few
-    # in a million draws, so those U are looked for first and the sides only where there are.
-    rare = (u < _CERTAIN) | (u >= 1.0 - _CERTAIN)
-    doubt = ((low & (u < _CERTAIN)) | (high & ~feasible)) if rare.any() else rare
-    if doubt.any():  # compare U with π itself
-        mm, bb = np.broadcast_to(m, p.shape)[doubt], np.broadcast_to(b, p.shape)[doubt]
-        feasible[doubt] = u[doubt] < special.betainc(mm, bb, p[doubt])
-    edge = ~(low | high)
-    if edge.any():
-        n_edge = np.broadcast_to(n, p.shape)[edge]
-        feasible[edge] = rng.binomial(n_edge, p[edge]) / n_edge >= threshold
+    p = np.asarray(p, dtype=float)
+    feasible = p > p_high
+    decided = p < p_low
+    decided |= feasible
+    flat_p = p.reshape(-1)
+    flat = feasible.reshape(-1)
+    shape = np.broadcast_shapes(p.shape, np.shape(n))
+
+    def per_config(values: np.ndarray, where: np.ndarray) -> np.ndarray:
+        if values.ndim <= 1:  # one value per configuration, along the last axis of p
+            return np.broadcast_to(values, p.shape[-1:])[where % max(p.shape[-1], 1)]
+        return np.broadcast_to(values, shape).reshape(-1)[where]
+
+    edge = np.flatnonzero(~decided)
+    if edge.size:
+        n_edge = per_config(n, edge)
+        flat[edge] = rng.binomial(n_edge, flat_p[edge]) / n_edge >= threshold
+    n_decided = flat.size - edge.size
+    doubtful = int(rng.binomial(n_decided, _CERTAIN)) if n_decided else 0
+    if doubtful:  # U within 1e-12 of the end it does not decide: compare it with π
+        where = np.flatnonzero(decided)[rng.choice(n_decided, doubtful, replace=False)]
+        offset = rng.random(doubtful) * _CERTAIN
+        u = np.where(flat[where], 1.0 - _CERTAIN + offset, offset)
+        pi = special.betainc(per_config(m, where), per_config(b, where), flat_p[where])
+        flat[where] = u < pi
     return feasible
 
 
