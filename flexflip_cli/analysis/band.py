@@ -52,6 +52,7 @@ _ETA_BOUND = 15.0
 _LOG_W_BOUNDS = (math.log(0.05), math.log(60.0))
 _EXT_BOUNDS = {"skew": (-3.0, 3.0), "curvature": (-0.5, 0.5), "peak_z": (-3.0, 3.0)}
 _Z_UNIT_MM = 10.0  # peak_z is per 10 mm of z, so its scale matches the other parameters
+_S_POW_MAX = 1e4
 _BLOCK_ELEMENTS = 1 << 18  # probabilities of many draws, this many cells at a time (cache-sized)
 
 
@@ -231,7 +232,12 @@ class _Design:
             inv_w = self._per_x(beta[4 + d:4 + 2 * d], _exp_minus)
         s = np.abs(r)
         s *= inv_w
-        s_pow = s ** beta_shape
+        with np.errstate(over="ignore"):
+            s_pow = s ** beta_shape
+        # exp(−½ s^β) is 0 in double precision from s^β ≈ 1490 on: capping s^β above that keeps
+        # P and every derivative (each a multiple of that 0) exact and finite where a trial point
+        # far off the data takes s^β past the float range.
+        np.minimum(s_pow, _S_POW_MAX, out=s_pow)
         e = np.exp(-0.5 * s_pow)
         band = q * e
         p = (1.0 - floor) * band
@@ -277,15 +283,18 @@ class _Design:
         zc, theta, zt_index, basis_rows, x_index = self._factors
         a, c, floor = betas[:, 0:1], betas[:, 1:2], betas[:, 2:3]
         shape = np.exp(betas[:, 3:4])
-        r_pow = np.abs(theta - (a * zc + c))
-        r_pow **= shape
-        # −½ w^−β and (1 − γ)·q per distinct x, gathered per configuration.
-        half_w_pow = -0.5 * np.exp(-shape * (betas[:, 4 + d:4 + 2 * d] @ basis_rows.T))
+        # −½ w^−β and (1 − γ)·q per distinct x, gathered per configuration. A draw far off
+        # (tiny data) can take |r|^β past the float range: its band term is then exp(−∞) = 0,
+        # the limit it has.
+        with np.errstate(over="ignore"):
+            r_pow = np.abs(theta - (a * zc + c))
+            r_pow **= shape
+            half_w_pow = -0.5 * np.exp(-shape * (betas[:, 4 + d:4 + 2 * d] @ basis_rows.T))
+            band = np.take(r_pow, zt_index, axis=1)
+            band *= np.take(half_w_pow, x_index, axis=1)
+        np.exp(band, out=band)
         peak = special.expit(betas[:, 4:4 + d] @ basis_rows.T)
         peak *= 1.0 - floor
-        band = np.take(r_pow, zt_index, axis=1)
-        band *= np.take(half_w_pow, x_index, axis=1)
-        np.exp(band, out=band)
         band *= np.take(peak, x_index, axis=1)
         band += floor
         return band
@@ -416,7 +425,7 @@ class _Design:
         return jac.T @ (jac * (self.n / (p * (1.0 - p)))[:, None])
 
     def minimise(self, start: np.ndarray, fixed: dict[int, float] | None = None,
-                 maxiter: int = 3000):
+                 maxiter: int = 3000, ftol: float = 1e-11):
         """L-BFGS-B from `start`; `fixed` pins parameters (index → value) by equal bounds.
 
         The optimiser works on the parameters scaled by the square root of their expected
@@ -442,7 +451,7 @@ class _Design:
 
         res = optimize.minimize(scaled, x0 * scale, jac=True, method="L-BFGS-B",
                                 bounds=list(zip(lo * scale, hi * scale)),
-                                options={"maxiter": maxiter, "ftol": 1e-11, "gtol": 1e-6,
+                                options={"maxiter": maxiter, "ftol": ftol, "gtol": 1e-6,
                                          "maxcor": 20})
         # Back to the raw parameters; a pinned one exactly at its value.
         res.x = np.where(lo == hi, lo, np.clip(res.x / scale, lo, hi))
@@ -590,8 +599,10 @@ def fit_band_model(configs: ConfigCounts, *, active: tuple[str, ...] = (),
     if len(starts) > 2:
         # A short run from every start, then full fits from the two best: the band's
         # likelihood has far-off local optima (a steep line through chance successes) that
-        # the starting value alone does not tell apart.
-        short = [design.minimise(s, fixed, maxiter=60) for s in starts]
+        # the starting value alone does not tell apart. The short runs only rank the starts, so
+        # they stop at a looser relative tolerance (1e-8 of the value, about 1e-3 on a million
+        # trials, far below the gaps between optima).
+        short = [design.minimise(s, fixed, maxiter=60, ftol=1e-8) for s in starts]
         starts = [r.x for r in sorted(short, key=lambda r: r.fun)[:2]]
     best = None
     for s in starts:
