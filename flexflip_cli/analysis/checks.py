@@ -136,15 +136,15 @@ _SPARSE = 1e-3  # below this chance of seeing the rarer outcome at all, a count 
 
 def simulated_successes(rng: np.random.Generator, n: np.ndarray, p: np.ndarray,
                         n_sets: int) -> np.ndarray:
-    """Successes of `n_sets` simulated repeats of every configuration: (n_sets, n_cfg) floats,
-    each an independent Binomial(n, p) draw, as rng.binomial would give them, drawn cheaply.
+    """Successes of `n_sets` simulated repeats of every configuration: (n_sets, n_cfg) floats
+    (a view of a configuration-major array), each an independent Binomial(n, p) draw.
 
     Per configuration, the rarer outcome (success where p ≤ ½, failure above) happens at least
     once with chance π₀ = 1 − (1 − min(p, 1 − p))ⁿ. Where π₀ ≤ 1e-3 (far off the band, or on
-    a peak near 1) a uniform U decides: the count of rarer outcomes is 0 where U ≥ π₀, else it
-    is drawn from its law given ≥ 1 by inversion with U / π₀ (itself uniform). Elsewhere the
-    counts are binomial draws, configuration by configuration (numpy keeps the set-up of its
-    binomial sampler while n and p stay the same).
+    a peak near 1) nearly every set counts none: how many sets see it is drawn
+    (Binomial(n_sets, π₀)), then which sets, then each one's count from its law given ≥ 1 (by
+    inversion). Elsewhere the counts are binomial draws, configuration by configuration (numpy
+    keeps the set-up of its binomial sampler while n and p stay the same).
     """
     n = np.asarray(n, dtype=np.int64)
     p = np.asarray(p, dtype=float)
@@ -155,16 +155,15 @@ def simulated_successes(rng: np.random.Generator, n: np.ndarray, p: np.ndarray,
     out = np.empty((p.size, n_sets))
     dense = ~sparse
     out[dense] = rng.binomial(n[dense, None], p[dense, None], size=(int(dense.sum()), n_sets))
-    if sparse.any():
-        cells = np.flatnonzero(sparse)
-        u = rng.random((cells.size, n_sets))
-        seen = u < pi0[cells, None]
-        counts = np.zeros(u.shape)
+    cells = np.flatnonzero(sparse)
+    if cells.size:
+        out[cells] = np.where(flip[cells], n[cells], 0)[:, None]
+        seen = rng.binomial(n_sets, pi0[cells])
         if seen.any():
-            row, col = np.nonzero(seen)
-            c = cells[row]
-            counts[row, col] = _count_given_one(n[c], rare_p[c], u[row, col] / pi0[c], pi0[c])
-        out[cells] = np.where(flip[cells, None], n[cells, None] - counts, counts)
+            c = np.repeat(cells, seen)
+            sets = np.concatenate([rng.choice(n_sets, m, replace=False) for m in seen[seen > 0]])
+            counts = _count_given_one(n[c], rare_p[c], rng.random(c.size), pi0[c])
+            out[c, sets] = np.where(flip[c], n[c] - counts, counts)
     return out.T
 
 
@@ -202,7 +201,10 @@ def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCh
     # Successes per (x, bin), observed and in each simulated set, all counted at once.
     group, n_groups = x_index * n_bins + bin_of, configs.grid_x_mm.size * n_bins
     obs_bins = _successes_per_group(configs.k.astype(float), group, n_groups)
-    sim_bins = _successes_per_group(sims, group, n_groups)
+    # Per (x, bin) and set, from the configuration-major simulations without a transposed copy.
+    sim_bins = np.bincount((group[:, None] * N_SIM + np.arange(N_SIM)).ravel(),
+                           weights=sims.T.ravel(), minlength=n_groups * N_SIM,
+                           ).reshape(n_groups, N_SIM).T
     per_x = []
     total_obs = np.zeros(1)
     total_sim = np.zeros(N_SIM)
