@@ -46,15 +46,19 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
         raise InputError("no success/failure trials to fit")
     every = bool(keep.all())
     coords = [_floats(df[c]) if every else _floats(df[c])[keep] for c in ("x_mm", "z_mm", "theta_deg")]
-    if not all(np.isfinite(c).all() for c in coords):
+    ranges = [(float(c.min()), float(c.max())) for c in coords]  # counted: no NaN left
+    if not all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in ranges):
         bad = int(np.logical_or.reduce([~np.isfinite(c) for c in coords]).sum())
         raise InputError(f"{bad} counted trial(s) have an infinite x_mm, z_mm or theta_deg")
-    # Each coordinate factorised (hashing, as a groupby does) and the three codes made one key:
-    # a million trials on a grid hold a few thousand keys, so counting them is a bincount
-    # rather than a three-column groupby of the whole frame.
-    codes, values = zip(*(_codes(c) for c in coords))
+    # Each coordinate coded (see _codes) and the three codes made one key: a million trials
+    # on a grid hold a few thousand keys, so counting them is a bincount rather than a
+    # three-column groupby of the whole frame.
+    codes, values = zip(*(_codes(c, *r) for c, r in zip(coords, ranges)))
     sizes = [v.size for v in values]
-    key = (codes[0].astype(np.int64) * sizes[1] + codes[1]) * sizes[2] + codes[2]
+    key = np.multiply(codes[0], sizes[1], dtype=np.int64)
+    key += codes[1]
+    key *= sizes[2]
+    key += codes[2]
     success = _floats(df["success"]) if every else _floats(df["success"])[keep]
     if math.prod(sizes) <= max(4 * key.size, 1 << 16):
         n_all = np.bincount(key, minlength=math.prod(sizes))
@@ -74,12 +78,12 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
 _WHOLE_SPAN = 1 << 16  # whole-number coordinates spanning at most this many values: codes by subtraction
 
 
-def _codes(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(code per element, the values the codes stand for): values[codes] == the input. Whole
-    numbers over a short span (a grid in mm or degrees) are coded by subtracting the least of
-    them, some codes then unused; anything else by pd.factorize (hashing, as a groupby does)."""
+def _codes(values: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """(code per element, the values the codes stand for): values[codes] == the input, whose
+    least and greatest values are lo and hi. Whole numbers over a short span (a grid in mm or
+    degrees) are coded by subtracting the least of them, some codes then unused; anything else
+    by pd.factorize (hashing, as a groupby does)."""
     if values.size:
-        lo, hi = float(values.min()), float(values.max())  # NaN compares False below
         if hi - lo < _WHOLE_SPAN and -2.0 ** 52 < lo and hi < 2.0 ** 52:
             whole = values.astype(np.int64)
             if np.array_equal(whole, values):
