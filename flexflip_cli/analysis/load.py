@@ -139,21 +139,35 @@ def counted_trials(df: pd.DataFrame, *, include_sentinel: bool = False) -> pd.Da
 
 def counted_mask(df: pd.DataFrame, *, include_sentinel: bool = False) -> np.ndarray:
     """Boolean row mask of `counted_trials` (no copy of the frame)."""
-    success = df["success"].to_numpy(float, na_value=np.nan)
-    keep = _counted_outcome(df["outcome"]) & ((success == 0.0) | (success == 1.0))
+    success = _float_values(df["success"])
+    keep = _counted_outcome(df["outcome"])
+    keep &= (success == 0.0) | (success == 1.0)
     for column in ("x_mm", "z_mm", "theta_deg"):
-        keep &= ~np.isnan(df[column].to_numpy(float, na_value=np.nan))
+        keep &= ~np.isnan(_float_values(df[column]))
     if not include_sentinel and "sentinel" in df.columns:
         keep &= ~_flag(df["sentinel"])
     return keep
+
+
+def _float_values(column: pd.Series) -> np.ndarray:
+    """A column as float64 (NaN for missing), without a copy when it already is one."""
+    if column.dtype == np.float64:
+        return column.to_numpy()
+    return column.to_numpy(float, na_value=np.nan)
 
 
 def _counted_outcome(outcome: pd.Series) -> np.ndarray:
     """Boolean: the outcome is success or failure. A categorical column (a bare CSV's, see
     load_trials) is decided per category and gathered by code, not compared row by row."""
     if isinstance(outcome.dtype, pd.CategoricalDtype):
-        counted = np.append(outcome.cat.categories.isin(COUNTED_OUTCOMES), False)  # code −1: missing
-        return counted[outcome.cat.codes.to_numpy()]
+        counted = np.flatnonzero(outcome.cat.categories.isin(COUNTED_OUTCOMES))
+        codes = outcome.cat.codes.to_numpy()
+        if counted.size <= 4:  # a comparison of the small codes per counted category
+            keep = np.zeros(codes.shape, dtype=bool)
+            for code in counted:
+                keep |= codes == code
+            return keep
+        return np.append(np.isin(np.arange(len(outcome.cat.categories)), counted), False)[codes]
     return outcome.isin(COUNTED_OUTCOMES).to_numpy(bool)
 
 
