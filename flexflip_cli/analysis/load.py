@@ -140,8 +140,7 @@ def counted_trials(df: pd.DataFrame, *, include_sentinel: bool = False) -> pd.Da
 def counted_mask(df: pd.DataFrame, *, include_sentinel: bool = False) -> np.ndarray:
     """Boolean row mask of `counted_trials` (no copy of the frame)."""
     success = _float_values(df["success"])
-    keep = _counted_outcome(df["outcome"])
-    keep &= (success == 0.0) | (success == 1.0)
+    keep = _counted_outcome(df["outcome"]) & ((success == 0.0) | (success == 1.0))
     for column in ("x_mm", "z_mm", "theta_deg"):
         keep &= ~np.isnan(_float_values(df[column]))
     if not include_sentinel and "sentinel" in df.columns:
