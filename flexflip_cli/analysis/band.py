@@ -259,9 +259,10 @@ class _Design:
         return out
 
     @functools.cached_property
-    def _factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The distinct (z, θ) pairs and the distinct x basis rows of the configurations, and
-        each configuration's index into both: (zc, θ, zθ index, basis rows, x index)."""
+    def _factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """The distinct (z, θ) pairs and the distinct x basis rows of the configurations, each
+        configuration's index into both, and whether they are the full grid in x-major order:
+        (zc, θ, zθ index, basis rows, x index, grid)."""
         z_values, z_code = np.unique(self.zc, return_inverse=True)
         t_values, t_code = np.unique(self.theta, return_inverse=True)
         pairs, zt_index = np.unique(z_code * t_values.size + t_code, return_inverse=True)
@@ -271,8 +272,14 @@ class _Design:
             _, first, x_index = np.unique(self.B[:, min(1, self.d - 1)], return_index=True,
                                           return_inverse=True)
             rows = self.B[first]
+        zt_index, x_index = zt_index.ravel(), np.asarray(x_index).ravel()
+        # The full grid, x-major (as _prediction_cells makes it): every x block holds every
+        # (z, θ) pair in order, so the factors combine by broadcasting instead of gathering.
+        grid = (zt_index.size == pairs.size * rows.shape[0]
+                and np.array_equal(zt_index, np.tile(np.arange(pairs.size), rows.shape[0]))
+                and np.array_equal(x_index, np.repeat(np.arange(rows.shape[0]), pairs.size)))
         return (z_values[pairs // t_values.size], t_values[pairs % t_values.size],
-                zt_index.ravel(), rows, np.asarray(x_index).ravel())
+                zt_index, rows, x_index, grid)
 
     def _probability_block_factored(self, betas: np.ndarray) -> np.ndarray:
         """_probability_block without extensions, by factors: the residual r and |r|^β depend
@@ -280,7 +287,7 @@ class _Design:
         the distinct (z, θ) pairs and only s^β = |r|^β · w^−β, its exponential and the affine
         map to P run over every configuration."""
         d = self.d
-        zc, theta, zt_index, basis_rows, x_index = self._factors
+        zc, theta, zt_index, basis_rows, x_index, grid = self._factors
         a, c, floor = betas[:, 0:1], betas[:, 1:2], betas[:, 2:3]
         shape = np.exp(betas[:, 3:4])
         # −½ w^−β and (1 − γ)·q per distinct x, gathered per configuration. A draw far off
@@ -290,11 +297,18 @@ class _Design:
             r_pow = np.abs(theta - (a * zc + c))
             r_pow **= shape
             half_w_pow = -0.5 * np.exp(-shape * (betas[:, 4 + d:4 + 2 * d] @ basis_rows.T))
-            band = np.take(r_pow, zt_index, axis=1)
-            band *= np.take(half_w_pow, x_index, axis=1)
+            if grid:
+                band = r_pow[:, None, :] * half_w_pow[:, :, None]
+            else:
+                band = np.take(r_pow, zt_index, axis=1)
+                band *= np.take(half_w_pow, x_index, axis=1)
         np.exp(band, out=band)
         peak = special.expit(betas[:, 4:4 + d] @ basis_rows.T)
         peak *= 1.0 - floor
+        if grid:
+            band *= peak[:, :, None]
+            band += floor[:, :, None]
+            return band.reshape(betas.shape[0], -1)
         band *= np.take(peak, x_index, axis=1)
         band += floor
         return band
@@ -425,14 +439,15 @@ class _Design:
         return jac.T @ (jac * (self.n / (p * (1.0 - p)))[:, None])
 
     def minimise(self, start: np.ndarray, fixed: dict[int, float] | None = None,
-                 maxiter: int = 3000, ftol: float = 1e-11):
+                 maxiter: int = 3000, ftol: float = 1e-11, scale: np.ndarray | None = None):
         """L-BFGS-B from `start`; `fixed` pins parameters (index → value) by equal bounds.
 
         The optimiser works on the parameters scaled by the square root of their expected
         information at the start (Jacobi preconditioning; bounds scale with them and stay a
         box): the raw parameters differ in curvature by orders of magnitude (a line's slope per
         mm against a width's log), which made L-BFGS-B take several hundred steps and stop
-        short on flat valleys. The result's x, fun and jac are in the raw parameters.
+        short on flat valleys (`scale` gives that scaling instead, for fits near one point).
+        The result's x, fun and jac are in the raw parameters.
         """
         bounds = self.bounds()
         x0 = np.asarray(start, dtype=float).copy()
@@ -442,7 +457,7 @@ class _Design:
         lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
         hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
         x0 = np.clip(x0, lo, hi)
-        scale = self._scale(x0)
+        scale = self._scale(x0) if scale is None else scale
 
         def scaled(v: np.ndarray) -> tuple[float, np.ndarray]:
             value, grad = self.nll_and_grad(v / scale)
@@ -666,6 +681,7 @@ def _profile_ci(design: _Design, beta_hat: np.ndarray, nll_hat: float, index: in
     for i in (fixed or {}):
         shift[i] = 0.0
     lo_b, hi_b = design.bounds()[index]
+    scale = design._scale(beta_hat)  # one scaling for every constrained fit near β̂
     ok = True
     ends = []
     for sign in (-1.0, 1.0):
@@ -675,7 +691,7 @@ def _profile_ci(design: _Design, beta_hat: np.ndarray, nll_hat: float, index: in
         def signed_root(v: float) -> float:
             nonlocal warm
             start = warm + shift * (v - warm[index])
-            res = design.minimise(start, {**(fixed or {}), index: v})
+            res = design.minimise(start, {**(fixed or {}), index: v}, scale=scale)
             if np.all(np.isfinite(res.x)):
                 warm = res.x
             return math.sqrt(max(2.0 * (res.fun - nll_hat), 0.0))
