@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flexflip_cli.analysis.intervals import config_rates, wilson_interval
+from flexflip_cli.analysis.intervals import config_rates, wilson_interval, wilson_intervals
 from flexflip_cli.analysis.law import count_configs, recommended_configs, x_interval_from_counts
 from flexflip_cli.analysis.threshold import apply_rule, threshold_fit
 from flexflip_cli.errors import InputError
@@ -41,6 +41,19 @@ def test_wilson_brackets_the_observed_rate(kn: tuple[int, int]) -> None:
     lo, hi = wilson_interval(k, n)
     assert 0.0 <= lo <= k / n <= hi <= 1.0
     assert hi - lo > 0
+
+
+@given(st.lists(st.integers(1, 2000).flatmap(lambda n: st.tuples(st.integers(0, n), st.just(n))), min_size=1, max_size=40))
+@settings(max_examples=60, deadline=None)
+def test_wilson_intervals_are_scipys_binomtest_wilson_interval_element_by_element(kn: list[tuple[int, int]]) -> None:
+    from scipy import stats
+
+    k, n = (np.array(v) for v in zip(*kn))
+    lo, hi = wilson_intervals(k, n)
+    for i, (ki, ni) in enumerate(kn):
+        ci = stats.binomtest(ki, ni).proportion_ci(confidence_level=0.95, method="wilson")
+        assert (lo[i], hi[i]) == pytest.approx((ci.low, ci.high), abs=1e-14)
+    assert np.isnan(wilson_intervals(np.array([0]), np.array([0]))).all()
 
 
 def test_config_rates_ignore_faults_and_excluded() -> None:

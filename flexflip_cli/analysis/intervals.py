@@ -4,27 +4,45 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from scipy import stats
+from scipy import special
 
 from flexflip_cli.analysis.law import NAN_PAIR, count_configs
+
+
+def wilson_intervals(k: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson score 95 % intervals (0–1) for k successes in n trials, element by element: the
+    formula of `scipy.stats.binomtest(k, n).proportion_ci(method="wilson")` (Newcombe 1998, no
+    continuity correction; 0 and 1 at k = 0 and k = n), without a test per configuration (which
+    also computes the test's exact p-value). NaN where n ≤ 0."""
+    k, n = np.asarray(k, dtype=float), np.asarray(n, dtype=float)
+    z = special.ndtri(0.975)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = k / n
+        denom = 2 * (n + z**2)
+        centre = (2 * n * p + z**2) / denom
+        delta = z / denom * np.sqrt(4 * n * p * (1 - p) + z**2)
+    lo = np.where(k == 0, 0.0, centre - delta)
+    hi = np.where(k == n, 1.0, centre + delta)
+    bad = ~(n > 0)
+    return np.where(bad, np.nan, lo), np.where(bad, np.nan, hi)
 
 
 def wilson_interval(k: int, n: int) -> tuple[float, float]:
     """Wilson score 95 % interval (0–1) for k successes in n trials."""
     if n <= 0:
         return NAN_PAIR
-    ci = stats.binomtest(int(k), int(n)).proportion_ci(confidence_level=0.95, method="wilson")
-    return float(ci.low), float(ci.high)
+    lo, hi = wilson_intervals(np.array([k]), np.array([n]))
+    return float(lo[0]), float(hi[0])
 
 
 def config_rates(df: pd.DataFrame) -> pd.DataFrame:
     """Per-configuration table: x_mm, z_mm, theta_deg, trials, successes, rate, wilson_low/high."""
     configs = count_configs(df)
-    cis = [wilson_interval(k, n) for k, n in zip(configs.k, configs.n)]
+    lo, hi = wilson_intervals(configs.k, configs.n)
     return pd.DataFrame({
         "x_mm": configs.x_mm, "z_mm": configs.z_mm, "theta_deg": configs.theta_deg,
         "trials": configs.n, "successes": configs.k, "rate": configs.rate,
-        "wilson_low": [lo for lo, _ in cis], "wilson_high": [hi for _, hi in cis],
+        "wilson_low": lo, "wilson_high": hi,
     })
 
 
