@@ -22,6 +22,8 @@ def _save(fig: Figure, paths: list[Path]) -> None:
         # No timestamp in the SVG so the same data gives the same file.
         metadata = {"Date": None} if path.suffix == ".svg" else None
         fig.savefig(path, dpi=120, metadata=metadata)
+        # The next format at this one's layout: laying the figure out again is most of a save.
+        fig.set_layout_engine("none")
 
 
 def _law_label(fit: LawFit) -> str:

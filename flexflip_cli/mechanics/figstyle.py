@@ -47,5 +47,6 @@ def save(fig: Any, path: Path) -> tuple[Path, Path]:
     png, svg = figure_paths(path)
     with atomic_outputs(png, svg) as (tmp_png, tmp_svg):
         fig.savefig(tmp_png, dpi=300, format="png")
+        fig.set_layout_engine("none")  # the SVG at the PNG's layout, not laid out again
         fig.savefig(tmp_svg, format="svg")
     return png, svg
