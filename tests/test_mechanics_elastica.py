@@ -211,6 +211,21 @@ def test_taut_strips_match_collocation(x: float, z: float) -> None:
     assert 1.0 / sol.mu_min == pytest.approx(abs(normal) / abs(tangential), abs=1e-9)
 
 
+def test_the_shipped_unit_disc_tables_are_the_solved_ones() -> None:
+    """flexflip_cli/mechanics/unit_disc.npz, which every mechanics trial interpolates, is what the
+    elastica gives now (if this fails after a change to the elastica: python -m flexflip_cli.mechanics.unit_disc)."""
+    from flexflip_cli.mechanics import unit_disc
+
+    shipped = unit_disc.shipped_tables()
+    assert shipped is not None, "unit_disc.npz is missing or was made by other code: regenerate it"
+    for got, want in zip(shipped, unit_disc.solve_tables()):
+        assert got.shape == want.shape == (unit_disc.AXIS.size, unit_disc.AXIS.size)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0)
+    mu, energy = unit_disc.unit_disc_tables()
+    assert mu([[0.5, 0.5]])[0] == pytest.approx(float(shipped[0][40, 40])) and mu([[2.0, 0.0]])[0] == 1e6
+    assert energy([[2.0, 0.0]])[0] == 0.0
+
+
 @pytest.mark.slow
 def test_every_point_of_the_map_resolves() -> None:
     x, z = np.meshgrid(np.linspace(-1.0, 1.0, 201), np.linspace(0.0, 1.0, 101), indexing="ij")

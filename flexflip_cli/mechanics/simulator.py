@@ -10,38 +10,21 @@ estimated threshold, which is what makes stiffer paper succeed more often (Table
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
-from scipy.interpolate import RegularGridInterpolator
 
 from flexflip_cli.backends.base import Judgement
 from flexflip_cli.mechanics.config import PAPER_STIFFNESS_N_MM, MechanicsConfig, stiffness_from_gsm
-from flexflip_cli.mechanics.elastica import solve_grid
 from flexflip_cli.mechanics.finger import tip_path
+from flexflip_cli.mechanics.unit_disc import unit_disc_tables
 
 __all__ = ["PAPER_STIFFNESS_N_MM", "MechanicsConfig", "MechanicsOutcome", "stiffness_from_gsm"]
-
-@functools.cache
-def _unit_disc_tables() -> tuple[RegularGridInterpolator, RegularGridInterpolator]:
-    """μ_min and the stored energy of the S followed from flat over the unit quarter disc, solved
-    once per process (they do not depend on the rig): trials only interpolate them."""
-    ax = np.linspace(0.0, 1.0, 81)
-    xx, zz = np.meshgrid(ax, ax, indexing="ij")
-    g = solve_grid(xx, zz)
-    mu = np.where(np.isfinite(g.s_mu_min), g.s_mu_min, g.mu_min)
-    energy = np.where(np.isfinite(g.s_energy), g.s_energy, g.energy)
-    # Beyond the reachable disc the finger cannot hold the tip: no friction suffices there.
-    return (RegularGridInterpolator((ax, ax), np.nan_to_num(mu, nan=np.inf, posinf=1e6), bounds_error=False, fill_value=1e6),
-            RegularGridInterpolator((ax, ax), np.nan_to_num(energy, nan=0.0), bounds_error=False, fill_value=0.0))
-
 
 class MechanicsOutcome:
     """Judges one flex-and-flip trial at (x, z, θ) from the hand's geometry and the elastica."""
 
     def __init__(self, config: MechanicsConfig) -> None:
         self.config = config
-        self._mu, self._energy = _unit_disc_tables()
+        self._mu, self._energy = unit_disc_tables()
 
     def decide(self, x_mm: float, z_mm: float, theta_deg: float, rng: np.random.Generator) -> Judgement:
         """Success or failure (with its mode and evidence) of one trial at the commanded configuration."""
