@@ -201,3 +201,22 @@ def test_feasibility_draws_in_doubt_beside_a_decided_outcome(monkeypatch, n, p) 
     assert min(exact, 1 - exact) < 0.05  # the outcome is one U decides outside the margin
     se = np.sqrt(exact * (1 - exact) / (2 * draws))
     assert abs(feasible.mean() - exact) <= 4.5 * se
+
+
+def test_the_threshold_method_reports_what_a_fit_with_every_band_interval_reports() -> None:
+    """fit --method threshold leaves out the band's intercept and floor profiles: its output
+    (law, intervals, checks, warnings) is the threshold part of `both`, which computes them all;
+    the band's slope and θ̂(mid-z) intervals are the same, the others said to be missing."""
+    from flexflip_cli.analysis.band import band_fit
+    from flexflip_cli.analysis.methods import fit_report
+
+    df = _band_trials(np.random.default_rng(6), np.arange(30.0, 91.0, 10.0), 8000)
+    thr = fit_report(df, "threshold", n_boot=200).to_json()
+    both = fit_report(df, "both", n_boot=200).to_json()
+    assert {k: v for k, v in thr.items() if k not in ("checks", "source")} == both["threshold"]
+    assert thr["checks"] == both["checks"]
+    part = band_fit(df, n_draws=200, slope_and_mid_only=True).law
+    full = band_fit(df, n_draws=200).law
+    assert part.slope_ci95 == full.slope_ci95 and part.theta_mid_ci95 == full.theta_mid_ci95
+    assert all(np.isfinite(full.intercept_ci95)) and not any(np.isfinite(part.intercept_ci95))
+    assert full.ci_note is None and "intercept" in part.ci_note

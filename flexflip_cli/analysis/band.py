@@ -742,12 +742,14 @@ def _line_profile(configs: ConfigCounts, model: BandModel, z_ref_mm: float | Non
 @one_blas_thread
 def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHOLD,
              x_fraction: float = DEFAULT_X_FRACTION, *, n_draws: int = 1000,
-             seed: int = 0) -> BandFit:
+             seed: int = 0, slope_and_mid_only: bool = False) -> BandFit:
     """Fit the robust band model; profile-likelihood CIs of the line (when n_draws > 0).
 
     The x interval applies the threshold rule to the model's predicted feasible configurations
     (P ≥ threshold on the tested cells); its end points' spread comes from `n_draws` draws of
-    the Laplace approximation of the parameters.
+    the Laplace approximation of the parameters. With `slope_and_mid_only` the intercept's and
+    the floor's profile intervals are not computed (NaN, and said in ci_note): the threshold
+    method's output and the methods' agreement check use the slope's and θ̂(mid-z)'s alone.
     """
     configs = df if isinstance(df, ConfigCounts) else count_configs(df)
     _check_fittable(configs)
@@ -788,11 +790,14 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
     draws = draw_p = None
     ci_method = ""
     if n_draws > 0:
-        profiles = [_line_profile(configs, model, z_ref, not floor_identified, nll)
-                    for z_ref in (None, 0.0, z_mid)]
-        slope_ci, intercept_ci, mid_ci = (p.ci95 for p in profiles)
-        ci_method = ", ".join(sorted({p.method for p in profiles}))
-        if floor_identified:
+        z_refs = (None, z_mid) if slope_and_mid_only else (None, 0.0, z_mid)
+        profiles = {z_ref: _line_profile(configs, model, z_ref, not floor_identified, nll)
+                    for z_ref in z_refs}
+        slope_ci, mid_ci = profiles[None].ci95, profiles[z_mid].ci95
+        if not slope_and_mid_only:
+            intercept_ci = profiles[0.0].ci95
+        ci_method = ", ".join(sorted({p.method for p in profiles.values()}))
+        if floor_identified and not slope_and_mid_only:
             floor_ci, _ = _profile_ci(design, beta, nll, 2, cov)
         rng = np.random.default_rng(seed)
         draws = _laplace_draws(design, beta, cov, n_draws, rng)
@@ -824,7 +829,9 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
         theta_mid_ci95=mid_ci,
         ci_method=(f"{ci_method} (χ²₁ cut-off); x end points from {n_draws} Laplace draws"
                    if n_draws > 0 else ""),
-        ci_note=None if n_draws > 0 else "intervals not computed (--n-boot 0)",
+        ci_note=("intervals not computed (--n-boot 0)" if n_draws <= 0 else
+                 "intercept and floor intervals not computed (slope and θ̂ at mid-z only)"
+                 if slope_and_mid_only else None),
         x_end_frequency=x_freq,
     )
     return BandFit(law=law, model=model, covariance=cov, neg_log_likelihood=nll,

@@ -88,7 +88,10 @@ def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = D
     errors: dict[str, str] = {}
     band: BandFit | None = None
     try:
-        band = band_fit(configs, threshold, x_fraction, n_draws=n_boot, seed=seed)
+        # The threshold method reports no band interval of its own: of the band's profiles it
+        # needs the slope's and θ̂(mid-z)'s (the agreement check), not the intercept's or floor's.
+        band = band_fit(configs, threshold, x_fraction, n_draws=n_boot, seed=seed,
+                        slope_and_mid_only=method == "threshold")
     except InputError as exc:
         if method == "band":
             raise

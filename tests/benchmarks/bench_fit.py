@@ -68,7 +68,7 @@ def fit_parts(df: pd.DataFrame) -> dict[str, float]:
     configs = count_configs(df)
     out["count_configs (per trial)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    band = band_fit(configs)
+    band = band_fit(configs, slope_and_mid_only=True)  # as fit_report's threshold method
     out["band_fit (multi-start ML, profiles, 1000 draws)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     check_band(band)
