@@ -259,7 +259,6 @@ def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directo
 
     from flexflip_cli.cli_shared import pulled_copy, source_of
     from flexflip_cli.grid import check_seed
-    from flexflip_cli.mechanics.calibrate import calibrate, calibrated_profile_text
     from flexflip_cli.profile import load_profile
 
     try:
@@ -274,6 +273,8 @@ def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directo
             raise InputError("--out is the --profile itself; write the calibrated copy to a new file")
         prof = load_profile(profile)
         text = profile.read_text(encoding="utf-8")
+        from flexflip_cli.mechanics.calibrate import calibrate, calibrated_profile_text  # after the quick checks
+
         with pulled_copy(source) as run_dir:  # a shared run: pulled into a temporary run directory
             cal = calibrate(run_dir, prof, n_boot=n_boot, seed=seed)
         run = source  # what the copy and the output name: the directory, or the shared run

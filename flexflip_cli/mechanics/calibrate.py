@@ -35,8 +35,9 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from scipy import ndimage, optimize, special, stats
 
+# scipy is imported where the fit uses it: a run or profile refused for bad input, most of what
+# the command checks, does not wait for it.
 from flexflip_cli.analysis.law import ConfigCounts, count_configs
 from flexflip_cli.mechanics.config import MechanicsConfig
 
@@ -200,6 +201,8 @@ class OutcomeLikelihood:
 
     def probability(self, values: dict[str, float]) -> np.ndarray:
         """P(success) at each configuration of `counts` for these FITTED values."""
+        from scipy import ndimage
+
         v = {name: float(values[name]) for name in FITTED}
         h = self.grid_mm
         sp = v["position_noise_mm"]
@@ -226,6 +229,8 @@ class OutcomeLikelihood:
     def _pairs(self, sa: float) -> _Pairs:
         """The (angle slice, configuration) pairs of angle noise σ_a with weight above 1e-12: the
         Gaussian mass of the noise in the slice. Kept until σ_a changes."""
+        from scipy import special
+
         if self._pairs_cache is not None and self._pairs_cache.sigma == sa:
             return self._pairs_cache
         d, th = self.slice_deg, self.counts.theta_deg
@@ -268,6 +273,8 @@ class OutcomeLikelihood:
         noise, `pad` rows of zeros above and below (kept until one of the three changes: a step in
         the base offset, depth or angle noise, half of a finite-difference gradient's, reads the
         same maps). The paddings keep the layers apart: the blur reaches less than `pad` cells."""
+        from scipy import ndimage, special
+
         key = (sp, compliance, e0)
         if self._blur_key != key:
             h = self.grid_mm
@@ -347,6 +354,8 @@ def binomial_log_likelihood(p: np.ndarray, n: np.ndarray, k: np.ndarray) -> floa
 
 def deviance(p: np.ndarray, n: np.ndarray, k: np.ndarray) -> tuple[float, float]:
     """Deviance and Pearson X² of probabilities p against the saturated binomial model."""
+    from scipy import special
+
     p = np.clip(p, EPS, 1.0 - EPS)
     dev = 2.0 * np.sum(special.xlogy(k, k / (n * p)) + special.xlogy(n - k, (n - k) / (n * (1.0 - p))), axis=-1)
     x2 = np.sum((k - n * p) ** 2 / (n * p * (1.0 - p)), axis=-1)
@@ -362,6 +371,8 @@ def goodness_of_fit(p: np.ndarray, counts: Counts, n_params: int, n_boot: int, s
     refit: refitting would lower each replicate's deviance by about the number of parameters (6)
     out of several hundred, so the bootstrap p-value is slightly conservative.
     """
+    from scipy import stats
+
     n, k = counts.n, counts.k
     dev, x2 = deviance(p, n, k)
     rng = np.random.default_rng(seed)
@@ -383,6 +394,8 @@ def fit_calibration(lik: OutcomeLikelihood, start: dict[str, float], *, n_boot: 
     (minutes); the coverage of these is measured over planted runs instead
     (tests/benchmarks/bench_calibrate.py).
     """
+    from scipy import optimize, stats
+
     counts = lik.counts
     bounds = bounds or default_bounds(start, lik)
     names = FITTED
