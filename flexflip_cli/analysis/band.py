@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
-from scipy import optimize, special, stats
+from scipy import optimize, special
 
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.intervals import end_frequency, percentile_ci95
@@ -46,8 +46,8 @@ OFF_BAND_LEVEL = 0.02
 EXTENSIONS: tuple[str, ...] = ("skew", "curvature", "peak_z")
 
 _P_EPS = 1e-12
-_CHI2_95 = float(stats.chi2.ppf(0.95, 1))
-_Z95 = float(stats.norm.ppf(0.975))
+_CHI2_95 = float(special.chdtri(1, 1 - 0.95))  # χ²₁'s 95 % point
+_Z95 = float(special.ndtri(0.975))
 _ETA_BOUND = 15.0
 _LOG_W_BOUNDS = (math.log(0.05), math.log(60.0))
 _EXT_BOUNDS = {"skew": (-3.0, 3.0), "curvature": (-0.5, 0.5), "peak_z": (-3.0, 3.0)}

@@ -16,7 +16,9 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import stats
+# scipy.special's distribution functions (what scipy.stats computes them with), not scipy.stats:
+# a fit's start-up does not load all of scipy.stats for three of them.
+from scipy import special
 
 from flexflip_cli.analysis.band import EXTENSIONS, BandFit, fit_band_model
 from flexflip_cli.analysis.law import LawFit
@@ -128,7 +130,7 @@ def _tail(observed: float, simulated: np.ndarray) -> float:
     if not (mean > 0 and var > 0):
         return 1.0 if observed <= mean + 1e-9 else 0.0
     scale, dof = var / (2.0 * mean), 2.0 * mean * mean / var
-    return float(stats.chi2.sf(observed / scale, dof))
+    return float(special.chdtrc(dof, observed / scale))
 
 
 _SPARSE = 1e-3  # below this chance of seeing the rarer outcome at all, a count is drawn by U alone
@@ -174,7 +176,7 @@ def _count_given_one(n: np.ndarray, p: np.ndarray, v: np.ndarray, pi0: np.ndarra
     k = np.ones(n.size)
     undecided = np.ones(n.size, dtype=bool)
     while undecided.any():  # rarely more than one round: K ≥ 2 has chance ≲ n·p / 2 here
-        above = stats.binom.sf(k[undecided], n[undecided], p[undecided]) > level[undecided]
+        above = special.bdtrc(k[undecided], n[undecided].astype(np.int64), p[undecided]) > level[undecided]
         idx = np.flatnonzero(undecided)
         k[idx[above]] += 1.0
         undecided[idx[~above]] = False
@@ -234,7 +236,7 @@ def shape_checks(fit: BandFit) -> tuple[ShapeCheck, ...]:
                                               floor_fixed=floor_fixed)
         lr = max(2.0 * (fit.neg_log_likelihood - nll), 0.0)
         out.append(ShapeCheck(term, float(beta[design.ext_index(term)]), lr,
-                              float(stats.chi2.sf(lr, 1))))
+                              float(special.chdtrc(1, lr))))
     return tuple(out)
 
 
