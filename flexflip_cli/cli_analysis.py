@@ -48,7 +48,6 @@ def fit(
 ) -> None:
     """Fit the z–θ law and the x interval, with the band model's checks. Exit 2 on bad input."""
     from flexflip_cli.analysis.load import check_fit_options, load_trials
-    from flexflip_cli.analysis.methods import fit_report, format_report
     from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.cli_shared import source_of
 
@@ -58,6 +57,8 @@ def fit(
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
         source = source_of(run, store, run_name, "a run directory or CSV")
         df = load_trials(source)
+        from flexflip_cli.analysis.methods import fit_report, format_report  # the fit's modules, once the input reads
+
         if by == "rig":
             from flexflip_cli.analysis.rigs import compare_rigs
 
