@@ -85,6 +85,25 @@ def test_batches_stay_on_the_grid_spread_out_and_run_serpentine():
     assert list(CAND.index[ordered, 0]) == sorted(CAND.index[ordered, 0])
 
 
+def test_a_pick_damps_its_own_x_only():
+    """The same (z, θ) at another x measures another x's peak and width: not a near-duplicate."""
+    def at(ix, iz, it):
+        return int((ix * ZS.size + iz) * TS.size + it)
+
+    scores = np.zeros(len(CAND))
+    scores[at(3, 5, 5)] = 1.0
+    scores[at(3, 5, 6)] = 0.95   # a θ neighbour at the same x: damped to 0.95 · (1 − 0.6 e^−½) ≈ 0.60
+    scores[at(4, 5, 5)] = 0.9    # the same cell one x over: untouched
+    scores[at(2, 9, 9)] = 0.7
+    picks = greedy_batch(scores, CAND, 3)
+    assert picks == [at(3, 5, 5), at(4, 5, 5), at(2, 9, 9)]
+    # Picked again, a cell keeps 40 % of its score each time.
+    only = np.zeros(len(CAND))
+    only[at(0, 0, 0)] = 1.0
+    only[at(6, 19, 12)] = 0.3
+    assert greedy_batch(only, CAND, 3) == [at(0, 0, 0), at(0, 0, 0), at(6, 19, 12)]
+
+
 def test_posterior_covers_a_planted_band():
     """Data drawn from a band of the model's own form, with floor and lapses: the 95 % intervals
     of the slope and of θ̂ at mid-z contain the planted values, and the floor is found."""

@@ -8,8 +8,10 @@ Each candidate's score is the mutual information between its next Bernoulli outc
 target, I(y; T) = H(E[p]) − Σ_k P(T = k) H(E[p | T = k]), computed exactly from the particles
 with T discretised (posterior quantile bins for the continuous targets, the interval itself for
 the x interval), weighted by how far each target is from its goal. A batch is picked greedily,
-each pick damping the scores of its grid neighbours (near-duplicates tell little more), and is
-run in serpentine order (least arm travel).
+each pick damping the scores of its (z, θ) neighbours at the same x (near-duplicates tell little
+more), and is run in serpentine order (least arm travel). A trial at another x is no near-duplicate:
+it measures that x's peak and width, which the x interval compares, and damping across x starved
+the best x (the count every other x is measured against) of trials.
 """
 
 from __future__ import annotations
@@ -256,15 +258,18 @@ def score(analysis: Analysis, weights: dict[str, float]) -> np.ndarray:
 
 
 def greedy_batch(scores: np.ndarray, cand: Candidates, size: int) -> list[int]:
-    """Pick `size` candidates greedily; each pick damps its neighbours (grid-step distance 1: 39 %)."""
+    """Pick `size` candidates greedily; each pick damps its (z, θ) neighbours at the same x
+    (grid-step distance 1: 39 %) and leaves the other x alone."""
     s = scores.astype(float).copy()
-    idx = cand.index.astype(float)
+    ix = cand.index[:, 0]
+    zt = cand.index[:, 1:].astype(float)
     picks: list[int] = []
     for _ in range(size):
         i = int(np.argmax(s))
         picks.append(i)
-        d2 = np.sum((idx - idx[i]) ** 2, axis=1)
-        s *= 1.0 - _DUPLICATE_DAMPING * np.exp(-0.5 * d2)
+        same_x = ix == ix[i]
+        d2 = np.sum((zt[same_x] - zt[i]) ** 2, axis=1)
+        s[same_x] *= 1.0 - _DUPLICATE_DAMPING * np.exp(-0.5 * d2)
     return picks
 
 
