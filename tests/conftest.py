@@ -21,7 +21,7 @@ def pg_server():
 
 
 def pytest_collection_modifyitems(config, items):
-    """With workers (`-n 2`), the slow tests first: handed out last, the longest of them would
+    """With workers (`-n 3`), the slow tests first: handed out last, the longest of them would
     leave one worker running alone at the end. Stable, so each group keeps its own order."""
     if getattr(config.option, "numprocesses", None):
         items.sort(key=lambda item: item.get_closest_marker("slow") is None)
