@@ -1,14 +1,15 @@
 """The fit's vectorised paths against their plain definitions: counts per configuration against
 a pandas groupby, the band likelihood's gradient against finite differences, probabilities of
-many draws against one draw at a time, and the bootstrap's feasibility draws against the
-binomial distribution they stand for."""
+many draws against one draw at a time, the calibration check's moments against enumeration and
+simulation, and the simulated and bootstrap draws against the binomial distributions they stand
+for."""
 
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
@@ -132,6 +133,70 @@ def test_the_bootstraps_probabilities_are_the_draws_at_the_tested_configurations
     assert fit.draw_probabilities.shape == (50, fit.configs.n.size)
     np.testing.assert_allclose(fit.draw_probabilities, fit.design.probabilities(fit.draws),
                                rtol=1e-13, atol=1e-15)
+
+
+def _pearson_by_enumeration(n: np.ndarray, p: np.ndarray, bin_of: np.ndarray, n_bins: int):
+    """Mean and variance of the calibration X² by summing over every outcome of a few cells."""
+    from itertools import product
+
+    from flexflip_cli.analysis.checks import _pearson
+
+    values, probs = [], []
+    for ks in product(*(range(int(m) + 1) for m in n)):
+        ks = np.array(ks, float)
+        obs = np.bincount(bin_of, weights=ks, minlength=n_bins)
+        values.append(float(_pearson(obs, n, p, bin_of, n_bins)[0]))
+        probs.append(float(np.prod(stats.binom.pmf(ks, n, p))))
+    values, probs = np.array(values), np.array(probs)
+    mean = float(probs @ values)
+    return mean, float(probs @ (values - mean) ** 2)
+
+
+@pytest.mark.parametrize("n, p, bin_of", [
+    ([5, 5, 5], [0.1, 0.5, 0.9], [0, 0, 1]),
+    ([3, 4, 2, 5], [0.02, 0.3, 0.97, 0.6], [0, 1, 1, 2]),
+    ([1, 1, 6], [0.5, 0.2, 0.999], [1, 1, 1]),
+    ([5, 5, 5, 5], [0.8, 0.8, 0.05, 0.4], [0, 1, 2, 3]),
+])
+def test_calibration_moments_are_the_statistics_exact_ones(n, p, bin_of) -> None:
+    """The mean and variance the calibration p-value uses, against the same moments summed over
+    every possible outcome of the cells (binomial pmf from scipy)."""
+    from flexflip_cli.analysis.checks import _pearson_moments
+
+    n, p, bin_of = np.array(n, float), np.array(p), np.array(bin_of)
+    mean, var = _pearson_moments(n, p, bin_of, 4)
+    exact_mean, exact_var = _pearson_by_enumeration(n, p, bin_of, 4)
+    assert mean == pytest.approx(exact_mean, rel=1e-9)
+    assert var == pytest.approx(exact_var, rel=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 600), st.floats(1e-3, 1 - 1e-3), st.integers(0, 5)),
+                min_size=1, max_size=40), st.integers(0, 2**32 - 1))
+def test_calibration_moments_match_simulated_counts(cells, seed) -> None:
+    """Over many simulated data sets (counts drawn by numpy's binomial sampler, cell by cell),
+    the X² statistic's sample mean and variance agree with the exact moments within sampling
+    error; the variance's standard error is estimated from the same simulations. Bins whose
+    count varies by less than one success are left to simulation by the check (their moments
+    hang on outcomes too rare for any sample to show), so every bin here has Var(S) ≥ 1."""
+    from flexflip_cli.analysis.checks import _pearson, _pearson_moments
+
+    n = np.array([c[0] for c in cells], float)
+    p = np.array([c[1] for c in cells])
+    bin_of = np.array([c[2] for c in cells])
+    bin_var = np.bincount(bin_of, weights=n * p * (1 - p), minlength=6)
+    assume(np.all(bin_var[np.bincount(bin_of, minlength=6) > 0] >= 1.0))
+    rng = np.random.default_rng(seed)
+    sets = 20_000
+    k = rng.binomial(n.astype(int)[None, :], p[None, :], size=(sets, n.size)).astype(float)
+    obs = np.stack([np.bincount(bin_of, weights=row, minlength=6) for row in k])
+    x2 = _pearson(obs, n, p, bin_of, 6)
+    mean, var = _pearson_moments(n, p, bin_of, 6)
+    d = x2 - x2.mean()
+    se_mean = np.sqrt(x2.var() / sets)
+    se_var = np.sqrt(max(np.mean(d ** 4) - x2.var() ** 2, 0.0) / sets)
+    assert abs(x2.mean() - mean) <= 5.0 * se_mean + 1e-9
+    assert abs(x2.var(ddof=1) - var) <= 5.0 * se_var + 1e-9
 
 
 @pytest.mark.parametrize("n, p", [(550, 1e-9), (550, 1.0 - 1e-9), (1000, 1e-6), (1000, 1.0 - 1e-6),

@@ -10,6 +10,7 @@ import math
 from dataclasses import replace
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from flexflip_cli.analysis.band import band_fit
@@ -187,3 +188,35 @@ def test_the_band_counts_predicted_feasible_cells_over_the_whole_grid_it_spans()
     assert 0.75 * full_counts.sum() <= part_counts.sum() <= 1.25 * full_counts.sum()
     assert np.abs(part_counts - full_counts).max() <= 0.25 * full_counts.max()
     assert part.law.n_feasible == int(part_counts.sum())
+
+
+@pytest.mark.parametrize("seed, trials_per_cell", [(2, 5), (3, 5), (5, 40)])
+def test_calibration_p_values_agree_with_a_brute_force_parametric_bootstrap(seed, trials_per_cell) -> None:
+    """Each x's calibration p-value against the share of 4000 data sets, drawn at the fitted
+    rates by numpy's binomial sampler, whose Pearson X² (written out here) reaches the
+    observed one: the scaled χ² the check uses stays within a few hundredths of it."""
+    truth = _paper_truth(floor=0.03)
+    df = pd.concat([truth.trials(np.random.default_rng(seed * 100 + r)) for r in range(trials_per_cell // 5)])
+    fit = band_fit(df, n_draws=0)
+    checks = check_band(fit)
+    cfg = fit.configs
+    p = np.clip(fit.predicted(), 1e-9, 1 - 1e-9)
+    edges = np.array([0.0, 0.05, 0.2, 0.4, 0.6, 0.8, 0.95, 1.0 + 1e-9])
+    third = np.minimum((3 * (cfg.z_mm - cfg.z_mm.min()) / np.ptp(cfg.z_mm)).astype(int), 2)
+    bins = np.clip(np.searchsorted(edges, p, side="right") - 1, 0, 6) + 7 * third
+    rng = np.random.default_rng(seed)
+    sims = rng.binomial(cfg.n[None, :], p[None, :], size=(4000, p.size))
+    for check in checks.calibration:
+        at = cfg.x_mm == check.x_mm
+        b, n, q = bins[at], cfg.n[at], p[at]
+
+        def x2(k):
+            o = np.stack([np.bincount(b, weights=row, minlength=21) for row in np.atleast_2d(k)])
+            e = np.bincount(b, weights=n * q, minlength=21)
+            v = np.bincount(b, weights=n * q * (1 - q), minlength=21)
+            return (((o - e) ** 2)[:, v > 1e-9] / v[v > 1e-9]).sum(axis=1)
+
+        observed = x2(cfg.k[at].astype(float))[0]
+        assert observed == pytest.approx(check.statistic, rel=1e-9)
+        brute = float(np.mean(x2(sims[:, at].astype(float)) >= observed))
+        assert abs(check.p_value - brute) <= 0.04, (check.x_mm, check.p_value, brute)

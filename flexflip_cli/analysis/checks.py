@@ -1,9 +1,9 @@
 """Checks that say when the band model does not describe the data, and when methods disagree.
 
 - Calibration per x: observed against predicted successes in bins of the predicted rate within
-  thirds of the z range, Pearson X² with its p-value from a parametric bootstrap at the fitted
-  parameters (the plain χ² approximation is poor with five trials per configuration): the
-  simulated statistics fix a scaled χ² (Satterthwaite) whose tail gives the p-value.
+  thirds of the z range, Pearson X² with its p-value from a scaled χ² (Satterthwaite) that has
+  the statistic's mean and variance under binomial counts at the fitted rates (the plain χ²
+  approximation is poor with five trials per configuration; see calibration_checks).
 - Shape: likelihood-ratio tests (χ²₁) of the band against the band with one more term: `skew`
   (wider on one side of the centre line: lopsided), `curvature` (a centre line curved in z) and
   `peak_z` (a peak that changes with z).
@@ -24,9 +24,9 @@ from flexflip_cli.analysis.band import EXTENSIONS, BandFit, fit_band_model
 from flexflip_cli.analysis.law import LawFit
 from flexflip_cli.analysis.threads import one_blas_thread
 
+N_SIM = 400       # simulated sets for the calibration check's bins of rare outcomes
 WARN_P = 0.01      # a check below this warns
 REJECT_P = 0.001   # below this the band model is taken not to describe the data
-N_SIM = 400
 _BIN_EDGES = np.array([0.0, 0.05, 0.2, 0.4, 0.6, 0.8, 0.95, 1.0 + 1e-9])
 _SHAPE_WORDS = {
     "skew": "lopsided (the band is wider on one side of its centre line)",
@@ -91,7 +91,9 @@ class BandChecks:
             "calibration_overall": {"statistic": _num(self.overall.statistic),
                                     "p_value": _num(self.overall.p_value),
                                     "test": "Pearson X² over bins of predicted rate × thirds of z, "
-                                            f"parametric bootstrap ({N_SIM} sets), scaled χ² tail"},
+                                            "scaled χ² tail with the statistic's mean and variance "
+                                            f"(exact, and from {N_SIM} simulated sets for bins of rare "
+                                            "outcomes)"},
             "shape": [{"term": s.term, "meaning": _SHAPE_WORDS[s.term],
                        "estimate": _num(s.estimate), "unit": _EXT_UNITS[s.term],
                        "lr_statistic": _num(s.lr_statistic), "p_value": _num(s.p_value)}
@@ -123,14 +125,30 @@ def _successes_per_group(k: np.ndarray, group: np.ndarray, n_groups: int) -> np.
                        minlength=k.shape[0] * n_groups).reshape(k.shape[0], n_groups)
 
 
-def _tail(observed: float, simulated: np.ndarray) -> float:
-    """Upper-tail p-value of `observed` under the simulated null, through a scaled χ² matched to
-    the simulations' mean and variance (Satterthwaite), so p-values below 1/N_SIM exist."""
-    mean, var = float(simulated.mean()), float(simulated.var(ddof=1))
+def _tail(observed: float, mean: float, var: float) -> float:
+    """Upper-tail p-value of `observed` through a scaled χ² with the statistic's mean and
+    variance under the fitted model (Satterthwaite)."""
     if not (mean > 0 and var > 0):
         return 1.0 if observed <= mean + 1e-9 else 0.0
     scale, dof = var / (2.0 * mean), 2.0 * mean * mean / var
     return float(special.chdtrc(dof, observed / scale))
+
+
+def _pearson_moments(n: np.ndarray, p: np.ndarray, bin_of: np.ndarray,
+                     n_bins: int) -> tuple[float, float]:
+    """Mean and variance of `_pearson`'s X² when every cell's successes are Binomial(n, p).
+
+    Each used bin adds Z² with Z = (S − E[S]) / sd(S) for S a sum of independent binomials:
+    E[Z²] = 1 and Var(Z²) = 2 + κ₄(S) / Var(S)², where κ₄(S) = Σ n·p·q·(1 − 6·p·q) is the sum
+    of the cells' fourth cumulants. Bins hold disjoint cells, so their terms are independent
+    and the moments add: exactly what simulating the counts at the fitted rates estimates,
+    without the simulation's noise or its cost.
+    """
+    pq = p * (1.0 - p)
+    var = np.bincount(bin_of, weights=n * pq, minlength=n_bins)
+    kappa4 = np.bincount(bin_of, weights=n * pq * (1.0 - 6.0 * pq), minlength=n_bins)
+    use = var > 1e-9
+    return float(use.sum()), float(np.sum(2.0 + kappa4[use] / var[use] ** 2))
 
 
 _SPARSE = 1e-3  # below this chance of seeing the rarer outcome at all, a count is drawn by U alone
@@ -186,7 +204,16 @@ def _count_given_one(n: np.ndarray, p: np.ndarray, v: np.ndarray, pi0: np.ndarra
 
 def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCheck, ...],
                                                              CalibrationCheck]:
-    """Per-x and overall calibration tests of the fitted band."""
+    """Per-x and overall calibration tests of the fitted band.
+
+    The null distribution of each X² is a scaled χ² with the statistic's mean and variance
+    under binomial counts at the fitted rates. Bins whose count varies by at least one success
+    (Var(S) ≥ 1) add their exact moments (`_pearson_moments`: their terms' kurtosis is
+    bounded). The other bins, far off the band or on a peak near 1, are dominated by outcomes
+    too rare to count on: the moments of their share come from N_SIM simulated sets, as the
+    typical data set sees them, so one success where the model says almost none weighs
+    against the model instead of inflating the variance it is judged by.
+    """
     configs = fit.configs
     p = np.clip(fit.predicted(), 1e-9, 1 - 1e-9)
     n_rate_bins = _BIN_EDGES.size - 1
@@ -197,32 +224,37 @@ def calibration_checks(fit: BandFit, seed: int = 0) -> tuple[tuple[CalibrationCh
     z_third = np.minimum((3 * (z - z.min()) / max(np.ptp(z), 1e-9)).astype(int), 2)
     bin_of = rate_bin + n_rate_bins * z_third
     n_bins = 3 * n_rate_bins
-    rng = np.random.default_rng(seed)
-    sims = simulated_successes(rng, configs.n, p, N_SIM)
     x_index = np.searchsorted(configs.grid_x_mm, configs.x_mm)
-    # Successes per (x, bin), observed and in each simulated set, all counted at once.
     group, n_groups = x_index * n_bins + bin_of, configs.grid_x_mm.size * n_bins
-    obs_bins = _successes_per_group(configs.k.astype(float), group, n_groups)
-    # Per (x, bin) and set, from the configuration-major simulations without a transposed copy.
-    sim_bins = np.bincount((group[:, None] * N_SIM + np.arange(N_SIM)).ravel(),
+    obs_bins = _successes_per_group(configs.k.astype(float), group, n_groups)[0]
+    n = configs.n.astype(float)
+    regular_group = np.bincount(group, weights=n * p * (1.0 - p), minlength=n_groups) >= 1.0
+    regular = regular_group[group]
+    # Simulated sets of the cells in the other bins only, summed per (x, bin) and set.
+    rng = np.random.default_rng(seed)
+    rare = np.flatnonzero(~regular)
+    sims = simulated_successes(rng, configs.n[rare], p[rare], N_SIM)
+    sim_bins = np.bincount((group[rare, None] * N_SIM + np.arange(N_SIM)).ravel(),
                            weights=sims.T.ravel(), minlength=n_groups * N_SIM,
                            ).reshape(n_groups, N_SIM).T
     per_x = []
-    total_obs = np.zeros(1)
-    total_sim = np.zeros(N_SIM)
+    totals = np.zeros(3)  # observed X², exact mean and variance of the regular bins, over all x
+    total_sim = np.zeros(N_SIM)  # the simulated bins' X², per set, over all x
     for j, x in enumerate(configs.grid_x_mm):
         sel = x_index == j
         at_x = slice(j * n_bins, (j + 1) * n_bins)
-        obs = _pearson(obs_bins[:, at_x], configs.n[sel], p[sel], bin_of[sel], n_bins)
-        sim = _pearson(sim_bins[:, at_x], configs.n[sel], p[sel], bin_of[sel], n_bins)
-        total_obs = total_obs + obs
-        total_sim = total_sim + sim
-        p_value = _tail(obs[0], sim)
-        per_x.append(CalibrationCheck(float(x), float(obs[0]), float(p_value),
+        stat = float(_pearson(obs_bins[at_x], configs.n[sel], p[sel], bin_of[sel], n_bins)[0])
+        reg = sel & regular
+        mean, var = _pearson_moments(n[reg], p[reg], bin_of[reg], n_bins)
+        irr = sel & ~regular
+        sim = _pearson(sim_bins[:, at_x], configs.n[irr], p[irr], bin_of[irr], n_bins) \
+            if irr.any() else np.zeros(N_SIM)
+        totals += (stat, mean, var)
+        total_sim += sim
+        per_x.append(CalibrationCheck(float(x), stat, _tail(stat, mean + sim.mean(), var + sim.var(ddof=1)),
                                       int(np.unique(bin_of[sel]).size)))
-    p_all = _tail(total_obs[0], total_sim)
-    overall = CalibrationCheck(math.nan, float(total_obs[0]), float(p_all),
-                               int(np.unique(bin_of).size))
+    p_all = _tail(totals[0], totals[1] + total_sim.mean(), totals[2] + total_sim.var(ddof=1))
+    overall = CalibrationCheck(math.nan, float(totals[0]), p_all, int(np.unique(bin_of).size))
     return tuple(per_x), overall
 
 

@@ -31,7 +31,7 @@ from flexflip_cli.analysis.methods import fit_report
 from flexflip_cli.analysis.threshold import threshold_fit
 
 N_TRIALS = 1_000_000
-ROUNDS = 3
+ROUNDS = 7
 
 
 def write_trials(path, n: int, seed: int = 0, text_success: bool = False) -> None:
@@ -72,7 +72,7 @@ def fit_parts(df: pd.DataFrame) -> dict[str, float]:
     out["band_fit (multi-start ML, profiles, 1000 draws)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     check_band(band)
-    out["check_band (calibration 400 sets, 3 LR fits)"] = time.perf_counter() - t0
+    out["check_band (calibration, 3 LR fits)"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     threshold_fit(configs, band=band)
     out["threshold_fit (rule, 1000-draw bootstrap)"] = time.perf_counter() - t0
@@ -111,8 +111,12 @@ def test_fit_of_a_million_trials(tmp_path, text_success):
         base, base_cpu = t[base_name], cpu[base_name]
         print(f"  {base_name:34s} {base:6.2f} s [{base_cpu:5.2f}]")
         for name, goal in (("fit --method threshold", 1.5), ("fit --method band", 3.0)):
-            print(f"  {name:34s} {t[name]:6.2f} s [{cpu[name]:5.2f}]   {t[name] / base:4.2f}x plain pandas "
-                  f"(goal <= {goal:g}; CPU {cpu[name] / base_cpu:4.2f}x)")
+            # Each round's ratio to the baseline run just before it, then their median: a
+            # change of the machine's load between rounds does not enter the ratio.
+            ratio = statistics.median(f[0] / b[0] for f, b in zip(times[name], times[base_name]))
+            cpu_ratio = statistics.median(f[1] / b[1] for f, b in zip(times[name], times[base_name]))
+            print(f"  {name:34s} {t[name]:6.2f} s [{cpu[name]:5.2f}]   {ratio:4.2f}x plain pandas "
+                  f"(goal <= {goal:g}; CPU {cpu_ratio:4.2f}x; median of the rounds' ratios)")
         print("  a threshold fit of the loaded trials, call by call:")
         for name, seconds in parts.items():
             print(f"    {name:50s} {statistics.median(seconds):6.3f} s")
