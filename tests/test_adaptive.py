@@ -117,6 +117,35 @@ def test_aiming_at_the_law_only_stops_on_the_law_and_recovers_it(tmp_path):
     assert manifest["adaptive"]["targets"] == ["slope", "theta"]
 
 
+class PlateauBand(PlantedBand):
+    """A planted band whose x-shape no quadratic follows: the same peak and width at x = 40, 50 and
+    60 mm, then a cliff (peak 0.3 at 70 mm, the floor at 80 mm); every x's feasible count is far
+    from the rule's edge (ratio 1 or 0)."""
+
+    def probability(self, x, z, theta):
+        x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
+        peak = np.interp(x, [40.0, 60.0, 70.0, 80.0], [0.9, 0.9, 0.3, FLOOR])
+        d = theta - (SLOPE * z + INTERCEPT)
+        return FLOOR + (peak - FLOOR) * np.exp(-0.5 * (d / 1.5) ** 2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 4])
+def test_a_band_whose_x_shape_is_no_quadratic_gets_the_rules_interval(tmp_path, seed):
+    """The design's model is quadratic in x, the planted band is not: the x interval it reports
+    is still the threshold rule applied to the planted rates, and so is the law."""
+    model = PlateauBand()
+    truth = planted_interval(model, GRID)
+    assert truth == [40.0, 60.0]
+    settings = AdaptiveSettings(max_trials=1500, batch=40)
+    result, decisions = run_planted(tmp_path / "run", settings, seed=seed, model=model)
+    law = decisions[-1]["law"]
+    assert law["x_interval_mm"] == truth, law["x_membership"]
+    assert abs(law["slope_deg_per_mm"] - SLOPE) <= 0.05
+    assert abs(law["theta_mid_deg"] - (SLOPE * 118.0 + INTERCEPT)) <= 0.5
+    assert result.done < GRID.n_configs
+
+
 class EdgeBand(PlantedBand):
     """A planted band whose x = 70 mm sits on the threshold rule's edge: its feasible-cell count
     is the nearest the grid allows to x_fraction × the best x's, set here by bisection."""
@@ -229,6 +258,22 @@ def test_resume_of_an_adaptive_run_refuses_new_adaptive_options(tmp_path):
     assert (run / "trials.sqlite").read_bytes() == before
 
 
+def bench_band():
+    """The benchmark's planted band as its docstring states it: θ = −0.6 z + 81.3, best x 70 mm."""
+    class Band:
+        def probability(self, x, z, theta):
+            peak = 0.04 + 0.9 * np.exp(-(((x - 70.0) / 22.0) ** 2))
+            width = 1.3 * np.exp(-(((x - 70.0) / 45.0) ** 2))
+            return 0.04 + (peak - 0.04) * np.exp(-0.5 * ((theta - (-0.6 * z + 81.3)) / width) ** 2)
+    return Band()
+
+
+def counted_cells(model, grid, threshold=0.6):
+    """Cells with P ≥ threshold per grid x, by plain loops."""
+    return [sum(model.probability(x, z, t) >= threshold for z in grid.z.values() for t in grid.theta.values())
+            for x in grid.x.values()]
+
+
 @pytest.mark.slow
 def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
     """The README's benchmark command (here with one seed of one scenario) prints the table."""
@@ -248,10 +293,15 @@ def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
     assert int(rows["adaptive"][2]) == int(rows["random"][2]) < 9100
     assert "truth planted: slope -0.6000" in r.stdout and "goal planted adaptive:" in r.stdout
     assert "goal planted law-only:" in r.stdout and "a second full grid:" in r.stdout
+    # The rule on the planted band's own rates (its peak and width at x = 60, 70, 80 mm, counted here).
+    assert "rule on the true rates (exact rates): feasible cells per x " \
+           f"{[int(c) for c in counted_cells(bench_band(), GridSpec.paper())]}, cut 0.7 × 48 = 33.6, x (60.0, 80.0)" in r.stdout
     import pandas as pd
 
     df = pd.read_csv(tmp_path / "rows.csv")
     assert set(df["design"]) == {"adaptive", "law-only", "random", "full grid", "2nd-grid"} and (df["seed"] == 0).all()
+    # The planted band is far from the rule's edge: a full grid gives the rule's interval.
+    assert bool(df.loc[df["design"] == "full grid", "x_vs_rule"].iloc[0])
 
 
 @pytest.mark.slow

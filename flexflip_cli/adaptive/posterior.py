@@ -170,11 +170,13 @@ class _Objective:
         d = self.frame.degree + 1
         a, c, h = beta[0], beta[1], beta[2]
         g = special.expit(self.powers @ beta[3:3 + d])
-        inv_w2 = np.exp(-2.0 * (self.powers @ beta[3 + d:]))
+        # Capped as in probability(): on its way the optimiser may narrow an x's band to nothing
+        # (a band that vanishes faster than the quadratic follows), which must not overflow into 0 · ∞.
+        inv_w2 = np.exp(np.minimum(-2.0 * (self.powers @ beta[3 + d:]), 2.0 * math.log(1e12)))
         s = special.expit(h)
         floor = 0.5 * s
         r = self.theta - a * self.zc - c
-        q = r * r * inv_w2
+        q = np.minimum(r * r * inv_w2, 1e4)
         e = np.exp(-0.5 * q)
         p = floor + (g - floor) * e
         amp = (g - floor) * e

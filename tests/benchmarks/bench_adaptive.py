@@ -6,6 +6,13 @@ intercept and best x differ from the paper's (truth: its own centre line). Every
 scored with the same posterior (flexflip_cli.adaptive) so that only the choice of trials
 differs; the full grid is also fitted with `band_fit`.
 
+Columns beyond the errors: x=full, the share of seeds whose x interval is the full grid's (same
+seed); x=truth, the truth's interval (for the mechanics rig the band fit's); P(x) med and P≥0.9,
+the posterior probability of the reported interval and how often it reaches the stop rule's 0.9;
+x=rule, the share whose interval is the threshold rule applied to the true success rates (exact
+for the surrogate and the planted band; for the mechanics rig estimated from MECHANICS_REPEATS
+trials per cell, twice, independently, to show how settled the rule itself is there).
+
 Run: python tests/benchmarks/bench_adaptive.py [--seeds 20] [--scenario NAME ...]
  or: pytest tests/benchmarks/bench_adaptive.py -s   (20 seeds; FLEXFLIP_BENCH_SEEDS overrides)
 """
@@ -31,6 +38,7 @@ from flexflip_cli.grid import GridSpec
 
 ROOT = Path(__file__).resolve().parents[2]
 GOAL_TRIALS, GOAL_SLOPE, GOAL_THETA = 1100, 0.05, 0.5
+MECHANICS_REPEATS = 400  # trials per cell for the mechanics rig's own success rates (the rule's truth)
 
 
 class PlantedBand:
@@ -88,14 +96,36 @@ class Truth:
     theta_mid: float
     x_interval: tuple[float, float]
     source: str
+    # The threshold rule applied to the true success rates (exact, or estimated from many trials
+    # per cell): feasible-cell count per grid x, and the interval it gives.
+    rule_counts: tuple[int, ...] = ()
+    rule_interval: tuple[float, float] | None = None
+    rule_source: str = ""
+    # Where the rates are estimated: the rule on a second, independent estimate of the same size.
+    rule_check: tuple[tuple[int, ...], tuple[float, float]] | None = None
+
+
+def rule_on_rates(p: np.ndarray, grid: GridSpec) -> tuple[tuple[int, ...], tuple[float, float]]:
+    counts = (np.asarray(p) >= 0.6).reshape(len(grid.x.values()), -1).sum(axis=1)
+    return tuple(int(c) for c in counts), threshold_rule(counts, grid.x.values())
+
+
+def estimated_rates(model: Any, grid: GridSpec, repeats: int, stream: int = 0) -> np.ndarray:
+    """Success rate of every grid cell from `repeats` trials each (seeded apart from every design's)."""
+    rates = np.empty(grid.n_configs)
+    for i, (x, z, t) in enumerate(grid.configs()):
+        rng = np.random.default_rng([4242, stream, i])
+        rates[i] = sum(model.decide(float(x), float(z), float(t), rng).outcome == "success"
+                       for _ in range(repeats)) / repeats
+    return rates
 
 
 def truth_from_model(model: Any, grid: GridSpec, slope: float, intercept: float) -> Truth:
     z_mid = 0.5 * (grid.z.start + grid.z.values()[-1])
     c = grid.configs()
     p = model.success_probability(*c.T) if hasattr(model, "success_probability") else model.probability(*c.T)
-    per_x = (p >= 0.6).reshape(len(grid.x.values()), -1).sum(axis=1)
-    return Truth(slope, slope * z_mid + intercept, threshold_rule(per_x, grid.x.values()), "model centre line")
+    counts, interval = rule_on_rates(p, grid)
+    return Truth(slope, slope * z_mid + intercept, interval, "model centre line", counts, interval, "exact rates")
 
 
 def frame_of(rows: np.ndarray) -> pd.DataFrame:
@@ -109,8 +139,12 @@ def truth_from_band_fit(model: Any, grid: GridSpec) -> Truth:
     z_mid = 0.5 * (grid.z.start + grid.z.values()[-1])
     rows = np.concatenate([run_grid(model, grid, 1000 + k) for k in range(4)])
     law = band_fit(frame_of(rows), n_draws=0).law
+    counts, interval = rule_on_rates(estimated_rates(model, grid, MECHANICS_REPEATS), grid)
+    check = rule_on_rates(estimated_rates(model, grid, MECHANICS_REPEATS, stream=1), grid)
     return Truth(law.slope_deg_per_mm, law.slope_deg_per_mm * z_mid + law.intercept_deg,
-                 tuple(law.x_interval_mm), "band fit of 4 pooled full grids")
+                 tuple(law.x_interval_mm), "band fit of 4 pooled full grids", counts, interval,
+                 f"rates from {MECHANICS_REPEATS} trials per cell, standard error ≤ {0.5 / MECHANICS_REPEATS ** 0.5:.3f}",
+                 check)
 
 
 def scenarios() -> dict[str, tuple[Any, GridSpec, Truth]]:
@@ -164,7 +198,9 @@ def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: lis
                 "slope_hw": s.slope_half_width, "theta_hw": s.theta_half_width,
                 "x_vs_full": s.x_interval_mm == full_interval if design != "full grid" else np.nan,
                 "x_vs_truth": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.x_interval),
+                "x_vs_rule": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.rule_interval),
                 "p_interval": s.p_interval,
+                "x_interval": "–".join(f"{v:g}" for v in s.x_interval_mm) if s.x_interval_mm else "none",
                 "law_settled_at": settled,
                 "median_choose_s": float(np.median(choose)),
                 "max_choose_s": max(choose),
@@ -180,7 +216,7 @@ def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: lis
 def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
     df = pd.DataFrame(rows)
     lines = [f"{'scenario':<10} {'design':<9} {'trials med':>10} {'p90':>6} {'|Δslope| med':>12} {'≤0.05':>6} "
-             f"{'|Δθ̂| med':>9} {'≤0.5°':>6} {'both':>6} {'x=full':>7} {'x=truth':>7} {'P(x) med':>8} "
+             f"{'|Δθ̂| med':>9} {'≤0.5°':>6} {'both':>6} {'x=full':>7} {'x=truth':>7} {'P(x) med':>8} {'P≥0.9':>6} {'x=rule':>6} "
              f"{'law settled med':>15}"]
     for (scen, design), g in df.groupby(["scenario", "design"], sort=False):
         both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
@@ -190,7 +226,7 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
             f"{scen:<10} {design:<9} {g.trials.median():>10.0f} {np.percentile(g.trials, 90):>6.0f} "
             f"{g.slope_err.median():>12.4f} {(g.slope_err <= GOAL_SLOPE).mean():>6.0%} {g.theta_err.median():>9.3f} "
             f"{(g.theta_err <= GOAL_THETA).mean():>6.0%} {both:>6.0%} {x_full} {g.x_vs_truth.mean():>7.0%} "
-            f"{g.p_interval.median():>8.2f} {settled}")
+            f"{g.p_interval.median():>8.2f} {(g.p_interval >= 0.9).mean():>6.0%} {g.x_vs_rule.mean():>6.0%} {settled}")
     ad_all = df[df.design.isin(["adaptive", "law-only"])]
     lines.append("")
     lines.append(f"choosing one batch: median {ad_all.median_choose_s.median():.2f} s, slowest {ad_all.max_choose_s.max():.2f} s"
@@ -199,6 +235,16 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
     lines.append("")
     for scen, t in truths.items():
         lines.append(f"truth {scen}: slope {t.slope:+.4f} deg/mm, θ̂(mid-z) {t.theta_mid:.3f}°, x {t.x_interval} ({t.source})")
+        best = max(t.rule_counts)
+        lines.append(f"  rule on the true rates ({t.rule_source}): feasible cells per x {list(t.rule_counts)}, "
+                     f"cut 0.7 × {best} = {0.7 * best:.1f}, x {t.rule_interval}")
+        if t.rule_check:
+            counts, interval = t.rule_check
+            lines.append(f"  the same from a second, independent estimate of the rates: feasible cells per x {list(counts)}, "
+                         f"cut 0.7 × {max(counts)} = {0.7 * max(counts):.1f}, x {interval}")
+    for scen, sc in df.groupby("scenario", sort=False):
+        seen = sc[sc.design == "full grid"].x_interval.value_counts()
+        lines.append(f"x interval of the full grid ({scen}): " + ", ".join(f"{k} in {v} of {seen.sum()} seeds" for k, v in seen.items()))
     for scen, sc in df.groupby("scenario", sort=False):
         ceiling = sc[sc.design == "2nd-grid"].x_vs_full.mean()
         for design in ("adaptive", "law-only"):
