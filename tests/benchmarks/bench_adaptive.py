@@ -2,7 +2,8 @@
 
 Scenarios: the mock surrogate (truth: its own centre line), the paper rig's mechanics dry run
 (truth: the band fit of its full grid, pooled over four seeds), and a planted band whose slope,
-intercept and best x differ from the paper's (truth: its own centre line). Every design is
+intercept and best x differ from the paper's (truth: its own centre line), and a plateau band whose
+x-shape (flat over four x, then a cliff) the posterior's quadratic cannot follow. Every design is
 scored with the same posterior (flexflip_cli.adaptive) so that only the choice of trials
 differs; the full grid is also fitted with `band_fit`.
 
@@ -56,6 +57,19 @@ class PlantedBand:
     def decide(self, x_mm, z_mm, theta_deg, rng):
         ok = rng.random() < float(self.probability(x_mm, z_mm, theta_deg))
         return Judgement("success" if ok else "failure", None if ok else "no_contact", {})
+
+
+class PlateauBand(PlantedBand):
+    """A band whose x-shape no quadratic follows: θ = −0.75 z + 100 (5.875° at z = 125.5), the same
+    peak 0.9 and width at x = 40–70 mm, then a cliff (peak 0.15 at 80 mm, the floor at 30 and 90)."""
+
+    slope, intercept = -0.75, 100.0
+
+    def probability(self, x, z, theta):
+        x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
+        peak = np.interp(x, [30.0, 40.0, 70.0, 80.0, 90.0], [0.03, 0.9, 0.9, 0.15, 0.03])
+        d = theta - (self.slope * z + self.intercept)
+        return 0.03 + (peak - 0.03) * np.exp(-0.5 * (d / 1.3) ** 2)
 
 
 def threshold_rule(p_per_x: np.ndarray, xs: np.ndarray, fraction: float = 0.7) -> tuple[float, float]:
@@ -155,10 +169,12 @@ def scenarios() -> dict[str, tuple[Any, GridSpec, Truth]]:
     surrogate = outcome_model(prepare_profile(None, True))
     mechanics = outcome_model(prepare_profile(ROOT / "hardware_profiles" / "paper_ur10.toml", True, "mechanics"))
     planted = PlantedBand()
+    plateau = PlateauBand()
     return {
         "surrogate": (surrogate, grid, truth_from_model(surrogate, grid, surrogate.slope_deg_per_mm, surrogate.intercept_deg)),
         "mechanics": (mechanics, grid, None),  # truth computed lazily (four full grids)
         "planted": (planted, grid, truth_from_model(planted, grid, planted.slope, planted.intercept)),
+        "plateau": (plateau, grid, truth_from_model(plateau, grid, plateau.slope, plateau.intercept)),
     }
 
 
@@ -251,7 +267,9 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
             g = sc[sc.design == design]
             both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
             ok = g.trials.median() <= GOAL_TRIALS and both >= 0.9 and (design == "law-only" or g.x_vs_full.mean() >= 0.9)
-            x_part = (f", x interval = full grid's in {g.x_vs_full.mean():.0%} (a second full grid: {ceiling:.0%})"
+            x_part = (f", x interval = full grid's in {g.x_vs_full.mean():.0%} (a second full grid: {ceiling:.0%};"
+                      f" the rule's on the true rates in {g.x_vs_rule.mean():.0%}, the full grid's in "
+                      f"{sc[sc.design == 'full grid'].x_vs_rule.mean():.0%})"
                       if design == "adaptive" else " (x interval not asked for)")
             lines.append(f"goal {scen} {design}: median {g.trials.median():.0f} ≤ {GOAL_TRIALS}, both errors within goal in "
                          f"{both:.0%} ≥ 90 %{x_part}: {'met' if ok else 'NOT met'}")
@@ -261,7 +279,7 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
 def main(argv: list[str] | None = None) -> str:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--scenario", action="append", choices=["surrogate", "mechanics", "planted"])
+    ap.add_argument("--scenario", action="append", choices=["surrogate", "mechanics", "planted", "plateau"])
     ap.add_argument("--csv", type=Path, help="Also write the per-seed rows here.")
     args = ap.parse_args(argv)
     settings = AdaptiveSettings()
