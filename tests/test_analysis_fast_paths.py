@@ -118,6 +118,32 @@ def test_feasibility_draws_per_configuration_match_drawn_binomials() -> None:
     assert np.all(np.abs(fast - slow) <= 4.5 * se)
 
 
+@pytest.mark.parametrize("order", ["C", "F", "columns"])
+def test_feasibility_draws_do_not_depend_on_how_the_probabilities_lie_in_memory(order) -> None:
+    """The band's draws at the tested configurations are a column selection of its draws over
+    the whole grid (Fortran-ordered when taken with an index array): the feasibility draws
+    from them are the same as from a C-ordered copy, undecided cells included (each drawn as a
+    Binomial(n, p) rate, so near p = threshold about half reach it, not none)."""
+    rng = np.random.default_rng(3)
+    n = np.full(12, 550)
+    p = rng.uniform(0.55, 0.65, size=(400, 12))  # every cell undecided: its rate is drawn
+    if order == "F":
+        laid_out = np.asfortranarray(p)
+    elif order == "columns":
+        wide = np.zeros((400, 30))
+        at = rng.permutation(30)[:12]
+        wide[:, at] = p
+        laid_out = wide[:, at]
+    else:
+        laid_out = p.copy()
+    assert np.array_equal(laid_out, p)
+    reference = draw_feasible(np.random.default_rng(4), n, p, 0.6)
+    feasible = draw_feasible(np.random.default_rng(4), n, laid_out, 0.6)
+    assert np.array_equal(feasible, reference)
+    exact = 1.0 - stats.binom.cdf(np.ceil(0.6 * 550) - 1, 550, p)
+    assert abs(feasible.mean() - exact.mean()) < 0.03
+
+
 @pytest.mark.parametrize("share", [1.0, 0.3], ids=["full grid", "a third of the grid"])
 def test_the_bootstraps_probabilities_are_the_draws_at_the_tested_configurations(share) -> None:
     """band_fit predicts every cell of the spanned grid under each draw; the threshold method's
@@ -269,7 +295,8 @@ def test_feasibility_draws_in_doubt_beside_a_decided_outcome(monkeypatch, n, p) 
 
 
 def test_the_threshold_method_reports_what_a_fit_with_every_band_interval_reports() -> None:
-    """fit --method threshold leaves out the band's intercept and floor profiles: its output
+    """fit --method threshold leaves out the band's intercept and floor profiles and its x end
+    points' spread: its output
     (law, intervals, checks, warnings) is the threshold part of `both`, which computes them all;
     the band's slope and θ̂(mid-z) intervals are the same, the others said to be missing."""
     from flexflip_cli.analysis.band import band_fit
@@ -284,4 +311,6 @@ def test_the_threshold_method_reports_what_a_fit_with_every_band_interval_report
     full = band_fit(df, n_draws=200).law
     assert part.slope_ci95 == full.slope_ci95 and part.theta_mid_ci95 == full.theta_mid_ci95
     assert all(np.isfinite(full.intercept_ci95)) and not any(np.isfinite(part.intercept_ci95))
-    assert full.ci_note is None and "intercept" in part.ci_note
+    assert full.ci_note is None and "intercept" in part.ci_note and "x end-point" in part.ci_note
+    assert all(np.isfinite(full.x_interval_ci95_mm[0])) and not any(np.isfinite(part.x_interval_ci95_mm[0]))
+    assert part.x_interval_mm == full.x_interval_mm

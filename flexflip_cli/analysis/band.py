@@ -749,7 +749,9 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
     (P ≥ threshold on the tested cells); its end points' spread comes from `n_draws` draws of
     the Laplace approximation of the parameters. With `slope_and_mid_only` the intercept's and
     the floor's profile intervals are not computed (NaN, and said in ci_note): the threshold
-    method's output and the methods' agreement check use the slope's and θ̂(mid-z)'s alone.
+    method's output and the methods' agreement check use the slope's and θ̂(mid-z)'s alone; nor
+    are the x end points' (NaN, empty frequencies): the draws are kept at the tested
+    configurations only, for the threshold method's bootstrap.
     """
     configs = df if isinstance(df, ConfigCounts) else count_configs(df)
     _check_fittable(configs)
@@ -801,15 +803,20 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
             floor_ci, _ = _profile_ci(design, beta, nll, 2, cov)
         rng = np.random.default_rng(seed)
         draws = _laplace_draws(design, beta, cov, n_draws, rng)
-        p_draws = cell_design.probabilities(draws)
-        at_configs = _cell_index(cells, configs)
-        draw_p = p_draws if at_configs is None else p_draws[:, at_configs]
-        lo_d, hi_d = x_interval_from_counts((p_draws >= threshold).astype(float) @ onehot,
-                                            x_fraction)
-        x_lo_d = np.where(lo_d >= 0, grid_x[np.clip(lo_d, 0, None)], np.nan)
-        x_hi_d = np.where(hi_d >= 0, grid_x[np.clip(hi_d, 0, None)], np.nan)
-        x_ci = (percentile_ci95(x_lo_d), percentile_ci95(x_hi_d))
-        x_freq = (end_frequency(x_lo_d, grid_x), end_frequency(x_hi_d, grid_x))
+        if slope_and_mid_only:
+            # The threshold method's bootstrap needs the draws at the tested configurations
+            # alone; the x end points' spread over the whole grid is the band method's output.
+            draw_p = design.probabilities(draws)
+        else:
+            p_draws = cell_design.probabilities(draws)
+            at_configs = _cell_index(cells, configs)
+            draw_p = p_draws if at_configs is None else np.ascontiguousarray(p_draws[:, at_configs])
+            lo_d, hi_d = x_interval_from_counts((p_draws >= threshold).astype(float) @ onehot,
+                                                x_fraction)
+            x_lo_d = np.where(lo_d >= 0, grid_x[np.clip(lo_d, 0, None)], np.nan)
+            x_hi_d = np.where(hi_d >= 0, grid_x[np.clip(hi_d, 0, None)], np.nan)
+            x_ci = (percentile_ci95(x_lo_d), percentile_ci95(x_hi_d))
+            x_freq = (end_frequency(x_lo_d, grid_x), end_frequency(x_hi_d, grid_x))
     observed_feasible = configs.rate >= threshold
     r2, resid_sd = r2_about_line(configs.z_mm[observed_feasible],
                                  configs.theta_deg[observed_feasible],
@@ -830,7 +837,8 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
         ci_method=(f"{ci_method} (χ²₁ cut-off); x end points from {n_draws} Laplace draws"
                    if n_draws > 0 else ""),
         ci_note=("intervals not computed (--n-boot 0)" if n_draws <= 0 else
-                 "intercept and floor intervals not computed (slope and θ̂ at mid-z only)"
+                 "intercept, floor and x end-point intervals not computed (slope and θ̂ at "
+                 "mid-z only)"
                  if slope_and_mid_only else None),
         x_end_frequency=x_freq,
     )

@@ -117,7 +117,9 @@ def draw_feasible(rng: np.random.Generator, n: np.ndarray, p: np.ndarray,
     p_low = _shrink_into(special.betaincinv(m, b, _CERTAIN), m, b, lambda pi: pi <= _CERTAIN, -1)
     p_high = _shrink_into(special.betaincinv(m, b, 1.0 - _CERTAIN), m, b,
                           lambda pi: 1.0 - pi <= _CERTAIN, +1)
-    p = np.asarray(p, dtype=float)
+    # C order: the draws below write through flat views of `feasible`, which a reshape of an
+    # array in any other order (a column selection of the band's draws) would silently copy.
+    p = np.ascontiguousarray(p, dtype=float)
     feasible = p > p_high
     decided = p < p_low
     decided |= feasible
