@@ -64,6 +64,31 @@ def test_counts_of_scattered_coordinates_match_a_groupby() -> None:
     np.testing.assert_array_equal(got.k, expected["sum"])
 
 
+@pytest.mark.parametrize("odd_row", [None, 10, 599_990], ids=["whole grid", "a half-mm x early",
+                                                              "a half-mm x late"])
+def test_counts_of_many_trials_counted_in_halves_match_a_groupby(odd_row) -> None:
+    """Above half a million trials the counts are made in two halves on two threads: they add
+    up to a groupby's, also when one half holds a coordinate that is not a whole number (the
+    counts then fall back to hashing every value), and with rows left out (missing success)."""
+    rng = np.random.default_rng(21)
+    rows = 600_000
+    df = pd.DataFrame({"x_mm": rng.choice(np.arange(30.0, 91.0, 10.0), rows),
+                       "z_mm": rng.choice(np.arange(116.0, 136.0), rows),
+                       "theta_deg": rng.choice(np.arange(-3.0, 13.0), rows),
+                       "success": rng.integers(0, 2, rows).astype(float), "outcome": "success"})
+    df.loc[rng.choice(rows, 50, replace=False), "success"] = np.nan
+    if odd_row is not None:
+        df.loc[odd_row, "x_mm"] = 45.5
+    counted = df[df["success"].notna()]
+    expected = counted.groupby(["x_mm", "z_mm", "theta_deg"])["success"].agg(["size", "sum"]).reset_index()
+    got = count_configs(df)
+    np.testing.assert_array_equal(got.x_mm, expected["x_mm"])
+    np.testing.assert_array_equal(got.z_mm, expected["z_mm"])
+    np.testing.assert_array_equal(got.theta_deg, expected["theta_deg"])
+    np.testing.assert_array_equal(got.n, expected["size"])
+    np.testing.assert_array_equal(got.k, expected["sum"])
+
+
 @pytest.mark.parametrize("xs", [np.arange(30.0, 91.0, 10.0), np.arange(30.0, 100.0, 5.0)],
                          ids=["per-x basis", "quadratic basis"])
 @pytest.mark.parametrize("active", [(), *((e,) for e in EXTENSIONS)], ids=lambda a: "+".join(a) or "base")

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from flexflip_cli.analysis.load import counted_mask
+from flexflip_cli.analysis.threads import in_halves
 from flexflip_cli.errors import InputError
 
 NAN_PAIR: tuple[float, float] = (math.nan, math.nan)
@@ -50,23 +51,21 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
     if not all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in ranges):
         bad = int(np.logical_or.reduce([~np.isfinite(c) for c in coords]).sum())
         raise InputError(f"{bad} counted trial(s) have an infinite x_mm, z_mm or theta_deg")
+    success = _floats(df["success"]) if every else _floats(df["success"])[keep]
     # Each coordinate coded (see _codes) and the three codes made one key: a million trials
     # on a grid hold a few thousand keys, so counting them is a bincount rather than a
     # three-column groupby of the whole frame.
-    codes, values = zip(*(_codes(c, *r) for c, r in zip(coords, ranges)))
-    sizes = [v.size for v in values]
-    key = np.multiply(codes[0], sizes[1], dtype=np.int64)
-    key += codes[1]
-    key *= sizes[2]
-    key += codes[2]
-    success = _floats(df["success"]) if every else _floats(df["success"])[keep]
-    if math.prod(sizes) <= max(4 * key.size, 1 << 16):
-        n_all = np.bincount(key, minlength=math.prod(sizes))
+    counted = _count_on_whole_grid(coords, success, ranges)
+    if counted is not None:
+        values, n_all, k_all = counted
         used = np.flatnonzero(n_all)
-        n, k = n_all[used], np.bincount(key, weights=success, minlength=n_all.size)[used]
-    else:  # scattered values: the product grid would dwarf the trials
+        n, k = n_all[used], k_all[used]
+    else:
+        codes, values = zip(*(_codes(c, *r) for c, r in zip(coords, ranges)))
+        key = _key(codes, [v.size for v in values])
         used, index = np.unique(key, return_inverse=True)
         n, k = np.bincount(index), np.bincount(index, weights=success, minlength=used.size)
+    sizes = [v.size for v in values]
     x_code, rest = np.divmod(used, sizes[1] * sizes[2])
     z_code, t_code = np.divmod(rest, sizes[2])
     x, z, t = (np.asarray(v, float)[c] for v, c in zip(values, (x_code, z_code, t_code)))
@@ -76,6 +75,50 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
 
 
 _WHOLE_SPAN = 1 << 16  # whole-number coordinates spanning at most this many values: codes by subtraction
+
+
+def _key(codes, sizes) -> np.ndarray:
+    """One int64 key per trial from its three coordinate codes (x-major)."""
+    key = np.multiply(codes[0], sizes[1], dtype=np.int64)
+    key += codes[1]
+    key *= sizes[2]
+    key += codes[2]
+    return key
+
+
+def _count_on_whole_grid(coords: list[np.ndarray], success: np.ndarray,
+                         ranges: list[tuple[float, float]]):
+    """(values per axis, trials and successes per cell of their product grid) when every
+    coordinate is a whole number over a short span and that grid is not far larger than the
+    trials; None otherwise (codes by hashing, `_codes`).
+
+    Counted in two halves on two threads (`in_halves`); the halves' counts add up exactly
+    (whole numbers), so the result is a single pass's.
+    """
+    if not all(hi - lo < _WHOLE_SPAN and -2.0 ** 52 < lo and hi < 2.0 ** 52 for lo, hi in ranges):
+        return None
+    values = [np.arange(int(lo), int(hi) + 1, dtype=float) for lo, hi in ranges]
+    sizes = [v.size for v in values]
+    cells = math.prod(sizes)
+    if cells > max(4 * success.size, 1 << 16):  # scattered values: the grid would dwarf the trials
+        return None
+
+    def half(rows: slice):
+        codes = []
+        for c, (lo, _) in zip(coords, ranges):
+            whole = c[rows].astype(np.int64)
+            if not np.array_equal(whole, c[rows]):
+                return None
+            whole -= int(lo)
+            codes.append(whole)
+        key = _key(codes, sizes)
+        return (np.bincount(key, minlength=cells),
+                np.bincount(key, weights=success[rows], minlength=cells))
+
+    halves = in_halves(half, success.size)
+    if any(h is None for h in halves):
+        return None
+    return values, sum(h[0] for h in halves), sum(h[1] for h in halves)
 
 
 def _codes(values: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:

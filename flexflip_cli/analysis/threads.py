@@ -1,11 +1,14 @@
-"""One BLAS thread for the fitting code: its matrices have a few thousand rows at most."""
+"""One BLAS thread for the fitting code (its matrices have a few thousand rows at most), and a
+second thread for the passes over every trial."""
 
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import ParamSpec, TypeVar
 
 P = ParamSpec("P")
@@ -48,3 +51,33 @@ def one_blas_thread(fn: Callable[P, R]) -> Callable[P, R]:
             _inside.limited = False
 
     return wrapper
+
+
+_pool: ThreadPoolExecutor | None = None
+
+
+def _forget_pool() -> None:
+    """A forked child has none of its parent's threads: it makes a pool of its own."""
+    global _pool
+    _pool = None
+
+
+os.register_at_fork(after_in_child=_forget_pool)
+
+
+def in_halves(fn: Callable[[slice], R], n: int, min_rows: int = 1 << 18) -> list[R]:
+    """[fn(first half), fn(second half)] of n rows, the second half on another thread; one
+    call fn(all rows) below 2 · min_rows.
+
+    For numpy passes over large arrays, which release the GIL: on two cores the halves run
+    side by side, and each half's arrays stay nearer the cache. An exception in either half
+    reaches the caller.
+    """
+    global _pool
+    if n < 2 * min_rows:
+        return [fn(slice(0, n))]
+    if _pool is None:
+        _pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flexflip-fit")
+    second = _pool.submit(fn, slice(n // 2, n))
+    first = fn(slice(0, n // 2))
+    return [first, second.result()]
