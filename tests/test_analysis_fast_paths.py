@@ -339,3 +339,25 @@ def test_the_threshold_method_reports_what_a_fit_with_every_band_interval_report
     assert full.ci_note is None and "intercept" in part.ci_note and "x end-point" in part.ci_note
     assert all(np.isfinite(full.x_interval_ci95_mm[0])) and not any(np.isfinite(part.x_interval_ci95_mm[0]))
     assert part.x_interval_mm == full.x_interval_mm
+
+
+def test_side_by_side_returns_both_results_and_raises_either_error() -> None:
+    """The second thread of the fitting code: both results in order, the second computed on
+    another thread; an error on either side reaches the caller; a call made from that other
+    thread (a fit inside a fit's half) runs both halves there instead of waiting on itself."""
+    import threading
+
+    from flexflip_cli.analysis.threads import side_by_side
+
+    names = side_by_side(lambda: threading.current_thread().name, lambda: threading.current_thread().name)
+    assert names[0] == threading.current_thread().name and names[1] != names[0]
+
+    def boom():
+        raise ValueError("second half failed")
+
+    with pytest.raises(ValueError, match="second half"):
+        side_by_side(lambda: 1, boom)
+    with pytest.raises(ValueError, match="second half"):
+        side_by_side(boom, lambda: 1)
+    nested = side_by_side(lambda: 0, lambda: side_by_side(lambda: "a", lambda: "b"))
+    assert nested == (0, ("a", "b"))

@@ -13,6 +13,7 @@ from typing import ParamSpec, TypeVar
 
 P = ParamSpec("P")
 R = TypeVar("R")
+S = TypeVar("S")
 
 _inside = threading.local()
 _controller: tuple[int, object] | None = None  # (len(sys.modules) when made, ThreadpoolController)
@@ -54,6 +55,7 @@ def one_blas_thread(fn: Callable[P, R]) -> Callable[P, R]:
 
 
 _pool: ThreadPoolExecutor | None = None
+_POOL_PREFIX = "flexflip-fit"
 
 
 def _forget_pool() -> None:
@@ -65,19 +67,31 @@ def _forget_pool() -> None:
 os.register_at_fork(after_in_child=_forget_pool)
 
 
-def in_halves(fn: Callable[[slice], R], n: int, min_rows: int = 1 << 18) -> list[R]:
-    """[fn(first half), fn(second half)] of n rows, the second half on another thread; one
-    call fn(all rows) below 2 · min_rows.
+def side_by_side(first: Callable[[], R], second: Callable[[], S]) -> tuple[R, S]:
+    """(first(), second()), second on another thread while first runs on this one.
 
-    For numpy passes over large arrays, which release the GIL: on two cores the halves run
-    side by side, and each half's arrays stay nearer the cache. An exception in either half
-    reaches the caller.
+    For numpy passes over large arrays, which release the GIL: on two cores the two run at
+    once. An exception in either reaches the caller. Called from that other thread itself,
+    the two run one after the other (a one-thread pool cannot wait on itself).
     """
     global _pool
+    if threading.current_thread().name.startswith(_POOL_PREFIX):
+        return first(), second()
+    if _pool is None:
+        _pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=_POOL_PREFIX)
+    later = _pool.submit(second)
+    try:
+        done = first()
+    finally:
+        other = later.result() if later.exception() is None else None
+    if later.exception() is not None:
+        raise later.exception()
+    return done, other
+
+
+def in_halves(fn: Callable[[slice], R], n: int, min_rows: int = 1 << 18) -> list[R]:
+    """[fn(first half), fn(second half)] of n rows (`side_by_side`); one call fn(all rows)
+    below 2 · min_rows. Each half's arrays also stay nearer the cache."""
     if n < 2 * min_rows:
         return [fn(slice(0, n))]
-    if _pool is None:
-        _pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flexflip-fit")
-    second = _pool.submit(fn, slice(n // 2, n))
-    first = fn(slice(0, n // 2))
-    return [first, second.result()]
+    return list(side_by_side(lambda: fn(slice(0, n // 2)), lambda: fn(slice(n // 2, n))))

@@ -34,7 +34,7 @@ from flexflip_cli.analysis.law import (
     NAN_PAIR, ConfigCounts, LawFit, count_configs, grid_fields, mid_z_mm, onehot_x, r2_about_line,
     x_interval_from_counts,
 )
-from flexflip_cli.analysis.threads import one_blas_thread
+from flexflip_cli.analysis.threads import one_blas_thread, side_by_side
 from flexflip_cli.errors import InputError
 
 DEFAULT_N_BOOT = 1000
@@ -259,6 +259,8 @@ def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boo
         p_true = band.draw_probabilities[:n_boot]
     else:
         p_true = band.design.probabilities(band.draws[:n_boot])
-    estimator = apply_rule(draw_feasible(rng, configs.n, p_true, threshold), configs, x_fraction)
-    estimand = apply_rule(p_true >= threshold, configs, x_fraction)
+    # The estimand's rule (products over draws × configurations) beside the estimator's draws.
+    estimator, estimand = side_by_side(
+        lambda: apply_rule(draw_feasible(rng, configs.n, p_true, threshold), configs, x_fraction),
+        lambda: apply_rule(p_true >= threshold, configs, x_fraction))
     return None, (estimator, estimand)
