@@ -30,3 +30,37 @@ def test_intervals_cover_the_planted_truth_where_the_model_holds() -> None:
     # No family fails outright.
     per_family = rows.groupby("family")["band_slope"].mean()
     assert per_family.min() >= 0.7, per_family.to_dict()
+
+
+@pytest.mark.slow
+def test_threshold_intervals_cover_on_runs_that_test_part_of_the_grid() -> None:
+    """A run that tests a random 40 % of the grid's cells (an adaptive sweep, a partial sweep,
+    a CSV): the band model's draws are then a column selection of its draws over the whole
+    grid, and the threshold method's 95 % slope interval must still exist and hold the rule's
+    estimand (the rule on the planted rates at the tested cells) about as often as it says."""
+    import zlib
+
+    from flexflip_cli.analysis.band import band_fit
+    from flexflip_cli.analysis.law import count_configs
+    from flexflip_cli.analysis.threshold import apply_rule, threshold_fit
+    from tests.planted import draw_truth
+
+    covered, refused = [], 0
+    for seed in range(24):
+        rng = np.random.default_rng([zlib.crc32(b"part of the grid"), seed])
+        truth = draw_truth("floor_lapse", rng)
+        df = truth.trials(rng)
+        key = df["x_mm"] * 1e6 + df["z_mm"] * 1e3 + df["theta_deg"]
+        tested = rng.permutation(np.unique(key))[: int(0.4 * key.nunique())]
+        configs = count_configs(df[key.isin(tested)])
+        band = band_fit(configs, n_draws=200, seed=seed, slope_and_mid_only=True)
+        lo, hi = threshold_fit(configs, n_boot=200, seed=seed, band=band).slope_ci95
+        if not np.isfinite(lo):
+            refused += 1
+            continue
+        estimand = apply_rule(truth.rate(configs.x_mm, configs.z_mm, configs.theta_deg) >= 0.6,
+                              configs, 0.7).slope[0]
+        covered.append(lo <= estimand <= hi)
+    assert refused <= 2
+    # 22+ sets at a true 95 %: fewer than 18 covered happens by chance well under 1 % of the time.
+    assert sum(covered) >= 18, (sum(covered), len(covered))
