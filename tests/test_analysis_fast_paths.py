@@ -27,6 +27,17 @@ def _band_trials(rng: np.random.Generator, xs: np.ndarray, n: int) -> pd.DataFra
                          "success": (rng.random(n) < p).astype(float), "outcome": "success"})
 
 
+def _assert_counts_are_the_groupbys(got, counted: pd.DataFrame) -> None:
+    """count_configs' result against a pandas groupby of the trials it should count."""
+    expected = (counted.groupby(["x_mm", "z_mm", "theta_deg"], sort=True)["success"]
+                .agg(["size", "sum"]).reset_index())
+    np.testing.assert_array_equal(got.x_mm, expected["x_mm"])
+    np.testing.assert_array_equal(got.z_mm, expected["z_mm"])
+    np.testing.assert_array_equal(got.theta_deg, expected["theta_deg"])
+    np.testing.assert_array_equal(got.n, expected["size"])
+    np.testing.assert_array_equal(got.k, expected["sum"])
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from([-0.0, 0.0, 1.5, 2.0, np.nan, 1e9]),
                           st.sampled_from([3.0, -2.25, 7.0]), st.integers(0, 3),
@@ -39,14 +50,7 @@ def test_counts_per_configuration_are_a_groupby_of_the_counted_trials(rows) -> N
                  & df[["x_mm", "z_mm", "theta_deg"]].notna().all(axis=1)]
     if counted.empty:
         return
-    expected = (counted.groupby(["x_mm", "z_mm", "theta_deg"], sort=True)["success"]
-                .agg(["size", "sum"]).reset_index())
-    got = count_configs(df)
-    np.testing.assert_array_equal(got.x_mm, expected["x_mm"])
-    np.testing.assert_array_equal(got.z_mm, expected["z_mm"])
-    np.testing.assert_array_equal(got.theta_deg, expected["theta_deg"])
-    np.testing.assert_array_equal(got.n, expected["size"])
-    np.testing.assert_array_equal(got.k, expected["sum"])
+    _assert_counts_are_the_groupbys(count_configs(df), counted)
 
 
 def test_counts_of_scattered_coordinates_match_a_groupby() -> None:
@@ -80,13 +84,7 @@ def test_counts_of_many_trials_counted_in_halves_match_a_groupby(odd_row) -> Non
     if odd_row is not None:
         df.loc[odd_row, "x_mm"] = 45.5
     counted = df[df["success"].notna()]
-    expected = counted.groupby(["x_mm", "z_mm", "theta_deg"])["success"].agg(["size", "sum"]).reset_index()
-    got = count_configs(df)
-    np.testing.assert_array_equal(got.x_mm, expected["x_mm"])
-    np.testing.assert_array_equal(got.z_mm, expected["z_mm"])
-    np.testing.assert_array_equal(got.theta_deg, expected["theta_deg"])
-    np.testing.assert_array_equal(got.n, expected["size"])
-    np.testing.assert_array_equal(got.k, expected["sum"])
+    _assert_counts_are_the_groupbys(count_configs(df), counted)
 
 
 @pytest.mark.parametrize("xs", [np.arange(30.0, 91.0, 10.0), np.arange(30.0, 100.0, 5.0)],
