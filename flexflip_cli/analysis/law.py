@@ -77,6 +77,11 @@ def count_configs(df: pd.DataFrame) -> ConfigCounts:
 _WHOLE_SPAN = 1 << 16  # whole-number coordinates spanning at most this many values: codes by subtraction
 
 
+def _short_span(lo: float, hi: float) -> bool:
+    """Whole numbers between lo and hi can be coded by subtracting lo (few values, exact)."""
+    return hi - lo < _WHOLE_SPAN and -2.0 ** 52 < lo and hi < 2.0 ** 52
+
+
 def _key(codes, sizes) -> np.ndarray:
     """One int64 key per trial from its three coordinate codes (x-major)."""
     key = np.multiply(codes[0], sizes[1], dtype=np.int64)
@@ -95,7 +100,7 @@ def _count_on_whole_grid(coords: list[np.ndarray], success: np.ndarray,
     Counted in two halves on two threads (`in_halves`); the halves' counts add up exactly
     (whole numbers), so the result is a single pass's.
     """
-    if not all(hi - lo < _WHOLE_SPAN and -2.0 ** 52 < lo and hi < 2.0 ** 52 for lo, hi in ranges):
+    if not all(_short_span(lo, hi) for lo, hi in ranges):
         return None
     values = [np.arange(int(lo), int(hi) + 1, dtype=float) for lo, hi in ranges]
     sizes = [v.size for v in values]
@@ -127,7 +132,7 @@ def _codes(values: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.nda
     degrees) are coded by subtracting the least of them, some codes then unused; anything else
     by pd.factorize (hashing, as a groupby does)."""
     if values.size:
-        if hi - lo < _WHOLE_SPAN and -2.0 ** 52 < lo and hi < 2.0 ** 52:
+        if _short_span(lo, hi):
             whole = values.astype(np.int64)
             if np.array_equal(whole, values):
                 whole -= int(lo)

@@ -1,5 +1,5 @@
 """One BLAS thread for the fitting code (its matrices have a few thousand rows at most), and a
-second thread for the passes over every trial."""
+second thread for numpy passes that can run side by side."""
 
 from __future__ import annotations
 
@@ -82,11 +82,10 @@ def side_by_side(first: Callable[[], R], second: Callable[[], S]) -> tuple[R, S]
     later = _pool.submit(second)
     try:
         done = first()
-    finally:
-        other = later.result() if later.exception() is None else None
-    if later.exception() is not None:
-        raise later.exception()
-    return done, other
+    except BaseException:
+        later.exception()  # the other half finishes before the error leaves
+        raise
+    return done, later.result()
 
 
 def in_halves(fn: Callable[[slice], R], n: int, min_rows: int = 1 << 18) -> list[R]:
