@@ -189,6 +189,59 @@ def test_an_x_on_the_rules_edge_is_named_as_undecided(tmp_path):
     assert "; undecided " in line and "70 mm: P(in) " in line.split("; undecided ", 1)[1]
 
 
+class OffGridBand(PlantedBand):
+    """The planted band's centre line moved 12° above the grid's θ range at every z, or its peak
+    lowered below the threshold: no grid cell reaches P = 0.6."""
+
+    def __init__(self, lift_deg=0.0, peak=0.92):
+        self.lift, self.peak = lift_deg, peak
+
+    def probability(self, x, z, theta):
+        x, z, theta = np.broadcast_arrays(*(np.asarray(v, float) for v in (x, z, theta)))
+        d = theta - (SLOPE * z + INTERCEPT + self.lift)
+        return FLOOR + (self.peak - FLOOR) * np.exp(-0.5 * (d / 1.5) ** 2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model", [OffGridBand(lift_deg=12.0 + 14.0), OffGridBand(peak=0.4)], ids=["outside", "low-peak"])
+def test_a_grid_without_a_feasible_cell_stops_early_and_says_why(tmp_path, model):
+    """When no configuration can reach the threshold the design does not spend the budget: two
+    posteriors in a row sure of it end the run, the decision says why, and fit refuses in one line."""
+    assert max(model.probability(*GRID.configs().T)) < 0.6
+    settings = AdaptiveSettings(max_trials=1500, batch=40)
+    result, decisions = run_planted(tmp_path / "run", settings, seed=4, model=model)
+    final = decisions[-1]
+    assert result.status == "finished" and final["stop"]
+    assert final["reason"].startswith("no configuration of the grid reaches the threshold"), final["reason"]
+    assert final["law"]["x_interval_mm"] is None and final["law"]["p_interval"] >= 0.9
+    assert decisions[-2]["law"]["x_interval_mm"] is None and decisions[-2]["law"]["p_interval"] >= 0.9
+    assert result.done <= 400 < settings.max_trials
+    assert len(read_trials(tmp_path / "run")) == result.done
+
+
+def test_a_planted_band_inside_the_grid_never_stops_as_missing(tmp_path):
+    """The same design on the planted band inside the grid: no step is taken for "no band"."""
+    from flexflip_cli.adaptive.planner import NO_BAND, simulate
+
+    sim = simulate(GRID, AdaptiveSettings(max_trials=400, batch=40), 3, PlantedBand())
+    assert sim.decisions[-1].stop and sim.decisions[-1].reason != NO_BAND
+    assert all(d.summary is None or d.summary.x_interval_mm is not None or d.summary.p_interval < 0.9
+               for d in sim.decisions[-2:])
+
+
+def test_the_cli_sweep_of_a_grid_that_misses_the_band_ends_early_and_fit_refuses(tmp_path):
+    """README's command: on the mock rig a grid at z 116–117 mm (the surrogate's band lies above
+    θ = 12° there) stops after three batches instead of the 1820-trial budget."""
+    r = flexflip("sweep", "--adaptive", "--out", str(tmp_path / "run"), "--no-progress", "--z", "116:117:1")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == str(tmp_path / "run")  # stdout: the run; the decisions go to stderr
+    assert "done (no configuration of the grid reaches the threshold" in r.stderr
+    done = len(read_trials(tmp_path / "run"))
+    assert done == 120 and f"finished: {done}/{done} trials" in r.stderr  # the figure README quotes
+    fit = flexflip("fit", str(tmp_path / "run"))
+    assert fit.returncode == 2 and len(fit.stderr.strip().splitlines()) == 1 and "Traceback" not in fit.stderr
+
+
 @pytest.mark.slow
 def test_the_budget_stops_the_design_and_faults_never_count(tmp_path):
     settings = AdaptiveSettings(max_trials=200, batch=30, target_slope=0.001)
@@ -283,12 +336,12 @@ def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
     from helpers import ROOT
 
     r = subprocess.run([sys.executable, str(ROOT / "tests" / "benchmarks" / "bench_adaptive.py"), "--seeds", "1",
-                        "--scenario", "planted", "--csv", str(tmp_path / "rows.csv")],
+                        "--scenario", "planted", "--scenario", "random", "--csv", str(tmp_path / "rows.csv")],
                        capture_output=True, text=True, cwd=tmp_path, timeout=900)
     assert r.returncode == 0, r.stderr
     rows = {line.split()[1] if not line.startswith("planted    full") else "full": line.split()
             for line in r.stdout.splitlines() if line.startswith("planted ")}
-    assert set(rows) == {"adaptive", "law-only", "random", "full", "2nd-grid"}
+    assert set(rows) == {"adaptive", "law-only", "random", "full", "2nd-grid", "grid-band"}
     assert int(rows["full"][3]) == 9100 and int(rows["2nd-grid"][2]) == 9100
     assert int(rows["adaptive"][2]) == int(rows["random"][2]) < 9100
     assert "truth planted: slope -0.6000" in r.stdout and "goal planted adaptive:" in r.stdout
@@ -299,9 +352,19 @@ def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
     import pandas as pd
 
     df = pd.read_csv(tmp_path / "rows.csv")
-    assert set(df["design"]) == {"adaptive", "law-only", "random", "full grid", "2nd-grid"} and (df["seed"] == 0).all()
+    assert set(df["design"]) == {"adaptive", "law-only", "random", "full grid", "2nd-grid", "grid-band"}
+    assert (df["seed"] == 0).all() and set(df["scenario"]) == {"planted", "random"}
     # The planted band is far from the rule's edge: a full grid gives the rule's interval.
-    assert bool(df.loc[df["design"] == "full grid", "x_vs_rule"].iloc[0])
+    planted = df[df["scenario"] == "planted"]
+    assert bool(planted.loc[planted["design"] == "full grid", "x_vs_rule"].iloc[0])
+    # The random family's band 0, its rates counted here by plain loops: the margin the table reports.
+    assert "random bands: 1 bands" in r.stdout and "x = rule on the exact rates, grid-band:" in r.stdout
+    sys.path.insert(0, str(ROOT / "tests" / "benchmarks"))
+    from bench_adaptive import RandomBand
+
+    counts = np.array(counted_cells(RandomBand(0), GridSpec.paper()), float)
+    margin = np.min(np.abs(counts - 0.7 * counts.max()))
+    assert np.allclose(df.loc[df["scenario"] == "random", "rule_margin"], margin)
 
 
 @pytest.mark.slow

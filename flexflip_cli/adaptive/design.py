@@ -321,3 +321,11 @@ def stop_rule(law: dict, previous: dict | None, target_slope: float, target_thet
     if not met(previous, target_slope, target_theta, target_p, targets):
         return False
     return "x" not in targets or list(previous["x_interval_mm"]) == list(law["x_interval_mm"])
+
+
+def no_band(law: dict, previous: dict | None, target_p: float) -> bool:
+    """Two consecutive posteriors (one batch apart) both give P ≥ target_p that no configuration of
+    the grid reaches the threshold: the band lies outside the grid, or peaks below the threshold.
+    Neither the x interval nor a law of feasible configurations can come from more of these trials."""
+    return previous is not None and all(
+        s["x_interval_mm"] is None and s["p_interval"] >= target_p for s in (law, previous))

@@ -15,11 +15,15 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from flexflip_cli.adaptive.design import (
-    TARGETS, Candidates, Summary, analyse, greedy_batch, score, serpentine, space_filling, stop_rule, target_weights,
+    TARGETS, Candidates, Summary, analyse, greedy_batch, no_band, score, serpentine, space_filling, stop_rule,
+    target_weights,
 )
 from flexflip_cli.adaptive.posterior import Observations, fit_posterior
 from flexflip_cli.errors import InputError
 from flexflip_cli.grid import GridSpec, PlannedTrial
+
+NO_BAND = ("no configuration of the grid reaches the threshold (two posteriors in a row): the band lies "
+           "outside the grid or peaks below the threshold; widen --theta or --z, or check the rig")
 
 # Tags the planner's random streams, so they never coincide with the mock rig's per-trial seeds.
 _STREAM = 0xADA
@@ -180,6 +184,8 @@ def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_p
     if stop_rule(s.to_json(), previous, settings.target_slope, settings.target_theta, settings.target_p_interval,
                  settings.targets):
         return Decision(batch, n_planned, [], True, "targets met", s, {}, time.perf_counter() - t0)
+    if no_band(s.to_json(), previous, settings.target_p_interval):
+        return Decision(batch, n_planned, [], True, NO_BAND, s, {}, time.perf_counter() - t0)
     room = settings.max_trials - n_planned
     if room <= 0:
         return Decision(batch, n_planned, [], True, f"--max-trials {settings.max_trials} reached", s, {},

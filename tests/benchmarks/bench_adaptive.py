@@ -59,6 +59,37 @@ class PlantedBand:
         return Judgement("success" if ok else "failure", None if ok else "no_contact", {})
 
 
+class RandomBand(PlantedBand):
+    """One of a family of bands drawn from seeded ranges, none of them the design's model: slope
+    −1.2…0.3 deg/mm, θ̂(125.5 mm) 3–9°, width 0.7–2°, a Gaussian peak over x (best x 30–90 mm,
+    fall-off 15–40 mm, 0.75–0.97), a floor up to 0.08, a width that grows or shrinks by up to 40 %
+    over 60 mm of x, and a third of them flat-topped (exp(−½|d/w|⁴) across θ)."""
+
+    def __init__(self, seed: int) -> None:
+        rng = np.random.default_rng([31337, seed])
+        self.slope, self.theta_at_125 = rng.uniform(-1.2, 0.3), rng.uniform(3.0, 9.0)
+        self.intercept = self.theta_at_125 - 125.5 * self.slope
+        self.width, self.best_x, self.fall_off = rng.uniform(0.7, 2.0), rng.uniform(30, 90), rng.uniform(15, 40)
+        self.peak, self.floor = rng.uniform(0.75, 0.97), rng.uniform(0.0, 0.08)
+        self.width_trend, self.power = rng.uniform(-0.4, 0.4), rng.choice([2.0, 2.0, 4.0])
+
+    def probability(self, x, z, theta):
+        x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
+        peak = self.floor + (self.peak - self.floor) * np.exp(-(((x - self.best_x) / self.fall_off) ** 2))
+        width = self.width * np.clip(1.0 + self.width_trend * (x - self.best_x) / 60.0, 0.3, 3.0)
+        d = theta - (self.slope * z + self.intercept)
+        return self.floor + (peak - self.floor) * np.exp(-0.5 * np.abs(d / width) ** self.power)
+
+
+class RandomBands:
+    """The `random` scenario: seed k runs on RandomBand(k), scored against its own centre line and
+    the rule on its exact rates."""
+
+    def at(self, seed: int, grid: GridSpec) -> tuple[RandomBand, Truth]:
+        band = RandomBand(seed)
+        return band, truth_from_model(band, grid, band.slope, band.intercept)
+
+
 class PlateauBand(PlantedBand):
     """A band whose x-shape no quadratic follows: θ = −0.75 z + 100 (5.875° at z = 125.5), the same
     peak 0.9 and width at x = 40–70 mm, then a cliff (peak 0.15 at 80 mm, the floor at 30 and 90)."""
@@ -161,6 +192,31 @@ def truth_from_band_fit(model: Any, grid: GridSpec) -> Truth:
                  check)
 
 
+def rule_margin(truth: Truth) -> float:
+    """How far (feasible cells) the x closest to the rule's cut is from it."""
+    counts = np.asarray(truth.rule_counts, float)
+    return float(np.min(np.abs(counts - 0.7 * counts.max())))
+
+
+@dataclass(frozen=True)
+class BandFitReading:
+    """`fit --method band` of a set of trials, in the fields the table reads from a posterior summary."""
+
+    slope: float
+    theta_mid: float
+    x_interval_mm: tuple[float, float] | None
+    slope_half_width: float = np.nan
+    theta_half_width: float = np.nan
+    p_interval: float = np.nan
+
+    @classmethod
+    def of(cls, rows: np.ndarray, grid: GridSpec) -> BandFitReading:
+        law = band_fit(frame_of(rows), n_draws=0).law
+        z_mid = 0.5 * (grid.z.start + grid.z.values()[-1])
+        x = tuple(float(v) for v in law.x_interval_mm) if law.x_interval_mm else None
+        return cls(law.slope_deg_per_mm, law.slope_deg_per_mm * z_mid + law.intercept_deg, x)
+
+
 def scenarios() -> dict[str, tuple[Any, GridSpec, Truth]]:
     from flexflip_cli.runner import outcome_model
     from flexflip_cli.sweeps import prepare_profile
@@ -175,15 +231,19 @@ def scenarios() -> dict[str, tuple[Any, GridSpec, Truth]]:
         "mechanics": (mechanics, grid, None),  # truth computed lazily (four full grids)
         "planted": (planted, grid, truth_from_model(planted, grid, planted.slope, planted.intercept)),
         "plateau": (plateau, grid, truth_from_model(plateau, grid, plateau.slope, plateau.intercept)),
+        "random": (RandomBands(), grid, None),  # a band and its truth per seed
     }
 
 
 def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: list[int],
           settings: AdaptiveSettings) -> tuple[list[dict[str, Any]], Truth]:
-    truth = truth or truth_from_band_fit(model, grid)
+    family = model if isinstance(model, RandomBands) else None
+    truth = truth or (None if family else truth_from_band_fit(model, grid))
     law_only = replace(settings, targets=("slope", "theta"))
     rows = []
     for seed in seeds:
+        if family:
+            model, truth = family.at(seed, grid)
         t0 = time.perf_counter()
         sim = simulate(grid, settings, seed, model)
         wall = time.perf_counter() - t0
@@ -196,7 +256,8 @@ def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: lis
         designs = {"adaptive": (sim, sim.final), "law-only": (sim_law, sim_law.final),
                    "random": (None, summarise(grid, settings, run_random(model, grid, seed, n), seed)),
                    "full grid": (None, summarise(grid, settings, full, seed)),
-                   "2nd-grid": (None, summarise(grid, settings, other, seed))}
+                   "2nd-grid": (None, summarise(grid, settings, other, seed)),
+                   "grid-band": (None, BandFitReading.of(full, grid))}
         full_interval = designs["full grid"][1].x_interval_mm
         # Baseline for the time to choose a batch, measured now: one band_fit of the same trials.
         t_fit = time.perf_counter()
@@ -210,9 +271,10 @@ def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: lis
             rows.append({
                 "scenario": name, "seed": seed, "design": design,
                 "trials": len(run.trials) if run else (n if design == "random" else len(full)),
+                "rule_margin": rule_margin(truth),
                 "slope_err": abs(s.slope - truth.slope), "theta_err": abs(s.theta_mid - truth.theta_mid),
                 "slope_hw": s.slope_half_width, "theta_hw": s.theta_half_width,
-                "x_vs_full": s.x_interval_mm == full_interval if design != "full grid" else np.nan,
+                "x_vs_full": s.x_interval_mm == full_interval if design not in ("full grid", "grid-band") else np.nan,
                 "x_vs_truth": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.x_interval),
                 "x_vs_rule": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.rule_interval),
                 "p_interval": s.p_interval,
@@ -226,7 +288,7 @@ def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: lis
         print(f"  {name} seed {seed}: {n} trials ({sim.decisions[-1].reason}), slope {sim.final.slope:+.3f} "
               f"θ̂ {sim.final.theta_mid:.2f} x {sim.final.x_interval_mm}; law only {len(sim_law.trials)} trials, "
               f"slope {sim_law.final.slope:+.3f} [{wall:.0f} s]", file=sys.stderr, flush=True)
-    return rows, truth
+    return rows, (None if family else truth)
 
 
 def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
@@ -238,11 +300,14 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
         both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
         settled = f"{g.law_settled_at.median():>15.0f}" if g.law_settled_at.notna().any() else f"{'':>15}"
         x_full = f"{g.x_vs_full.mean():>7.0%}" if g.x_vs_full.notna().any() else f"{'—':>7}"
+        has_p = g.p_interval.notna().any()  # a band fit gives no posterior probability
+        p_med = f"{g.p_interval.median():>8.2f}" if has_p else f"{'—':>8}"
+        p_hit = f"{(g.p_interval >= 0.9).mean():>6.0%}" if has_p else f"{'—':>6}"
         lines.append(
             f"{scen:<10} {design:<9} {g.trials.median():>10.0f} {np.percentile(g.trials, 90):>6.0f} "
             f"{g.slope_err.median():>12.4f} {(g.slope_err <= GOAL_SLOPE).mean():>6.0%} {g.theta_err.median():>9.3f} "
             f"{(g.theta_err <= GOAL_THETA).mean():>6.0%} {both:>6.0%} {x_full} {g.x_vs_truth.mean():>7.0%} "
-            f"{g.p_interval.median():>8.2f} {(g.p_interval >= 0.9).mean():>6.0%} {g.x_vs_rule.mean():>6.0%} {settled}")
+            f"{p_med} {p_hit} {g.x_vs_rule.mean():>6.0%} {settled}")
     ad_all = df[df.design.isin(["adaptive", "law-only"])]
     lines.append("")
     lines.append(f"choosing one batch: median {ad_all.median_choose_s.median():.2f} s, slowest {ad_all.max_choose_s.max():.2f} s"
@@ -250,6 +315,8 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
                  f" median {ad_all.band_fit_s.median():.2f} s (ratio {ad_all.median_choose_s.median() / ad_all.band_fit_s.median():.2f}×)")
     lines.append("")
     for scen, t in truths.items():
+        if t is None:
+            continue
         lines.append(f"truth {scen}: slope {t.slope:+.4f} deg/mm, θ̂(mid-z) {t.theta_mid:.3f}°, x {t.x_interval} ({t.source})")
         best = max(t.rule_counts)
         lines.append(f"  rule on the true rates ({t.rule_source}): feasible cells per x {list(t.rule_counts)}, "
@@ -258,7 +325,11 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
             counts, interval = t.rule_check
             lines.append(f"  the same from a second, independent estimate of the rates: feasible cells per x {list(counts)}, "
                          f"cut 0.7 × {max(counts)} = {0.7 * max(counts):.1f}, x {interval}")
+    if "random" in set(df.scenario):
+        lines += random_lines(df[df.scenario == "random"])
     for scen, sc in df.groupby("scenario", sort=False):
+        if scen == "random":
+            continue
         seen = sc[sc.design == "full grid"].x_interval.value_counts()
         lines.append(f"x interval of the full grid ({scen}): " + ", ".join(f"{k} in {v} of {seen.sum()} seeds" for k, v in seen.items()))
     for scen, sc in df.groupby("scenario", sort=False):
@@ -276,10 +347,30 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
     return "\n".join(lines)
 
 
+def random_lines(sc: pd.DataFrame) -> list[str]:
+    """The random bands: how often each design's x interval is the rule's on the band's exact
+    rates, over all bands and over those whose every x is ≥ 2 cells from the cut, and how often the
+    design is right when it stops on its targets (P ≥ 0.9 twice in a row)."""
+    per_band = sc[sc.design == "adaptive"]
+    clear = set(per_band.seed[per_band.rule_margin >= 2])
+    out = [f"random bands: {len(per_band)} bands (RandomBand(seed)); in {len(per_band) - len(clear)} of them an x is "
+           f"within 2 feasible cells of the rule's cut"]
+    for design in ("adaptive", "random", "full grid", "2nd-grid", "grid-band"):
+        g = sc[sc.design == design]
+        g_clear = g[g.seed.isin(clear)]
+        out.append(f"  x = rule on the exact rates, {design}: {g.x_vs_rule.mean():.0%} of all bands, "
+                   f"{g_clear.x_vs_rule.mean():.0%} of the {len(g_clear)} with every x ≥ 2 cells from the cut")
+    stopped = per_band[per_band.reason == "targets met"]
+    out.append(f"  the adaptive design stopped on its targets in {len(stopped)} of {len(per_band)} bands and its "
+               f"interval was the rule's in {int(stopped.x_vs_rule.sum())} of them; the other "
+               f"{len(per_band) - len(stopped)} ran to --max-trials, naming the x still undecided")
+    return out
+
+
 def main(argv: list[str] | None = None) -> str:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--scenario", action="append", choices=["surrogate", "mechanics", "planted", "plateau"])
+    ap.add_argument("--scenario", action="append", choices=["surrogate", "mechanics", "planted", "plateau", "random"])
     ap.add_argument("--csv", type=Path, help="Also write the per-seed rows here.")
     args = ap.parse_args(argv)
     settings = AdaptiveSettings()
