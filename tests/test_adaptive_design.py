@@ -125,3 +125,56 @@ def test_posterior_covers_a_planted_band():
     gamma = 0.5 * special.expit(post.beta[:, 2])
     assert abs(float(post.weight @ gamma) - floor) < 0.03
     assert post.ess > 100
+
+
+def band_by_hand(beta, x, z, theta):
+    """P(success) of the design's model written out from its definition, one configuration at a time."""
+    u = (x - 60.0) / 30.0
+    floor = 0.5 * special.expit(beta[2])
+    peak = special.expit(beta[3] + beta[4] * u + beta[5] * u * u)
+    width = np.exp(beta[6] + beta[7] * u + beta[8] * u * u)
+    kappa = 2.0 * np.exp(beta[9])
+    r = theta - beta[0] * (z - 125.5) - beta[1]
+    return floor + (peak - floor) * np.exp(-0.5 * np.abs(r / width) ** kappa)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_the_objective_is_the_model_and_its_gradient_is_exact(seed):
+    """The negative log posterior and its gradient at random parameters: P against the model written
+    out by hand, the gradient against central finite differences (every parameter, the band's shape κ too)."""
+    from flexflip_cli.adaptive.posterior import _Objective
+
+    rng = np.random.default_rng(seed)
+    frame = Frame.from_axes(XS, ZS, TS)
+    c = CAND.configs[rng.integers(0, len(CAND), 200)]
+    obs = Observations.from_trials(c[:, 0], c[:, 1], c[:, 2], (rng.random(200) < 0.3).astype(float))
+    obj = _Objective(frame, obs)
+    mean, sd = frame.prior()
+    beta = mean + 0.5 * sd * rng.standard_normal(mean.size)
+    beta[1] = rng.uniform(2.0, 10.0)  # the band inside the θ range, where P varies
+    p, _ = obj.parts(beta)
+    assert np.allclose(p, band_by_hand(beta, obs.x_mm, obs.z_mm, obs.theta_deg), rtol=1e-9, atol=1e-12)
+    _, grad = obj(beta)
+    h = 1e-6 * np.maximum(1.0, np.abs(beta))
+    numeric = np.array([(obj(beta + h[i] * np.eye(beta.size)[i])[0] - obj(beta - h[i] * np.eye(beta.size)[i])[0]) / (2 * h[i])
+                        for i in range(beta.size)])
+    assert np.allclose(grad, numeric, rtol=1e-4, atol=1e-4 * max(1.0, float(np.abs(numeric).max())))
+
+
+def test_posterior_finds_a_flat_topped_band():
+    """Data drawn from a band flat across θ (exp(−½|r/w|⁴)): the posterior's shape κ is well above
+    the Gaussian's 2 and covers 4, and the slope is still covered."""
+    a, b = -0.8, 108.0
+    frame = Frame.from_axes(XS, ZS, TS)
+    rng = np.random.default_rng(7)
+    c = CAND.configs[rng.integers(0, len(CAND), 4000)]
+    u = (c[:, 0] - 60.0) / 30.0
+    peak = special.expit(2.0 - 1.5 * u ** 2)
+    p = 0.03 + (peak - 0.03) * np.exp(-0.5 * np.abs((c[:, 2] - a * c[:, 1] - b) / 1.8) ** 4)
+    y = (rng.random(len(c)) < p).astype(float)
+    post = fit_posterior(frame, Observations.from_trials(c[:, 0], c[:, 1], c[:, 2], y), np.random.default_rng(1))
+    kappa_lo, kappa_hi = weighted_quantile(2.0 * np.exp(post.beta[:, -1]), post.weight, np.array([0.025, 0.975]))
+    assert 2.5 < kappa_lo <= 4.0 <= kappa_hi, (kappa_lo, kappa_hi)
+    slope_lo, slope_hi = weighted_quantile(post.beta[:, 0], post.weight, np.array([0.025, 0.975]))
+    assert slope_lo <= a <= slope_hi

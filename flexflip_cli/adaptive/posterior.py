@@ -2,11 +2,18 @@
 
 The model (issue 9's parametrisation):
 
-    P(success | x, z, θ) = γ + (peak(x) − γ) · exp(−½ ((θ − a (z − z_mid) − c) / w(x))²)
+    P(success | x, z, θ) = γ + (peak(x) − γ) · exp(−½ |(θ − a (z − z_mid) − c) / w(x)|^κ)
 
 with γ = ½ · expit(h) a chance-success floor in [0, ½), logit(peak) and log w polynomials of
 degree ≤ 2 in u = (x − x_mid) / x_half (x_mid, x_half: the grid's centre and half range), so
-peak < 1 leaves room for lapses. c is θ̂ at mid-z (deg), a the slope (deg/mm).
+peak < 1 leaves room for lapses. c is θ̂ at mid-z (deg), a the slope (deg/mm). κ = 2 e^η is the
+band's shape across θ, one for the rig: 2 a Gaussian band, larger a flat top with steep edges.
+
+Why a shape at all: the x interval counts the cells whose P reaches the threshold, the band's
+width at that level, and a Gaussian fitted to a flat-topped band (the mechanics dry run's, a third
+of the benchmark's random bands) gets that width wrong by a few cells wherever the trials sit. With
+κ the design's reading of the mechanics rig agrees with the full grid's in 90 % of seeds instead
+of 70 %, and it settles the surrogate and the planted band in fewer trials (the benchmark).
 
 Why quadratic in x and not free per x as the band fit has it: the x interval is the threshold
 rule on predicted feasible cells, and each x's count hangs on where its peak crosses the
@@ -14,7 +21,7 @@ threshold. Free per x, that count follows each x's own noise, and two full grids
 give different intervals (the benchmark measured 20–35 % agreement on the planted band and the
 mechanics dry run, against 95 % with the quadratic); smoothed over x it is reproducible.
 
-Parameters β = [a, c, h, peak coefficients…, log-width coefficients…]. The prior is Gaussian and
+Parameters β = [a, c, h, peak coefficients…, log-width coefficients…, η]. The prior is Gaussian and
 weak, scaled to the grid (the band's centre anywhere in, or a little beyond, the tested θ range;
 slopes up to a few times θ span / z span). The posterior is approximated by a Laplace fit at the
 maximum a-posteriori point whose covariance seeds a multivariate-t proposal; importance weights
@@ -31,6 +38,7 @@ import numpy as np
 from scipy import optimize, special, stats
 
 _P_EPS = 1e-9
+_ETA_CAP = 2.0  # the band's shape κ = 2 e^η kept within 0.27–15 (a spike to a box)
 
 
 @dataclass(frozen=True)
@@ -60,7 +68,7 @@ class Frame:
 
     @property
     def n_params(self) -> int:
-        return 3 + 2 * (self.degree + 1)
+        return 4 + 2 * (self.degree + 1)
 
     def powers(self, x_mm: np.ndarray) -> np.ndarray:
         """(n, degree+1) powers of u = (x − x_mid)/x_half."""
@@ -79,7 +87,8 @@ class Frame:
         mean[3], sd[3] = 1.5, 1.5                          # peak ≈ 0.8, anywhere in (0.05, 0.99)
         sd[4:3 + d] = 1.5
         mean[3 + d], sd[3 + d] = math.log(max(span / 6.0, 0.25)), 0.8
-        sd[4 + d:] = 0.8
+        sd[4 + d:3 + 2 * d] = 0.8
+        mean[-1], sd[-1] = 0.0, 0.35                       # shape κ = 2 e^η: Gaussian (2) a priori, ~1–4
         return mean, sd
 
 
@@ -132,12 +141,13 @@ def probability(beta: np.ndarray, frame: Frame, powers: np.ndarray, zc: np.ndarr
     # A far-off residual of a narrow band squares to ∞ (P = floor there, as it should); a width
     # below 1e-12 deg is a spike whatever its value, and the cap keeps 0 · ∞ out of the residuals.
     with np.errstate(over="ignore"):
-        inv_w = np.minimum(np.exp(-(beta[:, 3 + d:] @ pw.T)), 1e12)
-        _fill(out, beta, zc, theta, inverse, ux.size, contiguous, inv_w, amp, floor)
+        inv_w = np.minimum(np.exp(-(beta[:, 3 + d:3 + 2 * d] @ pw.T)), 1e12)
+        half_kappa = np.exp(np.clip(beta[:, -1:], -_ETA_CAP, _ETA_CAP))
+        _fill(out, beta, zc, theta, inverse, ux.size, contiguous, inv_w, amp, floor, half_kappa)
     return out
 
 
-def _fill(out, beta, zc, theta, inverse, n_x, contiguous, inv_w, amp, floor) -> None:
+def _fill(out, beta, zc, theta, inverse, n_x, contiguous, inv_w, amp, floor, half_kappa) -> None:
     """The band term x by x into out (see probability)."""
     for j in range(n_x):
         cols = slice(int(np.searchsorted(inverse, j)), int(np.searchsorted(inverse, j, side="right"))) \
@@ -147,6 +157,7 @@ def _fill(out, beta, zc, theta, inverse, n_x, contiguous, inv_w, amp, floor) -> 
         r -= beta[:, 1:2]
         r *= inv_w[:, j:j + 1]
         np.square(r, out=r)
+        np.power(r, half_kappa, out=r)
         r *= -0.5
         np.exp(r, out=r)
         r *= amp[:, j:j + 1]
@@ -172,20 +183,26 @@ class _Objective:
         g = special.expit(self.powers @ beta[3:3 + d])
         # Capped as in probability(): on its way the optimiser may narrow an x's band to nothing
         # (a band that vanishes faster than the quadratic follows), which must not overflow into 0 · ∞.
-        inv_w2 = np.exp(np.minimum(-2.0 * (self.powers @ beta[3 + d:]), 2.0 * math.log(1e12)))
+        inv_w2 = np.exp(np.minimum(-2.0 * (self.powers @ beta[3 + d:3 + 2 * d]), 2.0 * math.log(1e12)))
+        hk = math.exp(min(max(beta[-1], -_ETA_CAP), _ETA_CAP))  # κ / 2
         s = special.expit(h)
         floor = 0.5 * s
         r = self.theta - a * self.zc - c
         q = np.minimum(r * r * inv_w2, 1e4)
-        e = np.exp(-0.5 * q)
+        positive = q > 0
+        log_q = np.log(np.where(positive, q, 1.0))
+        qk = np.where(positive, np.exp(np.minimum(hk * log_q, math.log(1e4))), 0.0)  # (r / w)^κ
+        e = np.exp(-0.5 * qk)
         p = floor + (g - floor) * e
         amp = (g - floor) * e
-        jac = np.empty((p.size, 3 + 2 * d))
-        np.multiply(amp * r, inv_w2, out=jac[:, 1])
+        slope_q = np.where(positive, hk * qk / np.where(positive, q, 1.0), 0.0)  # d(q^hk)/dq
+        jac = np.empty((p.size, 4 + 2 * d))
+        np.multiply(amp * r * slope_q, inv_w2, out=jac[:, 1])
         np.multiply(jac[:, 1], self.zc, out=jac[:, 0])
         np.multiply(1.0 - e, 0.5 * s * (1.0 - s), out=jac[:, 2])
         np.multiply((e * g * (1.0 - g))[:, None], self.powers, out=jac[:, 3:3 + d])
-        np.multiply((amp * q)[:, None], self.powers, out=jac[:, 3 + d:])
+        np.multiply((amp * hk * qk)[:, None], self.powers, out=jac[:, 3 + d:3 + 2 * d])
+        jac[:, -1] = -0.5 * amp * hk * qk * log_q
         return p, jac
 
     def __call__(self, beta: np.ndarray) -> tuple[float, np.ndarray]:
@@ -279,7 +296,7 @@ def _local_optima(obj: _Objective, rng: np.random.Generator, n_random: int) -> l
     d = obj.frame.degree + 1
     for _ in range(n_random):
         beta = base.copy()
-        beta[3:] = obj.prior_mean[3:] + 0.7 * obj.prior_sd[3:] * rng.standard_normal(2 * d)
+        beta[3:] = obj.prior_mean[3:] + 0.7 * obj.prior_sd[3:] * rng.standard_normal(beta.size - 3)
         beta[0] += 0.1 * obj.prior_sd[0] * rng.standard_normal()
         starts.append(beta)
     results = [optimize.minimize(obj, st, jac=True, method="BFGS", options={"gtol": 1e-5, "maxiter": 500})
