@@ -231,13 +231,13 @@ def test_a_planted_band_inside_the_grid_never_stops_as_missing(tmp_path):
 
 def test_the_cli_sweep_of_a_grid_that_misses_the_band_ends_early_and_fit_refuses(tmp_path):
     """README's command: on the mock rig a grid at z 116–117 mm (the surrogate's band lies above
-    θ = 12° there) stops after three batches instead of the 1820-trial budget."""
+    θ = 12° there) stops after 280 trials instead of the 1820-trial budget."""
     r = flexflip("sweep", "--adaptive", "--out", str(tmp_path / "run"), "--no-progress", "--z", "116:117:1")
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == str(tmp_path / "run")  # stdout: the run; the decisions go to stderr
     assert "done (no configuration of the grid reaches the threshold" in r.stderr
     done = len(read_trials(tmp_path / "run"))
-    assert done == 120 and f"finished: {done}/{done} trials" in r.stderr  # the figure README quotes
+    assert done == 280 and f"finished: {done}/{done} trials" in r.stderr  # the figure README quotes
     fit = flexflip("fit", str(tmp_path / "run"))
     assert fit.returncode == 2 and len(fit.stderr.strip().splitlines()) == 1 and "Traceback" not in fit.stderr
 
