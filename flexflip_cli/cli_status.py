@@ -28,7 +28,39 @@ def read_state_table(run: Path) -> dict[str, str]:
         raise InputError(f"cannot read the journal of {run}: {exc}") from None
 
 
-def run_status_json(st: Any, live: Any, sentinel: dict[str, Any] | None) -> dict[str, Any]:
+def last_decision(run: Path) -> dict[str, Any] | None:
+    """An adaptive run's latest design decision (`batches` table); None for a grid sweep."""
+    from flexflip_cli.analysis.journal import connect_readonly
+
+    try:
+        conn = connect_readonly(Path(run) / "trials.sqlite")
+        try:
+            row = conn.execute("SELECT decision FROM batches ORDER BY batch DESC LIMIT 1").fetchone()
+        finally:
+            conn.close()
+    except sqlite3.OperationalError:  # no batches table: a grid sweep, or a run older than adaptive sweeps
+        return None
+    except sqlite3.Error as exc:
+        raise InputError(f"cannot read the design decisions of {run}: {exc}") from None
+    return json.loads(row[0]) if row else None
+
+
+def design_line(decision: dict[str, Any]) -> str:
+    """One status line for an adaptive run: the latest batch, whether and why the design stopped,
+    the x interval and the half-widths against the targets."""
+    from flexflip_cli.adaptive.text import targets_text
+
+    state = (f"done ({decision['reason']})" if decision.get("stop")
+             else f"{decision.get('n_chosen', 0)} trials chosen ({decision.get('reason', '')})")
+    law = decision.get("law") or {}
+    x = law.get("x_interval_mm")
+    where = f"; x {x[0]:g}–{x[1]:g} mm (P {law['p_interval']:.2f})" if x else (
+        f"; x none (P {law['p_interval']:.2f})" if law else "")
+    return f"design    batch {decision.get('batch', 0)}: {state}{where}; {targets_text(decision)}"
+
+
+def run_status_json(st: Any, live: Any, sentinel: dict[str, Any] | None,
+                    decision: dict[str, Any] | None = None) -> dict[str, Any]:
     """The `status --json` object: the progress counts and the liveness fields."""
     cfg = st.current_config
     return {
@@ -49,6 +81,8 @@ def run_status_json(st: Any, live: Any, sentinel: dict[str, Any] | None) -> dict
         "eta_s": st.eta_s,
         "updated_at": st.updated_at,
         "sentinel": sentinel,
+        # An adaptive run's latest design decision as the journal keeps it (null for a grid sweep).
+        "adaptive": None if decision is None else {k: decision.get(k) for k in ("batch", "stop", "reason", "law")},
     }
 
 
@@ -97,17 +131,20 @@ def directory_status(run: Path, *, watch: bool, interval_s: float, as_json: bool
     while True:
         try:
             st, live, sentinel = snapshot(run)
+            decision = last_decision(run)
         except FlexflipError as exc:
             typer.echo(f"flexflip: error: {exc}", err=True)
             raise typer.Exit(exc.exit_code) from None
         if as_json:
-            typer.echo(json.dumps(run_status_json(st, live, sentinel)))
+            typer.echo(json.dumps(run_status_json(st, live, sentinel, decision)))
         else:
             text = format_status(replace(st, status=live.describe()))
             if sentinel:
                 from flexflip_cli.sentinel import format_summary
 
                 text += f"\n{format_summary(sentinel)}"
+            if decision:
+                text += f"\n{design_line(decision)}"
             typer.echo(text)
         updates += 1
         if not watch or live.final or (max_updates and updates >= max_updates):

@@ -240,6 +240,14 @@ def test_the_cli_sweep_of_a_grid_that_misses_the_band_ends_early_and_fit_refuses
     assert done == 280 and f"finished: {done}/{done} trials" in r.stderr  # the figure README quotes
     fit = flexflip("fit", str(tmp_path / "run"))
     assert fit.returncode == 2 and len(fit.stderr.strip().splitlines()) == 1 and "Traceback" not in fit.stderr
+    # status names the design's last decision, for a person and for a script.
+    st = flexflip("status", str(tmp_path / "run"))
+    assert st.returncode == 0 and "design    batch " in st.stdout
+    assert "done (no configuration of the grid reaches the threshold" in st.stdout.split("design    batch ", 1)[1]
+    js = json.loads(flexflip("status", str(tmp_path / "run"), "--json").stdout)
+    batches = read_batches(tmp_path / "run")
+    assert js["adaptive"]["batch"] == batches[-1]["batch"] == len(batches) - 1 and js["adaptive"]["stop"] is True
+    assert js["adaptive"]["reason"] == batches[-1]["reason"] and js["adaptive"]["law"]["x_interval_mm"] is None
 
 
 @pytest.mark.slow

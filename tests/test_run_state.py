@@ -127,6 +127,7 @@ def test_kill_9_reads_as_stopped_and_watch_ends(tmp_path):
     assert start_sweep("--resume", run).wait(timeout=120) == 0
     st = status_json(run)
     assert (st["state"], st["process_gone"], st["done"]) == ("finished", False, st["planned"])
+    assert st["adaptive"] is None and "design " not in flexflip("status", run).stdout  # a grid sweep
 
 
 @pytest.mark.slow

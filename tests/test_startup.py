@@ -77,3 +77,16 @@ def test_status_reads_the_journal_without_pandas_or_numpy(tmp_path):
                    env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True, capture_output=True)
     for args in (["status", run], ["status", run, "--json"]):
         assert heavy(imported(tmp_path, *args)) == set()
+
+
+def test_status_of_an_adaptive_run_reads_its_last_decision_without_numpy(tmp_path):
+    """An adaptive run's status adds the design's latest decision, still without a frame library."""
+    run = tmp_path / "run"
+    subprocess.run([sys.executable, "-m", "flexflip_cli", "sweep", "--adaptive", "--out", run, "--no-progress",
+                    "--max-trials", "120", "--batch", "20"],
+                   env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True, capture_output=True)
+    for args in (["status", run], ["status", run, "--json"]):
+        assert heavy(imported(tmp_path, *args)) == set()
+    r = subprocess.run([sys.executable, "-m", "flexflip_cli", "status", run], env={**os.environ, "PYTHONPATH": str(ROOT)},
+                       capture_output=True, text=True)
+    assert "design    batch " in r.stdout and "done (--max-trials 120 reached)" in r.stdout

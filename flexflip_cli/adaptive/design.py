@@ -23,6 +23,7 @@ import numpy as np
 from scipy.stats import qmc
 
 from flexflip_cli.adaptive.posterior import Frame, Particles, weighted_quantile
+from flexflip_cli.adaptive.text import TARGETS
 
 _BINS = 6
 _DUPLICATE_DAMPING = 0.6  # a configuration picked again keeps 40 % of its score
@@ -208,7 +209,6 @@ def mutual_information(p: np.ndarray, w: np.ndarray, label: np.ndarray, h_mean: 
     return h_mean - mass[keep] @ _entropy(p_k)
 
 
-TARGETS = ("slope", "theta", "x")
 
 
 def target_weights(s: Summary, target_slope: float, target_theta: float, target_p: float,

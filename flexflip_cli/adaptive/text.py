@@ -1,0 +1,56 @@
+"""How an adaptive sweep's decisions read, for the sweep's output, its progress bar and `status`.
+
+Plain text from a decision as the journal keeps it (`Decision.to_json()`): no numpy, so that
+`flexflip status` of an adaptive run stays as light as of a grid sweep.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+TARGETS = ("slope", "theta", "x")
+
+
+def targets_text(decision: dict[str, Any]) -> str:
+    """The current 95 % half-widths and P(interval) against their targets, e.g. for a progress bar."""
+    law, t = decision.get("law"), decision.get("targets") or {}
+    if not law:
+        return "slope ±? θ̂ ±? P(x) ?"
+    asked = t.get("asked", TARGETS)
+
+    def goal(name: str, key: str) -> str:  # a target the user did not ask for is shown, not aimed at
+        return f"/{t.get(key, float('nan')):g}" if name in asked else " (not a target)"
+
+    return (f"slope ±{law['slope_half_width']:.3f}{goal('slope', 'slope')} "
+            f"θ̂ ±{law['theta_half_width']:.2f}{goal('theta', 'theta')}° "
+            f"P(x) {law['p_interval']:.2f}{goal('x', 'p_interval')}")
+
+
+def decision_line(decision: dict[str, Any]) -> str:
+    """One line per design step: what was chosen, why, and the law with its 95 % intervals."""
+    head = f"batch {decision['batch']:>3}: "
+    if decision["stop"]:
+        head += f"done ({decision['reason']})"
+    else:
+        head += f"{decision['n_chosen']} trials ({decision['reason']}, chosen in {decision['choose_s']:.2f} s)"
+    law = decision.get("law")
+    if not law:
+        return head
+    lo, hi = law["slope_ci95"]
+    tlo, thi = law["theta_mid_ci95"]
+    x = law["x_interval_mm"]
+    xs = f"{x[0]:g}–{x[1]:g} mm" if x else "none"
+    return (f"{head}; after {law['n_trials']} judged: θ̂ = {law['slope_deg_per_mm']:+.3f} z {law['intercept_deg']:+.2f}"
+            f", slope [{lo:+.3f}, {hi:+.3f}], θ̂({law['z_mid_mm']:g}) {law['theta_mid_deg']:.2f} [{tlo:.2f}, {thi:.2f}]"
+            f", x {xs} (P {law['p_interval']:.2f}{undecided_text(decision)}); {targets_text(decision)}")
+
+
+def undecided_text(decision: dict[str, Any]) -> str:
+    """The grid x still undecided (in or out of the interval), with P(in) and the 90 % range of its
+    feasible count over the best x's, e.g. "; undecided 70 mm: P(in) 0.60, count/best 0.62–0.80 vs 0.7"."""
+    law, t = decision.get("law") or {}, decision.get("targets") or {}
+    p_target = t.get("p_interval", 0.9)
+    fraction = decision.get("x_fraction", 0.7)
+    parts = [f"{m['x_mm']:g} mm: P(in) {m['p_in']:.2f}, count/best {m['ratio_q05']:.2f}–{m['ratio_q95']:.2f} vs {fraction:g}"
+             for m in law.get("x_membership", []) if 1.0 - p_target < m["p_in"] < p_target]
+    return f"; undecided {'; '.join(parts)}" if parts else ""
