@@ -240,6 +240,10 @@ def test_the_cli_sweep_of_a_grid_that_misses_the_band_ends_early_and_fit_refuses
     assert done == 280 and f"finished: {done}/{done} trials" in r.stderr  # the figure README quotes
     fit = flexflip("fit", str(tmp_path / "run"))
     assert fit.returncode == 2 and len(fit.stderr.strip().splitlines()) == 1 and "Traceback" not in fit.stderr
+    # plan --adaptive foresees it: the same 280 trials, simulated, and why.
+    plan = flexflip("plan", "--adaptive", "--z", "116:117:1")
+    assert plan.returncode == 0 and "adaptive   ≈ 280 trials" in plan.stdout
+    assert "no configuration of the grid reaches the threshold" in plan.stdout and ", x none (P " in plan.stdout
     # status names the design's last decision, for a person and for a script.
     st = flexflip("status", str(tmp_path / "run"))
     assert st.returncode == 0 and "design    batch " in st.stdout
