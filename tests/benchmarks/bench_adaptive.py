@@ -268,8 +268,12 @@ def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: lis
             settled = next((d.n_trials_before for d in run.decisions[1:]
                             if d.summary.slope_half_width <= settings.target_slope
                             and d.summary.theta_half_width <= settings.target_theta), np.nan) if run else np.nan
+            # Had the budget been the goal's trials: the design's interval at its last decision within them.
+            early = next((d.summary for d in reversed(run.decisions)
+                          if d.summary is not None and d.n_trials_before <= GOAL_TRIALS), None) if run else None
             rows.append({
                 "scenario": name, "seed": seed, "design": design,
+                "x_vs_full_at_goal": float(early.x_interval_mm == full_interval) if early else np.nan,
                 "trials": len(run.trials) if run else (n if design == "random" else len(full)),
                 "rule_margin": rule_margin(truth),
                 "slope_err": abs(s.slope - truth.slope), "theta_err": abs(s.theta_mid - truth.theta_mid),
@@ -338,7 +342,8 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
             g = sc[sc.design == design]
             both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
             ok = g.trials.median() <= GOAL_TRIALS and both >= 0.9 and (design == "law-only" or g.x_vs_full.mean() >= 0.9)
-            x_part = (f", x interval = full grid's in {g.x_vs_full.mean():.0%} (a second full grid: {ceiling:.0%};"
+            x_part = (f", x interval = full grid's in {g.x_vs_full.mean():.0%} (at {GOAL_TRIALS} trials: "
+                      f"{g.x_vs_full_at_goal.mean():.0%}; a second full grid: {ceiling:.0%};"
                       f" the rule's on the true rates in {g.x_vs_rule.mean():.0%}, the full grid's in "
                       f"{sc[sc.design == 'full grid'].x_vs_rule.mean():.0%})"
                       if design == "adaptive" else " (x interval not asked for)")
