@@ -4,6 +4,7 @@ mutual information by its definition, the posterior on data drawn from a planted
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import special
@@ -178,3 +179,28 @@ def test_posterior_finds_a_flat_topped_band():
     assert 2.5 < kappa_lo <= 4.0 <= kappa_hi, (kappa_lo, kappa_hi)
     slope_lo, slope_hi = weighted_quantile(post.beta[:, 0], post.weight, np.array([0.025, 0.975]))
     assert slope_lo <= a <= slope_hi
+
+
+@pytest.mark.slow
+def test_the_posteriors_law_intervals_cover_planted_bands_as_often_as_they_claim():
+    """80 data sets, each from a band drawn here (slope −1.2…0.3, θ̂ 4–8° at mid-z, width 0.8–2°,
+    a Gaussian peak anywhere in x, a floor up to 0.08, half of them flat-topped: none of them the
+    model's own x-shape), 1500 trials at random grid configurations: the 95 % intervals of the slope
+    and of θ̂ at mid-z hold the planted values in at least 85 % of the sets (nominal 95 %; 68 or
+    fewer of 80 has probability 0.2 % if they are right)."""
+    frame = Frame.from_axes(XS, ZS, TS)
+    held = np.zeros(2, int)
+    for k in range(80):
+        rng = np.random.default_rng([555, k])
+        a, mid, width = rng.uniform(-1.2, 0.3), rng.uniform(4.0, 8.0), rng.uniform(0.8, 2.0)
+        best_x, fall_off, peak_max, floor = rng.uniform(30, 90), rng.uniform(20, 40), rng.uniform(0.75, 0.95), rng.uniform(0, 0.08)
+        power = rng.choice([2.0, 4.0])
+        c = CAND.configs[rng.integers(0, len(CAND), 1500)]
+        peak = floor + (peak_max - floor) * np.exp(-(((c[:, 0] - best_x) / fall_off) ** 2))
+        r = c[:, 2] - (a * (c[:, 1] - frame.z_mid_mm) + mid)
+        y = (rng.random(len(c)) < floor + (peak - floor) * np.exp(-0.5 * np.abs(r / width) ** power)).astype(float)
+        post = fit_posterior(frame, Observations.from_trials(c[:, 0], c[:, 1], c[:, 2], y), np.random.default_rng(k))
+        for j, truth in enumerate((a, mid)):
+            lo, hi = weighted_quantile(post.beta[:, j], post.weight, np.array([0.025, 0.975]))
+            held[j] += lo <= truth <= hi
+    assert held.min() >= 68, held
