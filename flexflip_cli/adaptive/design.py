@@ -209,8 +209,6 @@ def mutual_information(p: np.ndarray, w: np.ndarray, label: np.ndarray, h_mean: 
     return h_mean - mass[keep] @ _entropy(p_k)
 
 
-
-
 def target_weights(s: Summary, target_slope: float, target_theta: float, target_p: float,
                    targets: tuple[str, ...] = TARGETS) -> dict[str, float]:
     """How much each asked-for target still needs: its shortfall relative to the goal (small once met).

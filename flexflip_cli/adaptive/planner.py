@@ -19,7 +19,8 @@ from flexflip_cli.adaptive.design import (
     target_weights,
 )
 from flexflip_cli.adaptive.posterior import Observations, fit_posterior
-from flexflip_cli.adaptive.text import decision_line, targets_text, undecided_text  # noqa: F401 (their home before)
+# The decision's text moved to adaptive.text (no numpy, for `status`); importable from here as before.
+from flexflip_cli.adaptive.text import decision_line, targets_text, undecided_text  # noqa: F401
 from flexflip_cli.errors import InputError
 from flexflip_cli.grid import GridSpec, PlannedTrial
 
