@@ -2,17 +2,20 @@
 
 Scenarios: the mock surrogate (truth: its own centre line), the paper rig's mechanics dry run
 (truth: the band fit of its full grid, pooled over four seeds), and a planted band whose slope,
-intercept and best x differ from the paper's (truth: its own centre line), and a plateau band whose
-x-shape (flat over four x, then a cliff) the posterior's quadratic cannot follow. Every design is
-scored with the same posterior (flexflip_cli.adaptive) so that only the choice of trials
-differs; the full grid is also fitted with `band_fit`.
+intercept and best x differ from the paper's (truth: its own centre line), a plateau band whose
+x-shape (flat over four x, then a cliff) the posterior's quadratic cannot follow, and `random`: seed
+k runs on RandomBand(k), a band drawn from seeded ranges (truth: its own centre line and the rule on
+its exact rates). Every design is scored with the same posterior (flexflip_cli.adaptive) so that
+only the choice of trials differs; the full grid is also read by `band_fit` (the `grid-band` row).
 
 Columns beyond the errors: x=full, the share of seeds whose x interval is the full grid's (same
 seed); x=truth, the truth's interval (for the mechanics rig the band fit's); P(x) med and P≥0.9,
 the posterior probability of the reported interval and how often it reaches the stop rule's 0.9;
 x=rule, the share whose interval is the threshold rule applied to the true success rates (exact
 for the surrogate and the planted band; for the mechanics rig estimated from MECHANICS_REPEATS
-trials per cell, twice, independently, to show how settled the rule itself is there).
+trials per cell, twice, independently, to show how settled the rule itself is there). Each goal
+line also gives how often the design's interval was the full grid's at its last decision within the
+goal's 1100 trials.
 
 Run: python tests/benchmarks/bench_adaptive.py [--seeds 20] [--scenario NAME ...]
  or: pytest tests/benchmarks/bench_adaptive.py -s   (20 seeds; FLEXFLIP_BENCH_SEEDS overrides)
