@@ -260,8 +260,9 @@ def plan(
                        f"simulated on the {a['outcome_model']} model, seed {seed}: {a['reason']})")
             law = a["law"]
             if law:
-                x = law["x_interval_mm"]
-                x_text = f"{x[0]:g}–{x[1]:g} mm" if x else "none"
+                from flexflip_cli.adaptive.text import interval_text
+
+                x_text = interval_text(law["x_interval_mm"])
                 typer.echo(f"           slope ±{law['slope_half_width']:.3f} deg/mm, θ̂({law['z_mid_mm']:g}) "
                            f"±{law['theta_half_width']:.2f}°, x {x_text} (P {law['p_interval']:.2f})")
         if watch is not None:

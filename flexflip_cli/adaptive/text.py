@@ -11,6 +11,11 @@ from typing import Any
 TARGETS = ("slope", "theta", "x")
 
 
+def interval_text(x: list[float] | None) -> str:
+    """An x interval as people read it: "50–70 mm", or "none"."""
+    return f"{x[0]:g}–{x[1]:g} mm" if x else "none"
+
+
 def targets_text(decision: dict[str, Any]) -> str:
     """The current 95 % half-widths and P(interval) against their targets, e.g. for a progress bar."""
     law, t = decision.get("law"), decision.get("targets") or {}
@@ -39,7 +44,7 @@ def decision_line(decision: dict[str, Any]) -> str:
     lo, hi = law["slope_ci95"]
     tlo, thi = law["theta_mid_ci95"]
     x = law["x_interval_mm"]
-    xs = f"{x[0]:g}–{x[1]:g} mm" if x else "none"
+    xs = interval_text(x)
     return (f"{head}; after {law['n_trials']} judged: θ̂ = {law['slope_deg_per_mm']:+.3f} z {law['intercept_deg']:+.2f}"
             f", slope [{lo:+.3f}, {hi:+.3f}], θ̂({law['z_mid_mm']:g}) {law['theta_mid_deg']:.2f} [{tlo:.2f}, {thi:.2f}]"
             f", x {xs} (P {law['p_interval']:.2f}{undecided_text(decision)}); {targets_text(decision)}")
