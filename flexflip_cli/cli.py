@@ -89,13 +89,16 @@ TargetThetaOpt = typer.Option(None, "--target-theta", help="Adaptive: stop at th
 MaxTrialsOpt = typer.Option(None, "--max-trials", help="Adaptive: never run more trials than this. Default 1820.")
 BatchOpt = typer.Option(None, "--batch", help="Adaptive: trials per batch (the first, space-filling batch is twice this). Default 40.")
 TargetsOpt = typer.Option(None, "--targets", help="Adaptive: what to aim at and stop on, a comma-separated subset of slope,theta,x. Default all three.")
+XRuleOpt = typer.Option(None, "--x-rule", help="Adaptive: the x interval the full grid (--repeats) would most likely report (grid), "
+                        "or the rule on the success rates (rates). Default grid.")
 
 
 def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | None, target_theta: float | None,
-                       max_trials: int | None, batch: int | None, targets: str | None = None):
+                       max_trials: int | None, batch: int | None, targets: str | None = None, x_rule: str | None = None):
     """The adaptive settings from the options (None for a grid sweep); misuse is bad input."""
     given = [n for n, v in (("--target-slope", target_slope), ("--target-theta", target_theta),
-                            ("--max-trials", max_trials), ("--batch", batch), ("--targets", targets)) if v is not None]  # fmt: skip
+                            ("--max-trials", max_trials), ("--batch", batch), ("--targets", targets), ("--x-rule", x_rule),
+                            ("--x-rule", x_rule)) if v is not None]  # fmt: skip
     if not adaptive:
         if given:
             raise InputError(f"{given[0]} needs --adaptive")
@@ -111,6 +114,7 @@ def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | 
         max_trials=defaults.max_trials if max_trials is None else max_trials,
         batch=defaults.batch if batch is None else batch,
         targets=defaults.targets if targets is None else tuple(t.strip() for t in targets.split(",") if t.strip()),
+        x_rule=defaults.x_rule if x_rule is None else x_rule.strip(),
     )
 
 
@@ -186,6 +190,7 @@ def plan(
     max_trials: Optional[int] = MaxTrialsOpt,
     batch: Optional[int] = BatchOpt,
     targets: Optional[str] = TargetsOpt,
+    x_rule: Optional[str] = XRuleOpt,
     dry_run: bool = typer.Option(False, "--dry-run", help="Adaptive: simulate on the profile's mock outcome model."),
     outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Adaptive: simulate on surrogate | mechanics."),
     sentinel: Optional[str] = SentinelOpt,
@@ -206,7 +211,7 @@ def plan(
 
     watch = _sentinel(sentinel, {"every": sentinel_every, "baseline": sentinel_baseline, "drop": sentinel_drop,
                                  "arl": sentinel_arl, "warmup": sentinel_warmup})  # fmt: skip
-    settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets)
+    settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule)
     order = order or "random"
     if settings is None and (dry_run or outcome_model):
         raise InputError("--dry-run and --outcome-model choose the model --adaptive is simulated on; add --adaptive")
@@ -303,6 +308,7 @@ def sweep(
     max_trials: Optional[int] = MaxTrialsOpt,
     batch: Optional[int] = BatchOpt,
     targets: Optional[str] = TargetsOpt,
+    x_rule: Optional[str] = XRuleOpt,
     sentinel: Optional[str] = SentinelOpt,
     sentinel_every: Optional[int] = SentinelEveryOpt,
     sentinel_baseline: Optional[float] = SentinelBaselineOpt,
@@ -325,7 +331,7 @@ def sweep(
             raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
         if sentinel is not None or given_sentinel:
             raise InputError("--sentinel works with a run directory (--out), not a shared --store run")
-        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets)
+        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule)
         spec = _grid(grid, x, z, theta, repeats)
         sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
                      progress, adaptive=settings)
@@ -334,7 +340,7 @@ def sweep(
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
                                 ("--repeats", repeats), ("--grid", grid), ("--order", order),
                                 ("--target-slope", target_slope), ("--target-theta", target_theta),
-                                ("--max-trials", max_trials), ("--batch", batch), ("--targets", targets),
+                                ("--max-trials", max_trials), ("--batch", batch), ("--targets", targets), ("--x-rule", x_rule),
                                 ("--sentinel", sentinel)) if v is not None]  # fmt: skip
         given += ["--adaptive"] if adaptive else []
         given += given_sentinel
@@ -342,7 +348,7 @@ def sweep(
             raise InputError(f"--resume takes the grid, order and profile from the run; drop {', '.join(given) or '--dry-run'}")
         store, prof = sweeps.open_run(resume)
     else:
-        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets)
+        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule)
         watch = _sentinel(sentinel, sentinel_options)
         spec = _grid(grid, x, z, theta, repeats)
         prof = sweeps.prepare_profile(profile, dry_run, outcome_model)

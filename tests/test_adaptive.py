@@ -3,17 +3,21 @@
 The planted band below is written here, independently of flexflip_cli.adaptive: its own
 functional form (a logistic fall-off of the peak in x, a width with a bump at the best x), its
 own slope, intercept and best x (none of them the paper's), and its own x interval computed by
-the threshold rule on the grid.
+the threshold rule on the grid: by default from the count the full grid expects (each cell the
+binomial chance that its repeats pass the threshold), or from the cells whose rate passes it.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import re
 import sqlite3
 
 import numpy as np
 import pytest
 from helpers import flexflip, tree
+from scipy.stats import binom
 
 from flexflip_cli import sweeps
 from flexflip_cli.adaptive.planner import AdaptiveSettings
@@ -43,10 +47,20 @@ class PlantedBand:
         return Judgement("failure", "no_contact", {})
 
 
-def planted_interval(model, grid, threshold=0.6, fraction=0.7):
+def feasible_count(model, grid, x, threshold=0.6, rule="grid"):
+    """Cells at x that count as feasible, by plain loops: under `grid`, the chance that the full
+    grid's repeats at a cell show a rate ≥ threshold, summed; under `rates`, the cells with p ≥ threshold."""
+    cells = [float(model.probability(x, z, t)) for z in grid.z.values() for t in grid.theta.values()]
+    if rule == "rates":
+        return sum(p >= threshold for p in cells)
+    need = math.ceil(threshold * grid.repeats - 1e-9)  # successes of `repeats` that pass the threshold
+    return sum(float(binom.sf(need - 1, grid.repeats, p)) for p in cells)
+
+
+def planted_interval(model, grid, threshold=0.6, fraction=0.7, rule="grid"):
     """The threshold rule on the planted probabilities of every grid cell, by plain loops."""
-    xs, zs, ts = grid.x.values(), grid.z.values(), grid.theta.values()
-    counts = [sum(model.probability(x, z, t) >= threshold for z in zs for t in ts) for x in xs]
+    xs = grid.x.values()
+    counts = [feasible_count(model, grid, x, threshold, rule) for x in xs]
     best = int(np.argmax(counts))
     lo = hi = best
     while lo > 0 and counts[lo - 1] >= fraction * counts[best]:
@@ -146,25 +160,67 @@ def test_a_band_whose_x_shape_is_no_quadratic_gets_the_rules_interval(tmp_path, 
     assert result.done < GRID.n_configs
 
 
+class GridVersusRatesBand(PlantedBand):
+    """A band where the full grid and the rule on the rates disagree, both far from the rule's cut:
+    at x = 50 and 70 mm the peak is 0.62 and the band wide, so few cells reach a rate of 0.6 (count
+    ratio 0.45) but many pass 3 of 5 trials about two times in three (the count the grid expects: 0.92)."""
+
+    def probability(self, x, z, theta):
+        x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
+        peak = FLOOR + (0.95 - FLOOR) * np.exp(-(((x - 60.0) / 15.0) ** 2))
+        width = 1.0 + 0.6 * ((x - 60.0) / 10.0) ** 2
+        d = theta - (SLOPE * z + INTERCEPT)
+        return FLOOR + (peak - FLOOR) * np.exp(-0.5 * (d / width) ** 2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 3])
+def test_the_x_interval_is_the_one_the_full_grid_would_report(tmp_path, seed):
+    """By default the design reports the interval of the count a full grid of the same repeats
+    expects, and settles it: on this band that is 50–70 mm, where the rule on the rates says 60."""
+    model = GridVersusRatesBand()
+    truth = planted_interval(model, GRID)
+    assert truth == [50.0, 70.0] and planted_interval(model, GRID, rule="rates") == [60.0, 60.0]
+    counts = [feasible_count(model, GRID, x) for x in GRID.x.values()]
+    assert min(abs(c / max(counts) - 0.7) for c in counts) > 0.15  # far from the cut
+    result, decisions = run_planted(tmp_path / "run", AdaptiveSettings(max_trials=1500, batch=40), seed=seed, model=model)
+    final = decisions[-1]
+    assert final["reason"] == "targets met" and final["x_rule"] == "grid"
+    assert final["law"]["x_interval_mm"] == truth and final["law"]["p_interval"] >= 0.9
+    assert abs(final["law"]["slope_deg_per_mm"] - SLOPE) <= 0.05
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert manifest["adaptive"]["x_rule"] == "grid"
+    # The full grid itself, run on the same band: its threshold fit reports the same interval.
+    full = tmp_path / "full"
+    prof = sweeps.prepare_profile(None, dry_run=True)
+    store = sweeps.create_run(full, prof, GRID, "random", seed)
+    rig = build_mock_rig(prof, seed)
+    rig.judge = MockJudge(model, rig.clock, seed=seed, judge_s=1.0)
+    assert sweeps.run_stored(store, prof, rig=rig).status == "finished"
+    fit = json.loads(flexflip("fit", full, "--json").stdout)
+    assert fit["x_interval_mm"] == truth, fit["x_interval_mm"]
+
+
 class EdgeBand(PlantedBand):
     """A planted band whose x = 70 mm sits on the threshold rule's edge: its feasible-cell count
-    is the nearest the grid allows to x_fraction × the best x's, set here by bisection."""
+    (the count the full grid expects) is x_fraction × the best x's. The width falls smoothly with
+    x, 1.6° · exp(−((x − 50) / L)²), with the fall-off L set here by bisection."""
 
     def __init__(self, fraction=0.7):
-        self.drop = 0.0
-        xs, zs, ts = GRID.x.values(), GRID.z.values(), GRID.theta.values()
-        count = lambda x: sum(self.probability(x, z, t) >= 0.6 for z in zs for t in ts)  # noqa: E731
-        lo, hi = 0.0, 1.0
-        for _ in range(40):
-            self.drop = 0.5 * (lo + hi)
-            lo, hi = (self.drop, hi) if count(70.0) / max(count(x) for x in xs) > fraction else (lo, self.drop)
+        self.fall_off = 0.0
+        xs = GRID.x.values()
+        count = lambda x: feasible_count(self, GRID, x)  # noqa: E731
+        lo, hi = 10.0, 200.0
+        for _ in range(30):
+            self.fall_off = 0.5 * (lo + hi)
+            lo, hi = (lo, self.fall_off) if count(70.0) / max(count(x) for x in xs) > fraction else (self.fall_off, hi)
         self.ratio = count(70.0) / max(count(x) for x in xs)
 
     def probability(self, x, z, theta):
         x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
         d = theta - (SLOPE * z + INTERCEPT)
-        width = 1.6 * (1.0 - self.drop * (x >= 70.0)) * np.exp(-(((x - 50.0) / 60.0) ** 2))
-        return FLOOR + (0.9 - FLOOR) * np.exp(-0.5 * (d / np.maximum(width, 1e-3)) ** 2)
+        width = 1.6 * np.exp(-(((x - 50.0) / self.fall_off) ** 2))
+        return FLOOR + (0.9 - FLOOR) * np.exp(-0.5 * (d / width) ** 2)
 
 
 @pytest.mark.slow
@@ -231,18 +287,21 @@ def test_a_planted_band_inside_the_grid_never_stops_as_missing(tmp_path):
 
 def test_the_cli_sweep_of_a_grid_that_misses_the_band_ends_early_and_fit_refuses(tmp_path):
     """README's command: on the mock rig a grid at z 116–117 mm (the surrogate's band lies above
-    θ = 12° there) stops after 280 trials instead of the 1820-trial budget."""
+    θ = 12° there) stops after the trials README quotes instead of the 1820-trial budget."""
+    from helpers import ROOT
+
+    quoted = int(re.search(r"there\) stops after (\d+) trials \(zero successes\)", (ROOT / "README.md").read_text()).group(1))
     r = flexflip("sweep", "--adaptive", "--out", str(tmp_path / "run"), "--no-progress", "--z", "116:117:1")
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == str(tmp_path / "run")  # stdout: the run; the decisions go to stderr
     assert "done (no configuration of the grid reaches the threshold" in r.stderr
     done = len(read_trials(tmp_path / "run"))
-    assert done == 280 and f"finished: {done}/{done} trials" in r.stderr  # the figure README quotes
+    assert done == quoted < 400 and f"finished: {done}/{done} trials" in r.stderr
     fit = flexflip("fit", str(tmp_path / "run"))
     assert fit.returncode == 2 and len(fit.stderr.strip().splitlines()) == 1 and "Traceback" not in fit.stderr
-    # plan --adaptive foresees it: the same 280 trials, simulated, and why.
+    # plan --adaptive foresees it: the same trials, simulated, and why.
     plan = flexflip("plan", "--adaptive", "--z", "116:117:1")
-    assert plan.returncode == 0 and "adaptive   ≈ 280 trials" in plan.stdout
+    assert plan.returncode == 0 and f"adaptive   ≈ {quoted} trials" in plan.stdout
     assert "no configuration of the grid reaches the threshold" in plan.stdout and ", x none (P " in plan.stdout
     # status names the design's last decision, for a person and for a script.
     st = flexflip("status", str(tmp_path / "run"))
@@ -288,6 +347,7 @@ def test_the_budget_stops_the_design_and_faults_never_count(tmp_path):
         (["--theta", "5:5:1"], "at least two theta values"),
         (["--targets", "slope,intercept"], "--targets takes a comma-separated subset of slope,theta,x"),
         (["--targets", ","], "--targets takes a comma-separated subset"),
+        (["--x-rule", "cells"], "--x-rule takes grid or rates, got 'cells'"),
     ],
 )
 @pytest.mark.parametrize("command", ["sweep", "plan"])
@@ -303,7 +363,7 @@ def test_adaptive_bad_input_is_one_line_exit_2_nothing_written(tmp_path, command
 
 
 @pytest.mark.parametrize("args", [["--target-slope", "0.1"], ["--max-trials", "300"], ["--batch", "10"],
-                                  ["--targets", "slope"]])
+                                  ["--targets", "slope"], ["--x-rule", "rates"]])
 def test_adaptive_options_need_adaptive(tmp_path, args):
     r = flexflip("sweep", *args, "--out", tmp_path / "run")
     assert r.returncode == 2 and "needs --adaptive" in r.stderr
@@ -353,7 +413,7 @@ def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = {line.split()[1] if not line.startswith("planted    full") else "full": line.split()
             for line in r.stdout.splitlines() if line.startswith("planted ")}
-    assert set(rows) == {"adaptive", "law-only", "random", "full", "2nd-grid", "grid-band"}
+    assert set(rows) == {"adaptive", "law-only", "random", "full", "2nd-grid", "grid-band", "grid-fit"}
     assert int(rows["full"][3]) == 9100 and int(rows["2nd-grid"][2]) == 9100
     assert int(rows["adaptive"][2]) == int(rows["random"][2]) < 9100
     assert "truth planted: slope -0.6000" in r.stdout and "goal planted adaptive:" in r.stdout
@@ -361,10 +421,14 @@ def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
     # The rule on the planted band's own rates (its peak and width at x = 60, 70, 80 mm, counted here).
     assert "rule on the true rates (exact rates): feasible cells per x " \
            f"{[int(c) for c in counted_cells(bench_band(), GridSpec.paper())]}, cut 0.7 × 48 = 33.6, x (60.0, 80.0)" in r.stdout
+    # The full grid's most likely interval: the rule on the counts a full grid expects, by loops here.
+    most_likely = tuple(planted_interval(bench_band(), GridSpec.paper()))
+    assert f"the full grid's most likely interval: expected feasible cells per x " in r.stdout
+    assert f"x {most_likely}; a full grid's threshold fit reports it " in r.stdout
     import pandas as pd
 
     df = pd.read_csv(tmp_path / "rows.csv")
-    assert set(df["design"]) == {"adaptive", "law-only", "random", "full grid", "2nd-grid", "grid-band"}
+    assert set(df["design"]) == {"adaptive", "law-only", "random", "full grid", "2nd-grid", "grid-band", "grid-fit"}
     assert (df["seed"] == 0).all() and set(df["scenario"]) == {"planted", "random"}
     # The planted band is far from the rule's edge: a full grid gives the rule's interval.
     planted = df[df["scenario"] == "planted"]
@@ -426,3 +490,15 @@ def test_fit_plot_and_report_draw_where_an_adaptive_runs_trials_went(tmp_path):
     assert r.returncode == 0, r.stderr
     html = (tmp_path / "rep" / "report.html").read_text()
     assert "Where the trials went" in html and "half-widths" in html
+
+
+def test_the_x_rule_is_kept_in_the_manifest_and_older_runs_keep_theirs():
+    """A run's settings round-trip through its manifest; a run made before --x-rule (no key) was
+    designed on the rates and is resumed on them, so its next batch is the one it would have had."""
+    for rule in ("grid", "rates"):
+        s = AdaptiveSettings(x_rule=rule, batch=20)
+        back = AdaptiveSettings.from_mapping(json.loads(json.dumps(s.to_mapping())))
+        assert back.to_mapping() == s.to_mapping() and back.x_rule == rule
+    old = {k: v for k, v in AdaptiveSettings().to_mapping().items() if k != "x_rule"}
+    assert AdaptiveSettings.from_mapping(old).x_rule == "rates"
+    assert AdaptiveSettings().x_rule == "grid"

@@ -1,5 +1,6 @@
-"""The adaptive design's parts against independent references: the x-interval rule by loops,
-mutual information by its definition, the posterior on data drawn from a planted band."""
+"""The adaptive design's parts against independent references: the x-interval rule by loops (on
+the rates, and on the count the full grid expects), mutual information by its definition, the
+posterior on data drawn from a planted band."""
 
 from __future__ import annotations
 
@@ -8,17 +9,25 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import special
+from scipy.stats import binom
 
-from flexflip_cli.adaptive.design import Candidates, greedy_batch, mutual_information, serpentine, space_filling, x_intervals
+from flexflip_cli.adaptive.design import (
+    Candidates, feasible_counts, greedy_batch, mutual_information, serpentine, space_filling, x_intervals,
+)
 from flexflip_cli.adaptive.posterior import Frame, Observations, fit_posterior, weighted_quantile
 
 XS, ZS, TS = np.arange(30.0, 91.0, 10.0), np.arange(116.0, 136.0, 1.0), np.arange(0.0, 13.0, 1.0)
 CAND = Candidates.from_axes(XS, ZS, TS)
 
 
-def interval_by_loops(p_row, nx, threshold, fraction):
-    counts = [int(np.sum(p_row.reshape(nx, -1)[i] >= threshold)) for i in range(nx)]
-    if max(counts) == 0:
+def interval_by_loops(p_row, nx, threshold, fraction, repeats=None):
+    cells = p_row.reshape(nx, -1)
+    if repeats is None:
+        counts = [int(np.sum(cells[i] >= threshold)) for i in range(nx)]
+    else:  # each cell: P(at least threshold · repeats successes of repeats), summed per x
+        need = int(np.ceil(threshold * repeats - 1e-9))
+        counts = [sum(float(binom.sf(need - 1, repeats, q)) for q in cells[i]) for i in range(nx)]
+    if not np.any(p_row >= threshold):
         return -1, -1
     best = counts.index(max(counts))
     lo = hi = best
@@ -38,6 +47,33 @@ def test_x_intervals_follow_the_threshold_rule(seed, threshold, fraction):
     lo, hi = x_intervals(p, cand, threshold, fraction)
     for m in range(p.shape[0]):
         assert (lo[m], hi[m]) == interval_by_loops(p[m], 5, threshold, fraction)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0.05, 0.95), st.floats(0.1, 1.0), st.integers(1, 12))
+def test_x_intervals_on_the_count_the_full_grid_expects(seed, threshold, fraction, repeats):
+    """The `grid` x rule: each cell counts as the binomial chance that `repeats` trials show a rate
+    ≥ threshold; the interval is the threshold rule on those expected counts."""
+    cand = Candidates.from_axes(np.arange(5.0), np.arange(3.0), np.arange(4.0))
+    rng = np.random.default_rng(seed)
+    p = rng.random((8, len(cand))) ** rng.uniform(0.3, 3.0)
+    lo, hi = x_intervals(p, cand, threshold, fraction, repeats)
+    for m in range(p.shape[0]):
+        ref = interval_by_loops(p[m], 5, threshold, fraction, repeats)
+        if (lo[m], hi[m]) != ref:  # only a count within rounding of the cut may differ
+            counts = feasible_counts(p[m:m + 1], cand, threshold, repeats)[0]
+            assert np.min(np.abs(counts - fraction * counts.max())) < 1e-9, (lo[m], hi[m], ref)
+
+
+def test_the_expected_count_is_the_full_grids_mean_count():
+    """Over many simulated full grids (binomial draws of `repeats` trials per cell, rate ≥ threshold
+    counted), the mean feasible count per x is the `grid` rule's count."""
+    rng = np.random.default_rng(7)
+    cand = Candidates.from_axes(np.arange(4.0), np.arange(5.0), np.arange(6.0), repeats=5)
+    p = rng.uniform(0.0, 1.0, (1, len(cand)))
+    draws = rng.binomial(5, p[0], size=(20000, len(cand))) / 5 >= 0.6
+    mean = draws.reshape(20000, 4, -1).sum(axis=2).mean(axis=0)
+    assert np.allclose(feasible_counts(p, cand, 0.6, 5)[0], mean, atol=0.06)
 
 
 def entropy(q):

@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flexflip_cli.analysis.intervals import config_rates, wilson_interval, wilson_intervals
-from flexflip_cli.analysis.law import count_configs, recommended_configs, x_interval_from_counts
+from flexflip_cli.analysis.law import count_configs, recommended_configs
+from flexflip_cli.analysis.xrule import x_interval_from_counts
 from flexflip_cli.analysis.threshold import apply_rule, threshold_fit
 from flexflip_cli.errors import InputError
 from tests.synthetic import make_band_trials

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flexflip_cli.errors import InputError
-from flexflip_cli.analysis.law import x_interval_from_counts
+from flexflip_cli.analysis.xrule import x_interval_from_counts
 from flexflip_cli.analysis.load import load_trials
 from flexflip_cli.analysis.methods import fit_law
 

@@ -1,8 +1,11 @@
 """The design step: what the posterior says about the targets, and which configurations to run next.
 
-Targets: the slope a (deg/mm), θ̂ at mid-z (deg) and the x interval (the threshold rule applied to
-the model's predicted feasible cells over the whole candidate grid: P ≥ threshold, the
-contiguous run of grid x around the best whose count stays ≥ x_fraction × the best).
+Targets: the slope a (deg/mm), θ̂ at mid-z (deg) and the x interval: the contiguous run of grid x
+around the best whose feasible-cell count stays ≥ x_fraction × the best, counted over the whole
+candidate grid from the model's success probabilities. By default (x rule `grid`) a cell counts
+as the probability that the full grid's threshold method finds it feasible, P(Binomial(R, p) ≥
+⌈threshold·R⌉) with R the grid's repeats: the count the full grid expects, so the interval is
+the one the full grid most likely reports. With x rule `rates` a cell counts when p ≥ threshold.
 
 Each candidate's score is the mutual information between its next Bernoulli outcome and each
 target, I(y; T) = H(E[p]) − Σ_k P(T = k) H(E[p | T = k]), computed exactly from the particles
@@ -20,10 +23,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import betainc
 from scipy.stats import qmc
 
 from flexflip_cli.adaptive.posterior import Frame, Particles, weighted_quantile
 from flexflip_cli.adaptive.text import TARGETS
+from flexflip_cli.analysis.xrule import x_interval_from_counts
 
 _BINS = 6
 _DUPLICATE_DAMPING = 0.6  # a configuration picked again keeps 40 % of its score
@@ -38,14 +43,15 @@ class Candidates:
     thetas: np.ndarray
     configs: np.ndarray
     index: np.ndarray  # (n, 3) integer grid indices (ix, iz, iθ)
+    repeats: int = 5   # trials per configuration of the full grid (the `grid` x rule's R)
 
     @classmethod
-    def from_axes(cls, xs: np.ndarray, zs: np.ndarray, thetas: np.ndarray) -> Candidates:
+    def from_axes(cls, xs: np.ndarray, zs: np.ndarray, thetas: np.ndarray, repeats: int = 5) -> Candidates:
         xs, zs, thetas = (np.asarray(v, float) for v in (xs, zs, thetas))
         idx = np.stack(np.meshgrid(np.arange(xs.size), np.arange(zs.size), np.arange(thetas.size),
                                    indexing="ij"), axis=-1).reshape(-1, 3)
         configs = np.column_stack([xs[idx[:, 0]], zs[idx[:, 1]], thetas[idx[:, 2]]])
-        return cls(xs, zs, thetas, configs, idx)
+        return cls(xs, zs, thetas, configs, idx, int(repeats))
 
     @property
     def frame(self) -> Frame:
@@ -55,28 +61,41 @@ class Candidates:
         return self.configs.shape[0]
 
 
-def feasible_ratio(p: np.ndarray, cand: Candidates, threshold: float) -> np.ndarray:
+X_RULES = ("grid", "rates")
+
+
+def feasible_counts(p: np.ndarray, cand: Candidates, threshold: float, repeats: int | None) -> np.ndarray:
+    """Each particle's feasible-cell count per grid x (m, n_x) from its probabilities p (m, n_candidates).
+
+    repeats None: the cells with p ≥ threshold (the rule on the rates). repeats R: the count the full
+    grid's threshold method expects, each cell weighted by P(Binomial(R, p) ≥ ⌈threshold·R⌉).
+    """
+    if repeats is None:
+        cells = (p >= threshold).astype(float)
+    else:
+        k = math.ceil(threshold * repeats - 1e-9)
+        # P(X ≥ k) for X ~ Binomial(R, p) is the regularised incomplete beta I_p(k, R − k + 1).
+        cells = betainc(k, repeats - k + 1, np.clip(p, 0.0, 1.0)) if k > 0 else np.ones_like(p)
+    return cells.reshape(p.shape[0], cand.xs.size, -1).sum(axis=2)
+
+
+def feasible_ratio(p: np.ndarray, cand: Candidates, threshold: float, repeats: int | None = None) -> np.ndarray:
     """Each particle's feasible-cell count per grid x over its best x's count (m, n_x); 0 where none."""
-    counts = (p >= threshold).reshape(p.shape[0], cand.xs.size, -1).sum(axis=2).astype(float)
+    counts = feasible_counts(p, cand, threshold, repeats)
     best = counts.max(axis=1, keepdims=True)
     return np.divide(counts, best, out=np.zeros_like(counts), where=best > 0)
 
 
-def x_intervals(p: np.ndarray, cand: Candidates, threshold: float, x_fraction: float) -> tuple[np.ndarray, np.ndarray]:
-    """Index bounds (inclusive) of each particle's x interval; (−1, −1) where nothing is feasible.
+def x_intervals(p: np.ndarray, cand: Candidates, threshold: float, x_fraction: float,
+                repeats: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Index bounds (inclusive) of each particle's x interval; (−1, −1) where no cell reaches the
+    threshold (whichever the count: a band below it has no feasible configuration to report).
 
     p is (m, n_candidates); the best x is the first maximum of the feasible count.
     """
-    nx = cand.xs.size
-    counts = (p >= threshold).reshape(p.shape[0], nx, -1).sum(axis=2).astype(float)
-    best = np.argmax(counts, axis=1)
-    best_count = counts[np.arange(counts.shape[0]), best]
-    ok = counts >= x_fraction * best_count[:, None]
-    j = np.arange(nx)[None, :]
-    left_bad = np.where(~ok & (j < best[:, None]), j, -1).max(axis=1)
-    right_bad = np.where(~ok & (j > best[:, None]), j, nx).min(axis=1)
-    empty = best_count <= 0
-    return np.where(empty, -1, left_bad + 1), np.where(empty, -1, right_bad - 1)
+    lo, hi = x_interval_from_counts(feasible_counts(p, cand, threshold, repeats), x_fraction)
+    empty = ~(p >= threshold).any(axis=1)
+    return np.where(empty, -1, lo), np.where(empty, -1, hi)
 
 
 @dataclass(frozen=True)
@@ -152,14 +171,17 @@ def _quantile_bins(values: np.ndarray, w: np.ndarray, k: int) -> np.ndarray:
     return np.searchsorted(edges, values)
 
 
-def analyse(particles: Particles, cand: Candidates, n_trials: int, threshold: float, x_fraction: float) -> Analysis:
-    """Posterior summary of the targets and the particles' predictions at every candidate."""
+def analyse(particles: Particles, cand: Candidates, n_trials: int, threshold: float, x_fraction: float,
+            x_rule: str = "grid") -> Analysis:
+    """Posterior summary of the targets and the particles' predictions at every candidate
+    (the x interval counted by `x_rule`, one of X_RULES)."""
     particles = particles.trimmed()
     w = particles.weight
     beta = particles.beta
     frame = particles.frame
     p = particles.probability(cand.configs[:, 0], cand.configs[:, 1], cand.configs[:, 2])
-    lo, hi = x_intervals(p, cand, threshold, x_fraction)
+    repeats = cand.repeats if x_rule == "grid" else None
+    lo, hi = x_intervals(p, cand, threshold, x_fraction, repeats)
     code = (lo + 1) * (cand.xs.size + 1) + (hi + 1)
     uniq, label = np.unique(code, return_inverse=True)
     mass = np.bincount(label, weights=w)
@@ -169,7 +191,7 @@ def analyse(particles: Particles, cand: Candidates, n_trials: int, threshold: fl
     a, c = beta[:, 0], beta[:, 1]
     b = c - a * frame.z_mid_mm
     inside = (np.arange(cand.xs.size)[None, :] >= lo[:, None]) & (np.arange(cand.xs.size)[None, :] <= hi[:, None])
-    ratio = feasible_ratio(p, cand, threshold)
+    ratio = feasible_ratio(p, cand, threshold, repeats)
     membership = tuple(
         (float(x), float(w @ inside[:, j]), *(float(q) for q in weighted_quantile(ratio[:, j], w, np.array([0.05, 0.95]))))
         for j, x in enumerate(cand.xs))

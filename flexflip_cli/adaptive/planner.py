@@ -15,7 +15,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from flexflip_cli.adaptive.design import (
-    TARGETS, Candidates, Summary, analyse, greedy_batch, no_band, score, serpentine, space_filling, stop_rule,
+    TARGETS, X_RULES, Candidates, Summary, analyse, greedy_batch, no_band, score, serpentine, space_filling, stop_rule,
     target_weights,
 )
 from flexflip_cli.adaptive.posterior import Observations, fit_posterior
@@ -46,6 +46,9 @@ class AdaptiveSettings:
     x_fraction: float = 0.7
     # What the user asked for: the design aims at, and stops on, these only (`--targets`).
     targets: tuple[str, ...] = TARGETS
+    # How the x interval counts a cell (`--x-rule`): `grid`, as the full grid's threshold method
+    # expects to find it feasible (the grid's repeats); `rates`, when its success probability ≥ threshold.
+    x_rule: str = "grid"
 
     @property
     def first_batch(self) -> int:
@@ -61,6 +64,8 @@ class AdaptiveSettings:
         if unknown or not self.targets:
             raise InputError(f"--targets takes a comma-separated subset of {','.join(TARGETS)}, got "
                              f"{','.join(self.targets) or 'nothing'}")
+        if self.x_rule not in X_RULES:
+            raise InputError(f"--x-rule takes {' or '.join(X_RULES)}, got {self.x_rule!r}")
         if not 0 < self.target_p_interval < 1:
             raise InputError(f"the interval probability target must be in (0, 1), got {self.target_p_interval:g}")
         if self.batch < 1:
@@ -80,6 +85,7 @@ class AdaptiveSettings:
             "target_p_interval": self.target_p_interval, "max_trials": self.max_trials,
             "batch": self.batch, "initial": self.first_batch, "n_particles": self.n_particles,
             "threshold": self.threshold, "x_fraction": self.x_fraction, "targets": list(self.targets),
+            "x_rule": self.x_rule,
         }
 
     @classmethod
@@ -87,6 +93,7 @@ class AdaptiveSettings:
         kw = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
         if "targets" in kw:  # JSON keeps a list; runs made before --targets aimed at all three
             kw["targets"] = tuple(kw["targets"])
+        kw.setdefault("x_rule", "rates")  # runs made before --x-rule counted cells by their rates
         return cls(**kw)
 
 
@@ -117,11 +124,12 @@ class Decision:
                         "p_interval": settings.target_p_interval, "asked": list(settings.targets)},
             "choose_s": round(self.choose_s, 3),
             "x_fraction": settings.x_fraction,
+            "x_rule": settings.x_rule,
         }
 
 
 def candidates_for(grid: GridSpec) -> Candidates:
-    return Candidates.from_axes(grid.x.values(), grid.z.values(), grid.theta.values())
+    return Candidates.from_axes(grid.x.values(), grid.z.values(), grid.theta.values(), grid.repeats)
 
 
 def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_planned: int,
@@ -136,7 +144,7 @@ def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_p
     judged = np.asarray(judged, float).reshape(-1, 4)
     obs = Observations.from_trials(judged[:, 0], judged[:, 1], judged[:, 2], judged[:, 3])
     particles = fit_posterior(cand.frame, obs, rng, settings.n_particles)
-    analysis = analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction)
+    analysis = analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction, settings.x_rule)
     s = analysis.summary
     if stop_rule(s.to_json(), previous, settings.target_slope, settings.target_theta, settings.target_p_interval,
                  settings.targets):
@@ -233,7 +241,7 @@ def summarise(grid: GridSpec, settings: AdaptiveSettings, judged: np.ndarray, se
     judged = np.asarray(judged, float).reshape(-1, 4)
     obs = Observations.from_trials(judged[:, 0], judged[:, 1], judged[:, 2], judged[:, 3])
     particles = fit_posterior(cand.frame, obs, np.random.default_rng([seed, _STREAM, 1 << 20]), settings.n_particles)
-    return analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction).summary
+    return analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction, settings.x_rule).summary
 
 
 @dataclass(frozen=True)

@@ -32,9 +32,9 @@ from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.intervals import end_frequency, percentile_ci95
 from flexflip_cli.analysis.law import (
     NAN_PAIR, ConfigCounts, LawFit, count_configs, grid_fields, mid_z_mm, onehot_x, r2_about_line,
-    x_interval_from_counts,
 )
 from flexflip_cli.analysis.threads import one_blas_thread, side_by_side
+from flexflip_cli.analysis.xrule import x_interval_from_counts
 from flexflip_cli.errors import InputError
 
 DEFAULT_N_BOOT = 1000

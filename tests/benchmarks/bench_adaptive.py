@@ -34,9 +34,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pytest
+from scipy.stats import binom
 
 from flexflip_cli.adaptive.planner import AdaptiveSettings, simulate, summarise
 from flexflip_cli.analysis.band import band_fit
+from flexflip_cli.analysis.threshold import threshold_fit
+from flexflip_cli.analysis.xrule import x_interval_from_counts
 from flexflip_cli.backends.base import Judgement
 from flexflip_cli.grid import GridSpec
 
@@ -151,11 +154,37 @@ class Truth:
     rule_source: str = ""
     # Where the rates are estimated: the rule on a second, independent estimate of the same size.
     rule_check: tuple[tuple[int, ...], tuple[float, float]] | None = None
+    # The full grid's most likely interval: the rule on the feasible counts a full grid expects
+    # (each cell P(Binomial(repeats, p) ≥ 0.6 · repeats)), and the share of simulated full grids
+    # whose threshold fit reports it (the ceiling of agreement with one full grid).
+    grid_counts: tuple[float, ...] = ()
+    grid_interval: tuple[float, float] | None = None
+    grid_share: float = float("nan")
 
 
 def rule_on_rates(p: np.ndarray, grid: GridSpec) -> tuple[tuple[int, ...], tuple[float, float]]:
     counts = (np.asarray(p) >= 0.6).reshape(len(grid.x.values()), -1).sum(axis=1)
     return tuple(int(c) for c in counts), threshold_rule(counts, grid.x.values())
+
+
+def grid_rule(p: np.ndarray, grid: GridSpec, n_grids: int = 4000) -> dict[str, Any]:
+    """The full grid's most likely x interval on rates p, and how often a full grid reports it:
+    the threshold fit's rule on n_grids simulated full grids (binomial counts of each cell)."""
+    p, xs = np.asarray(p, float), grid.x.values()
+    need = int(np.ceil(0.6 * grid.repeats - 1e-9))
+    counts = binom.sf(need - 1, grid.repeats, p).reshape(len(xs), -1).sum(axis=1)
+    interval = threshold_rule(counts, xs)
+    rng = np.random.default_rng([2024, 5])
+    feasible = rng.binomial(grid.repeats, p, size=(n_grids, p.size)) >= need
+    lo, hi = x_interval_from_counts(feasible.reshape(n_grids, len(xs), -1).sum(axis=2), 0.7)
+    share = float(np.mean((xs[lo] == interval[0]) & (xs[hi] == interval[1])))
+    return {"grid_counts": tuple(float(c) for c in counts), "grid_interval": interval, "grid_share": share}
+
+
+def grid_margin(truth: Truth) -> float:
+    """How far the x closest to the cut is from it, in count over the best x's (the full grid's counts)."""
+    counts = np.asarray(truth.grid_counts, float)
+    return float(np.min(np.abs(counts / counts.max() - 0.7)))
 
 
 def estimated_rates(model: Any, grid: GridSpec, repeats: int, stream: int = 0) -> np.ndarray:
@@ -173,7 +202,8 @@ def truth_from_model(model: Any, grid: GridSpec, slope: float, intercept: float)
     c = grid.configs()
     p = model.success_probability(*c.T) if hasattr(model, "success_probability") else model.probability(*c.T)
     counts, interval = rule_on_rates(p, grid)
-    return Truth(slope, slope * z_mid + intercept, interval, "model centre line", counts, interval, "exact rates")
+    return Truth(slope, slope * z_mid + intercept, interval, "model centre line", counts, interval, "exact rates",
+                 **grid_rule(p, grid))
 
 
 def frame_of(rows: np.ndarray) -> pd.DataFrame:
@@ -187,12 +217,13 @@ def truth_from_band_fit(model: Any, grid: GridSpec) -> Truth:
     z_mid = 0.5 * (grid.z.start + grid.z.values()[-1])
     rows = np.concatenate([run_grid(model, grid, 1000 + k) for k in range(4)])
     law = band_fit(frame_of(rows), n_draws=0).law
-    counts, interval = rule_on_rates(estimated_rates(model, grid, MECHANICS_REPEATS), grid)
+    rates = estimated_rates(model, grid, MECHANICS_REPEATS)
+    counts, interval = rule_on_rates(rates, grid)
     check = rule_on_rates(estimated_rates(model, grid, MECHANICS_REPEATS, stream=1), grid)
     return Truth(law.slope_deg_per_mm, law.slope_deg_per_mm * z_mid + law.intercept_deg,
                  tuple(law.x_interval_mm), "band fit of 4 pooled full grids", counts, interval,
                  f"rates from {MECHANICS_REPEATS} trials per cell, standard error ≤ {0.5 / MECHANICS_REPEATS ** 0.5:.3f}",
-                 check)
+                 check, **grid_rule(rates, grid))
 
 
 def rule_margin(truth: Truth) -> float:
@@ -218,6 +249,18 @@ class BandFitReading:
         z_mid = 0.5 * (grid.z.start + grid.z.values()[-1])
         x = tuple(float(v) for v in law.x_interval_mm) if law.x_interval_mm else None
         return cls(law.slope_deg_per_mm, law.slope_deg_per_mm * z_mid + law.intercept_deg, x)
+
+
+@dataclass(frozen=True)
+class ThresholdFitReading(BandFitReading):
+    """`flexflip fit` of a full grid (the paper's threshold method), in the same fields."""
+
+    @classmethod
+    def of(cls, rows: np.ndarray, grid: GridSpec) -> ThresholdFitReading:
+        law = threshold_fit(frame_of(rows), n_boot=0)
+        z_mid = 0.5 * (grid.z.start + grid.z.values()[-1])
+        return cls(law.slope_deg_per_mm, law.slope_deg_per_mm * z_mid + law.intercept_deg,
+                   tuple(float(v) for v in law.x_interval_mm))
 
 
 def scenarios() -> dict[str, tuple[Any, GridSpec, Truth]]:
@@ -260,8 +303,10 @@ def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: lis
                    "random": (None, summarise(grid, settings, run_random(model, grid, seed, n), seed)),
                    "full grid": (None, summarise(grid, settings, full, seed)),
                    "2nd-grid": (None, summarise(grid, settings, other, seed)),
-                   "grid-band": (None, BandFitReading.of(full, grid))}
+                   "grid-band": (None, BandFitReading.of(full, grid)),
+                   "grid-fit": (None, ThresholdFitReading.of(full, grid))}
         full_interval = designs["full grid"][1].x_interval_mm
+        fit_interval = designs["grid-fit"][1].x_interval_mm
         # Baseline for the time to choose a batch, measured now: one band_fit of the same trials.
         t_fit = time.perf_counter()
         band_fit(frame_of(sim.trials), n_draws=0)
@@ -277,11 +322,16 @@ def bench(name: str, model: Any, grid: GridSpec, truth: Truth | None, seeds: lis
             rows.append({
                 "scenario": name, "seed": seed, "design": design,
                 "x_vs_full_at_goal": float(early.x_interval_mm == full_interval) if early else np.nan,
+                "x_vs_grid_at_goal": float(early.x_interval_mm is not None and tuple(early.x_interval_mm)
+                                           == tuple(truth.grid_interval)) if early else np.nan,
                 "trials": len(run.trials) if run else (n if design == "random" else len(full)),
                 "rule_margin": rule_margin(truth),
                 "slope_err": abs(s.slope - truth.slope), "theta_err": abs(s.theta_mid - truth.theta_mid),
                 "slope_hw": s.slope_half_width, "theta_hw": s.theta_half_width,
-                "x_vs_full": s.x_interval_mm == full_interval if design not in ("full grid", "grid-band") else np.nan,
+                "x_vs_full": s.x_interval_mm == full_interval if design not in ("full grid", "grid-band", "grid-fit") else np.nan,
+                "x_vs_fit": s.x_interval_mm == fit_interval if design not in ("grid-fit",) else np.nan,
+                "x_vs_grid": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.grid_interval),
+                "grid_margin": grid_margin(truth),
                 "x_vs_truth": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.x_interval),
                 "x_vs_rule": s.x_interval_mm is not None and tuple(s.x_interval_mm) == tuple(truth.rule_interval),
                 "p_interval": s.p_interval,
@@ -302,11 +352,12 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
     df = pd.DataFrame(rows)
     lines = [f"{'scenario':<10} {'design':<9} {'trials med':>10} {'p90':>6} {'|Δslope| med':>12} {'≤0.05':>6} "
              f"{'|Δθ̂| med':>9} {'≤0.5°':>6} {'both':>6} {'x=full':>7} {'x=truth':>7} {'P(x) med':>8} {'P≥0.9':>6} {'x=rule':>6} "
-             f"{'law settled med':>15}"]
+             f"{'x=grid':>6} {'x=fit':>6} {'law settled med':>15}"]
     for (scen, design), g in df.groupby(["scenario", "design"], sort=False):
         both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
         settled = f"{g.law_settled_at.median():>15.0f}" if g.law_settled_at.notna().any() else f"{'':>15}"
         x_full = f"{g.x_vs_full.mean():>7.0%}" if g.x_vs_full.notna().any() else f"{'—':>7}"
+        x_fit = f"{g.x_vs_fit.mean():>6.0%}" if g.x_vs_fit.notna().any() else f"{'—':>6}"
         has_p = g.p_interval.notna().any()  # a band fit gives no posterior probability
         p_med = f"{g.p_interval.median():>8.2f}" if has_p else f"{'—':>8}"
         p_hit = f"{(g.p_interval >= 0.9).mean():>6.0%}" if has_p else f"{'—':>6}"
@@ -314,7 +365,7 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
             f"{scen:<10} {design:<9} {g.trials.median():>10.0f} {np.percentile(g.trials, 90):>6.0f} "
             f"{g.slope_err.median():>12.4f} {(g.slope_err <= GOAL_SLOPE).mean():>6.0%} {g.theta_err.median():>9.3f} "
             f"{(g.theta_err <= GOAL_THETA).mean():>6.0%} {both:>6.0%} {x_full} {g.x_vs_truth.mean():>7.0%} "
-            f"{p_med} {p_hit} {g.x_vs_rule.mean():>6.0%} {settled}")
+            f"{p_med} {p_hit} {g.x_vs_rule.mean():>6.0%} {g.x_vs_grid.mean():>6.0%} {x_fit} {settled}")
     ad_all = df[df.design.isin(["adaptive", "law-only"])]
     lines.append("")
     lines.append(f"choosing one batch: median {ad_all.median_choose_s.median():.2f} s, slowest {ad_all.max_choose_s.max():.2f} s"
@@ -328,6 +379,10 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
         best = max(t.rule_counts)
         lines.append(f"  rule on the true rates ({t.rule_source}): feasible cells per x {list(t.rule_counts)}, "
                      f"cut 0.7 × {best} = {0.7 * best:.1f}, x {t.rule_interval}")
+        lines.append(f"  the full grid's most likely interval: expected feasible cells per x "
+                     f"{[round(c, 1) for c in t.grid_counts]}, cut 0.7 × {max(t.grid_counts):.1f} = "
+                     f"{0.7 * max(t.grid_counts):.1f}, x {t.grid_interval}; a full grid's threshold fit reports it "
+                     f"{t.grid_share:.0%} of the time (4000 simulated grids)")
         if t.rule_check:
             counts, interval = t.rule_check
             lines.append(f"  the same from a second, independent estimate of the rates: feasible cells per x {list(counts)}, "
@@ -341,14 +396,17 @@ def table(rows: list[dict[str, Any]], truths: dict[str, Truth]) -> str:
         lines.append(f"x interval of the full grid ({scen}): " + ", ".join(f"{k} in {v} of {seen.sum()} seeds" for k, v in seen.items()))
     for scen, sc in df.groupby("scenario", sort=False):
         ceiling = sc[sc.design == "2nd-grid"].x_vs_full.mean()
+        fit = sc[sc.design == "grid-fit"]
         for design in ("adaptive", "law-only"):
             g = sc[sc.design == design]
             both = ((g.slope_err <= GOAL_SLOPE) & (g.theta_err <= GOAL_THETA)).mean()
-            ok = g.trials.median() <= GOAL_TRIALS and both >= 0.9 and (design == "law-only" or g.x_vs_full.mean() >= 0.9)
-            x_part = (f", x interval = full grid's in {g.x_vs_full.mean():.0%} (at {GOAL_TRIALS} trials: "
-                      f"{g.x_vs_full_at_goal.mean():.0%}; a second full grid: {ceiling:.0%};"
-                      f" the rule's on the true rates in {g.x_vs_rule.mean():.0%}, the full grid's in "
-                      f"{sc[sc.design == 'full grid'].x_vs_rule.mean():.0%})"
+            ok = g.trials.median() <= GOAL_TRIALS and both >= 0.9 and (design == "law-only" or g.x_vs_grid.mean() >= 0.9)
+            x_part = (f", x interval = the full grid's most likely in {g.x_vs_grid.mean():.0%} (at {GOAL_TRIALS} "
+                      f"trials: {g.x_vs_grid_at_goal.mean():.0%}; a full grid's own threshold fit: {fit.x_vs_grid.mean():.0%});"
+                      f" = the same seed's full grid, threshold fit, in {g.x_vs_fit.mean():.0%} (a second full grid's"
+                      f" fit: {sc[sc.design == '2nd-grid'].x_vs_fit.mean():.0%}), through the posterior in"
+                      f" {g.x_vs_full.mean():.0%} (at {GOAL_TRIALS} trials: {g.x_vs_full_at_goal.mean():.0%}; a second"
+                      f" full grid: {ceiling:.0%}); the rule's on the true rates in {g.x_vs_rule.mean():.0%}"
                       if design == "adaptive" else " (x interval not asked for)")
             lines.append(f"goal {scen} {design}: median {g.trials.median():.0f} ≤ {GOAL_TRIALS}, both errors within goal in "
                          f"{both:.0%} ≥ 90 %{x_part}: {'met' if ok else 'NOT met'}")
@@ -363,15 +421,23 @@ def random_lines(sc: pd.DataFrame) -> list[str]:
     clear = set(per_band.seed[per_band.rule_margin >= 2])
     out = [f"random bands: {len(per_band)} bands (RandomBand(seed)); in {len(per_band) - len(clear)} of them an x is "
            f"within 2 feasible cells of the rule's cut"]
-    for design in ("adaptive", "random", "full grid", "2nd-grid", "grid-band"):
+    for design in ("adaptive", "random", "full grid", "2nd-grid", "grid-band", "grid-fit"):
         g = sc[sc.design == design]
         g_clear = g[g.seed.isin(clear)]
         out.append(f"  x = rule on the exact rates, {design}: {g.x_vs_rule.mean():.0%} of all bands, "
                    f"{g_clear.x_vs_rule.mean():.0%} of the {len(g_clear)} with every x ≥ 2 cells from the cut")
+    clear_grid = set(per_band.seed[per_band.grid_margin >= 0.05])
+    out.append(f"  in {len(per_band) - len(clear_grid)} bands an x's expected count is within 0.05 of the cut (count/best)")
+    for design in ("adaptive", "random", "full grid", "grid-band", "grid-fit"):
+        g = sc[sc.design == design]
+        g_clear = g[g.seed.isin(clear_grid)]
+        out.append(f"  x = the full grid's most likely, {design}: {g.x_vs_grid.mean():.0%} of all bands, "
+                   f"{g_clear.x_vs_grid.mean():.0%} of the {len(g_clear)} with every x ≥ 0.05 from the cut")
     stopped = per_band[per_band.reason == "targets met"]
     out.append(f"  the adaptive design stopped on its targets in {len(stopped)} of {len(per_band)} bands and its "
-               f"interval was the rule's in {int(stopped.x_vs_rule.sum())} of them; the other "
-               f"{len(per_band) - len(stopped)} ran to --max-trials, naming the x still undecided")
+               f"interval was the full grid's most likely in {int(stopped.x_vs_grid.sum())} of them (the rule's on "
+               f"the rates in {int(stopped.x_vs_rule.sum())}); the other {len(per_band) - len(stopped)} ran to "
+               f"--max-trials, naming the x still undecided")
     return out
 
 
