@@ -12,8 +12,9 @@ band's shape across θ, one for the rig: 2 a Gaussian band, larger a flat top wi
 Why a shape at all: the x interval counts the cells whose P reaches the threshold, the band's
 width at that level, and a Gaussian fitted to a flat-topped band (the mechanics dry run's, a third
 of the benchmark's random bands) gets that width wrong by a few cells wherever the trials sit. With
-κ the design's reading of the mechanics rig agrees with the full grid's in 90 % of seeds instead
-of 70 %, and it settles the surrogate and the planted band in fewer trials (the benchmark).
+κ the design's reading of the mechanics rig agreed with the full grid's in 90 % of seeds instead
+of 70 % (measured with the rule on the rates, before the `grid` x rule), and it settles the
+surrogate and the planted band in fewer trials (the benchmark).
 
 Why quadratic in x and not free per x as the band fit has it: the x interval is the threshold
 rule on predicted feasible cells, and each x's count hangs on where its peak crosses the

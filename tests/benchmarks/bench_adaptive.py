@@ -6,16 +6,20 @@ intercept and best x differ from the paper's (truth: its own centre line), a pla
 x-shape (flat over four x, then a cliff) the posterior's quadratic cannot follow, and `random`: seed
 k runs on RandomBand(k), a band drawn from seeded ranges (truth: its own centre line and the rule on
 its exact rates). Every design is scored with the same posterior (flexflip_cli.adaptive) so that
-only the choice of trials differs; the full grid is also read by `band_fit` (the `grid-band` row).
+only the choice of trials differs; the full grid is also read by `band_fit` (the `grid-band` row)
+and by the paper's threshold method, as `flexflip fit` prints it (the `grid-fit` row).
 
 Columns beyond the errors: x=full, the share of seeds whose x interval is the full grid's (same
 seed); x=truth, the truth's interval (for the mechanics rig the band fit's); P(x) med and P≥0.9,
 the posterior probability of the reported interval and how often it reaches the stop rule's 0.9;
 x=rule, the share whose interval is the threshold rule applied to the true success rates (exact
 for the surrogate and the planted band; for the mechanics rig estimated from MECHANICS_REPEATS
-trials per cell, twice, independently, to show how settled the rule itself is there). Each goal
-line also gives how often the design's interval was the full grid's at its last decision within the
-goal's 1100 trials.
+trials per cell, twice, independently, to show how settled the rule itself is there); x=grid, the
+share whose interval is the full grid's most likely one (the rule on the feasible counts a full grid
+expects from those rates, each cell P(Binomial(repeats, p) ≥ 0.6 · repeats); the truth lines give
+how often a simulated full grid's threshold fit reports it); x=fit, the share whose interval is the
+threshold fit's of the same seed's full grid. Each goal line also gives how often the design's
+interval was the full grid's at its last decision within the goal's 1100 trials.
 
 Run: python tests/benchmarks/bench_adaptive.py [--seeds 20] [--scenario NAME ...]
  or: pytest tests/benchmarks/bench_adaptive.py -s   (20 seeds; FLEXFLIP_BENCH_SEEDS overrides)
