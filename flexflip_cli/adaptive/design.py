@@ -79,21 +79,23 @@ def feasible_counts(p: np.ndarray, cand: Candidates, threshold: float, repeats: 
     return cells.reshape(p.shape[0], cand.xs.size, -1).sum(axis=2)
 
 
-def feasible_ratio(p: np.ndarray, cand: Candidates, threshold: float, repeats: int | None = None) -> np.ndarray:
+def feasible_ratio(counts: np.ndarray) -> np.ndarray:
     """Each particle's feasible-cell count per grid x over its best x's count (m, n_x); 0 where none."""
-    counts = feasible_counts(p, cand, threshold, repeats)
     best = counts.max(axis=1, keepdims=True)
     return np.divide(counts, best, out=np.zeros_like(counts), where=best > 0)
 
 
 def x_intervals(p: np.ndarray, cand: Candidates, threshold: float, x_fraction: float,
-                repeats: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                repeats: int | None = None, counts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Index bounds (inclusive) of each particle's x interval; (−1, −1) where no cell reaches the
     threshold (whichever the count: a band below it has no feasible configuration to report).
 
-    p is (m, n_candidates); the best x is the first maximum of the feasible count.
+    p is (m, n_candidates); the best x is the first maximum of the feasible count (`counts`, when
+    already computed by feasible_counts with the same arguments).
     """
-    lo, hi = x_interval_from_counts(feasible_counts(p, cand, threshold, repeats), x_fraction)
+    if counts is None:
+        counts = feasible_counts(p, cand, threshold, repeats)
+    lo, hi = x_interval_from_counts(counts, x_fraction)
     empty = ~(p >= threshold).any(axis=1)
     return np.where(empty, -1, lo), np.where(empty, -1, hi)
 
@@ -180,8 +182,8 @@ def analyse(particles: Particles, cand: Candidates, n_trials: int, threshold: fl
     beta = particles.beta
     frame = particles.frame
     p = particles.probability(cand.configs[:, 0], cand.configs[:, 1], cand.configs[:, 2])
-    repeats = cand.repeats if x_rule == "grid" else None
-    lo, hi = x_intervals(p, cand, threshold, x_fraction, repeats)
+    counts = feasible_counts(p, cand, threshold, cand.repeats if x_rule == "grid" else None)
+    lo, hi = x_intervals(p, cand, threshold, x_fraction, counts=counts)
     code = (lo + 1) * (cand.xs.size + 1) + (hi + 1)
     uniq, label = np.unique(code, return_inverse=True)
     mass = np.bincount(label, weights=w)
@@ -191,7 +193,7 @@ def analyse(particles: Particles, cand: Candidates, n_trials: int, threshold: fl
     a, c = beta[:, 0], beta[:, 1]
     b = c - a * frame.z_mid_mm
     inside = (np.arange(cand.xs.size)[None, :] >= lo[:, None]) & (np.arange(cand.xs.size)[None, :] <= hi[:, None])
-    ratio = feasible_ratio(p, cand, threshold, repeats)
+    ratio = feasible_ratio(counts)
     membership = tuple(
         (float(x), float(w @ inside[:, j]), *(float(q) for q in weighted_quantile(ratio[:, j], w, np.array([0.05, 0.95]))))
         for j, x in enumerate(cand.xs))

@@ -442,6 +442,9 @@ def random_lines(sc: pd.DataFrame) -> list[str]:
                f"interval was the full grid's most likely in {int(stopped.x_vs_grid.sum())} of them (the rule's on "
                f"the rates in {int(stopped.x_vs_rule.sum())}); the other {len(per_band) - len(stopped)} ran to "
                f"--max-trials, naming the x still undecided")
+    wrong = stopped[~stopped.x_vs_grid.astype(bool)]
+    out.append(f"  of the {len(wrong)} stops on another interval, {int((wrong.grid_margin < 0.05).sum())} were on bands "
+               f"with an x within 0.05 of the cut")
     return out
 
 
