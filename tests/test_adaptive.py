@@ -144,16 +144,17 @@ class PlateauBand(PlantedBand):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 4])
-def test_a_band_whose_x_shape_is_no_quadratic_gets_the_rules_interval(tmp_path, seed):
+@pytest.mark.parametrize("seed, rule", [(1, "grid"), (4, "rates")])
+def test_a_band_whose_x_shape_is_no_quadratic_gets_the_rules_interval(tmp_path, seed, rule):
     """The design's model is quadratic in x, the planted band is not: the x interval it reports
-    is still the threshold rule applied to the planted rates, and so is the law."""
+    is still the threshold rule applied to the planted band (either count), and so is the law."""
     model = PlateauBand()
-    truth = planted_interval(model, GRID)
+    truth = planted_interval(model, GRID, rule=rule)
     assert truth == [40.0, 60.0]
-    settings = AdaptiveSettings(max_trials=1500, batch=40)
+    settings = AdaptiveSettings(max_trials=1500, batch=40, x_rule=rule)
     result, decisions = run_planted(tmp_path / "run", settings, seed=seed, model=model)
     law = decisions[-1]["law"]
+    assert decisions[-1]["x_rule"] == rule
     assert law["x_interval_mm"] == truth, law["x_membership"]
     assert abs(law["slope_deg_per_mm"] - SLOPE) <= 0.05
     assert abs(law["theta_mid_deg"] - (SLOPE * 118.0 + INTERCEPT)) <= 0.5
