@@ -424,7 +424,7 @@ def test_the_benchmark_command_runs_and_prints_its_table(tmp_path):
            f"{[int(c) for c in counted_cells(bench_band(), GridSpec.paper())]}, cut 0.7 × 48 = 33.6, x (60.0, 80.0)" in r.stdout
     # The full grid's most likely interval: the rule on the counts a full grid expects, by loops here.
     most_likely = tuple(planted_interval(bench_band(), GridSpec.paper()))
-    assert f"the full grid's most likely interval: expected feasible cells per x " in r.stdout
+    assert "the full grid's most likely interval: expected feasible cells per x " in r.stdout
     assert f"x {most_likely}; a full grid's threshold fit reports it " in r.stdout
     import pandas as pd
 

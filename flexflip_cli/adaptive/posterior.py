@@ -294,7 +294,6 @@ def _local_optima(obj: _Objective, rng: np.random.Generator, n_random: int) -> l
     """
     starts = _starts(obj)
     base = starts[-1] if len(starts) > 1 else obj.prior_mean
-    d = obj.frame.degree + 1
     for _ in range(n_random):
         beta = base.copy()
         beta[3:] = obj.prior_mean[3:] + 0.7 * obj.prior_sd[3:] * rng.standard_normal(beta.size - 3)
