@@ -91,14 +91,17 @@ BatchOpt = typer.Option(None, "--batch", help="Adaptive: trials per batch (the f
 TargetsOpt = typer.Option(None, "--targets", help="Adaptive: what to aim at and stop on, a comma-separated subset of slope,theta,x. Default all three.")
 XRuleOpt = typer.Option(None, "--x-rule", help="Adaptive: the x interval the full grid (--repeats) would most likely report (grid), "
                         "or the rule on the success rates (rates). Default grid.")
+XToleranceOpt = typer.Option(None, "--x-tolerance", help="Adaptive: an x whose count/best lies within this of the x rule's cut "
+                             "(P ≥ 0.9) is 'at the cut', decided. Default 0.05.")
 
 
 def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | None, target_theta: float | None,
-                       max_trials: int | None, batch: int | None, targets: str | None = None, x_rule: str | None = None):
+                       max_trials: int | None, batch: int | None, targets: str | None = None, x_rule: str | None = None,
+                       x_tolerance: float | None = None):
     """The adaptive settings from the options (None for a grid sweep); misuse is bad input."""
     given = [n for n, v in (("--target-slope", target_slope), ("--target-theta", target_theta),
                             ("--max-trials", max_trials), ("--batch", batch), ("--targets", targets), ("--x-rule", x_rule),
-                            ("--x-rule", x_rule)) if v is not None]  # fmt: skip
+                            ("--x-tolerance", x_tolerance)) if v is not None]  # fmt: skip
     if not adaptive:
         if given:
             raise InputError(f"{given[0]} needs --adaptive")
@@ -115,6 +118,7 @@ def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | 
         batch=defaults.batch if batch is None else batch,
         targets=defaults.targets if targets is None else tuple(t.strip() for t in targets.split(",") if t.strip()),
         x_rule=defaults.x_rule if x_rule is None else x_rule.strip(),
+        x_tolerance=defaults.x_tolerance if x_tolerance is None else x_tolerance,
     )
 
 
@@ -191,6 +195,7 @@ def plan(
     batch: Optional[int] = BatchOpt,
     targets: Optional[str] = TargetsOpt,
     x_rule: Optional[str] = XRuleOpt,
+    x_tolerance: Optional[float] = XToleranceOpt,
     dry_run: bool = typer.Option(False, "--dry-run", help="Adaptive: simulate on the profile's mock outcome model."),
     outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Adaptive: simulate on surrogate | mechanics."),
     sentinel: Optional[str] = SentinelOpt,
@@ -211,7 +216,7 @@ def plan(
 
     watch = _sentinel(sentinel, {"every": sentinel_every, "baseline": sentinel_baseline, "drop": sentinel_drop,
                                  "arl": sentinel_arl, "warmup": sentinel_warmup})  # fmt: skip
-    settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule)
+    settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
     order = order or "random"
     if settings is None and (dry_run or outcome_model):
         raise InputError("--dry-run and --outcome-model choose the model --adaptive is simulated on; add --adaptive")
@@ -265,11 +270,11 @@ def plan(
                        f"simulated on the {a['outcome_model']} model, seed {seed}: {a['reason']})")
             law = a["law"]
             if law:
-                from flexflip_cli.adaptive.text import interval_text
+                from flexflip_cli.adaptive.text import verdicts_text
 
-                x_text = interval_text(law["x_interval_mm"])
+                x_text = verdicts_text(law)
                 typer.echo(f"           slope ±{law['slope_half_width']:.3f} deg/mm, θ̂({law['z_mid_mm']:g}) "
-                           f"±{law['theta_half_width']:.2f}°, x {x_text} (P {law['p_interval']:.2f})")
+                           f"±{law['theta_half_width']:.2f}°, x {x_text}")
         if watch is not None:
             from flexflip_cli.sentinel import format_plan_summary
 
@@ -309,6 +314,7 @@ def sweep(
     batch: Optional[int] = BatchOpt,
     targets: Optional[str] = TargetsOpt,
     x_rule: Optional[str] = XRuleOpt,
+    x_tolerance: Optional[float] = XToleranceOpt,
     sentinel: Optional[str] = SentinelOpt,
     sentinel_every: Optional[int] = SentinelEveryOpt,
     sentinel_baseline: Optional[float] = SentinelBaselineOpt,
@@ -331,7 +337,7 @@ def sweep(
             raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
         if sentinel is not None or given_sentinel:
             raise InputError("--sentinel works with a run directory (--out), not a shared --store run")
-        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule)
+        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
         spec = _grid(grid, x, z, theta, repeats)
         sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
                      progress, adaptive=settings)
@@ -341,14 +347,14 @@ def sweep(
                                 ("--repeats", repeats), ("--grid", grid), ("--order", order),
                                 ("--target-slope", target_slope), ("--target-theta", target_theta),
                                 ("--max-trials", max_trials), ("--batch", batch), ("--targets", targets), ("--x-rule", x_rule),
-                                ("--sentinel", sentinel)) if v is not None]  # fmt: skip
+                                ("--x-tolerance", x_tolerance), ("--sentinel", sentinel)) if v is not None]  # fmt: skip
         given += ["--adaptive"] if adaptive else []
         given += given_sentinel
         if given or dry_run or outcome_model:
             raise InputError(f"--resume takes the grid, order and profile from the run; drop {', '.join(given) or '--dry-run'}")
         store, prof = sweeps.open_run(resume)
     else:
-        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule)
+        settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
         watch = _sentinel(sentinel, sentinel_options)
         spec = _grid(grid, x, z, theta, repeats)
         prof = sweeps.prepare_profile(profile, dry_run, outcome_model)

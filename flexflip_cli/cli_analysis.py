@@ -24,6 +24,15 @@ def _fail(exc: FlexflipError) -> typer.Exit:
 # A shared run (PostgreSQL) in place of a run directory: `--store URL --run NAME`.
 StoreOpt = Annotated[Optional[str], typer.Option("--store", help="Shared run store postgresql://USER@HOST:PORT/DB.")]
 RunNameOpt = Annotated[Optional[str], typer.Option("--run", help="Shared run name (with --store).")]
+# The band model's settings (model/fit.py): one definition for fit and report.
+XShapeOpt = Annotated[Optional[str], typer.Option(
+    "--x-shape", help="Band model: peak and width smooth in x (smooth, the design's; default) or free per x.")]
+XRuleFitOpt = Annotated[Optional[str], typer.Option(
+    "--x-rule", help="Band model's x interval: the one a full grid most likely reports (grid) or the rule on the "
+    "rates (rates). Default: an adaptive run's own, else grid.")]
+XToleranceFitOpt = Annotated[Optional[float], typer.Option(
+    "--x-tolerance", help="Band model: an x whose count/best lies within this of the cut (P ≥ 0.9) is 'at the cut'. "
+    "Default: an adaptive run's own, else 0.05.")]
 
 
 def fit(
@@ -45,6 +54,9 @@ def fit(
     = None,
     store: StoreOpt = None,
     run_name: RunNameOpt = None,
+    x_shape: XShapeOpt = None,
+    x_rule: XRuleFitOpt = None,
+    x_tolerance: XToleranceFitOpt = None,
 ) -> None:
     """Fit the z–θ law and the x interval, with the band model's checks. Exit 2 on bad input."""
     from flexflip_cli.analysis.load import check_fit_options, load_trials
@@ -53,6 +65,9 @@ def fit(
 
     try:
         check_fit_options(seed=seed, plot=plot)
+        from flexflip_cli.model.fit import check_options, context_of
+
+        check_options(x_rule, x_tolerance, x_shape)
         if by not in (None, "rig"):
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
         source = source_of(run, store, run_name, "a run directory or CSV")
@@ -67,8 +82,9 @@ def fit(
             for warning in comparison.warnings:
                 typer.echo(f"flexflip: warning: {warning}", err=True)
             return
+        context = context_of(source, x_rule=x_rule, x_tolerance=x_tolerance, x_shape=x_shape, seed=seed)
         result = fit_report(df, method, threshold, x_fraction, n_boot=n_boot, seed=seed,
-                            source=source_of_trials(source, df))
+                            source=source_of_trials(source, df), context=context)
         paths = []
         if plot is not None:
             from flexflip_cli.analysis.figures import write_figures

@@ -48,12 +48,12 @@ def last_decision(run: Path) -> dict[str, Any] | None:
 def design_line(decision: dict[str, Any]) -> str:
     """One status line for an adaptive run: the latest batch, whether and why the design stopped,
     the x interval and the half-widths against the targets."""
-    from flexflip_cli.adaptive.text import interval_text, targets_text
+    from flexflip_cli.adaptive.text import targets_text, verdicts_text
 
     state = (f"done ({decision['reason']})" if decision.get("stop")
              else f"{decision.get('n_chosen', 0)} trials chosen ({decision.get('reason', '')})")
     law = decision.get("law") or {}
-    where = f"; x {interval_text(law.get('x_interval_mm'))} (P {law['p_interval']:.2f})" if law else ""
+    where = f"; x {verdicts_text(law)}" if law else ""
     return f"design    batch {decision.get('batch', 0)}: {state}{where}; {targets_text(decision)}"
 
 

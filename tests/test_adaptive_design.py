@@ -14,7 +14,7 @@ from scipy.stats import binom
 from flexflip_cli.adaptive.design import (
     Candidates, feasible_counts, greedy_batch, mutual_information, serpentine, space_filling, x_intervals,
 )
-from flexflip_cli.adaptive.posterior import Frame, Observations, fit_posterior, weighted_quantile
+from flexflip_cli.model.band import Frame, Observations, fit_posterior, weighted_quantile
 
 XS, ZS, TS = np.arange(30.0, 91.0, 10.0), np.arange(116.0, 136.0, 1.0), np.arange(0.0, 13.0, 1.0)
 CAND = Candidates.from_axes(XS, ZS, TS)
@@ -180,7 +180,7 @@ def band_by_hand(beta, x, z, theta):
 def test_the_objective_is_the_model_and_its_gradient_is_exact(seed):
     """The negative log posterior and its gradient at random parameters: P against the model written
     out by hand, the gradient against central finite differences (every parameter, the band's shape κ too)."""
-    from flexflip_cli.adaptive.posterior import _Objective
+    from flexflip_cli.model.band import _Objective
 
     rng = np.random.default_rng(seed)
     frame = Frame.from_axes(XS, ZS, TS)

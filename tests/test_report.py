@@ -63,7 +63,7 @@ def test_report_content(report: Path) -> None:
     assert "Sweep &lt;A&gt; &amp; co" in page and "<A>" not in page  # escaped
     assert page.count('<img alt="') == 3
     assert "stuck_on_table" in page and "tip_not_pocketed" in page
-    assert "threshold (paper)" in page and "band (max. likelihood)" in page
+    assert "threshold (paper)" in page and "band (model posterior)" in page
     assert "localize" in page and "judge" in page
 
 

@@ -18,7 +18,7 @@ from flexflip_cli.adaptive.design import (
     TARGETS, X_RULES, Candidates, Summary, analyse, greedy_batch, no_band, score, serpentine, space_filling, stop_rule,
     target_weights,
 )
-from flexflip_cli.adaptive.posterior import Observations, fit_posterior
+from flexflip_cli.model.band import X_SHAPES, Frame, Observations, fit_posterior
 # The decision's text moved to adaptive.text (no numpy, for `status`); importable from here as before.
 from flexflip_cli.adaptive.text import decision_line, targets_text, undecided_text  # noqa: F401
 from flexflip_cli.errors import InputError
@@ -49,6 +49,13 @@ class AdaptiveSettings:
     # How the x interval counts a cell (`--x-rule`): `grid`, as the full grid's threshold method
     # expects to find it feasible (the grid's repeats); `rates`, when its success probability ≥ threshold.
     x_rule: str = "grid"
+    # The indifference zone around the x rule's cut (`--x-tolerance`, count/best): an x whose
+    # count/best lies within it with P ≥ target_p_interval is `at the cut`, decided. None: the
+    # rule of runs made before verdicts (the x interval settled with P ≥ target_p_interval).
+    x_tolerance: float | None = 0.05
+    # The band model's x-shape (model/band.py): `auto` (smooth unless the trials reject it), as
+    # `fit` uses it. Runs made before the option was recorded used `smooth`.
+    x_shape: str = "auto"
 
     @property
     def first_batch(self) -> int:
@@ -64,6 +71,10 @@ class AdaptiveSettings:
         if unknown or not self.targets:
             raise InputError(f"--targets takes a comma-separated subset of {','.join(TARGETS)}, got "
                              f"{','.join(self.targets) or 'nothing'}")
+        if self.x_tolerance is not None and not (math.isfinite(self.x_tolerance) and 0 <= self.x_tolerance < 1):
+            raise InputError(f"--x-tolerance must be in [0, 1), got {self.x_tolerance:g}")
+        if self.x_shape not in X_SHAPES:
+            raise InputError(f"the x-shape takes {' or '.join(X_SHAPES)}, got {self.x_shape!r}")
         if self.x_rule not in X_RULES:
             raise InputError(f"--x-rule takes {' or '.join(X_RULES)}, got {self.x_rule!r}")
         if not 0 < self.target_p_interval < 1:
@@ -85,7 +96,7 @@ class AdaptiveSettings:
             "target_p_interval": self.target_p_interval, "max_trials": self.max_trials,
             "batch": self.batch, "initial": self.first_batch, "n_particles": self.n_particles,
             "threshold": self.threshold, "x_fraction": self.x_fraction, "targets": list(self.targets),
-            "x_rule": self.x_rule,
+            "x_rule": self.x_rule, "x_tolerance": self.x_tolerance, "x_shape": self.x_shape,
         }
 
     @classmethod
@@ -94,6 +105,8 @@ class AdaptiveSettings:
         if "targets" in kw:  # JSON keeps a list; runs made before --targets aimed at all three
             kw["targets"] = tuple(kw["targets"])
         kw.setdefault("x_rule", "rates")  # runs made before --x-rule counted cells by their rates
+        kw.setdefault("x_tolerance", None)  # runs made before verdicts stop as they always did
+        kw.setdefault("x_shape", "smooth")
         return cls(**kw)
 
 
@@ -143,8 +156,9 @@ def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_p
         return Decision(batch, 0, picks, False, "space-filling first batch", None, {}, time.perf_counter() - t0)
     judged = np.asarray(judged, float).reshape(-1, 4)
     obs = Observations.from_trials(judged[:, 0], judged[:, 1], judged[:, 2], judged[:, 3])
-    particles = fit_posterior(cand.frame, obs, rng, settings.n_particles)
-    analysis = analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction, settings.x_rule)
+    particles = fit_posterior(_frame(cand, settings), obs, rng, settings.n_particles)
+    analysis = analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction, settings.x_rule,
+                       settings.x_tolerance, settings.target_p_interval)
     s = analysis.summary
     if stop_rule(s.to_json(), previous, settings.target_slope, settings.target_theta, settings.target_p_interval,
                  settings.targets):
@@ -161,6 +175,11 @@ def decide(settings: AdaptiveSettings, cand: Candidates, judged: np.ndarray, n_p
     picks = serpentine(greedy_batch(scores, cand, min(settings.batch, room)), cand)
     return Decision(batch, n_planned, picks, False, "expected information gain about the targets", s, weights,
                     time.perf_counter() - t0)
+
+
+def _frame(cand: Candidates, settings: AdaptiveSettings) -> Frame:
+    """The band model's coordinates on the candidate grid, with the settings' x-shape."""
+    return Frame.from_axes(cand.xs, cand.zs, cand.thetas, settings.x_shape)
 
 
 def plan_rows(decision: Decision, cand: Candidates, planned: list[PlannedTrial]) -> list[PlannedTrial]:
@@ -240,8 +259,10 @@ def summarise(grid: GridSpec, settings: AdaptiveSettings, judged: np.ndarray, se
     cand = candidates_for(grid)
     judged = np.asarray(judged, float).reshape(-1, 4)
     obs = Observations.from_trials(judged[:, 0], judged[:, 1], judged[:, 2], judged[:, 3])
-    particles = fit_posterior(cand.frame, obs, np.random.default_rng([seed, _STREAM, 1 << 20]), settings.n_particles)
-    return analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction, settings.x_rule).summary
+    particles = fit_posterior(_frame(cand, settings), obs, np.random.default_rng([seed, _STREAM, 1 << 20]),
+                              settings.n_particles)
+    return analyse(particles, cand, obs.n_trials, settings.threshold, settings.x_fraction, settings.x_rule,
+                   settings.x_tolerance, settings.target_p_interval).summary
 
 
 @dataclass(frozen=True)

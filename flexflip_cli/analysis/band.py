@@ -30,7 +30,7 @@ from scipy import optimize, special
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.intervals import end_frequency, percentile_ci95
 from flexflip_cli.analysis.law import (
-    NAN_PAIR, ConfigCounts, LawFit, count_configs, grid_fields, mid_z_mm, onehot_x, r2_about_line,
+    NAN_PAIR, ConfigCounts, LawFit, check_fittable, count_configs, grid_fields, mid_z_mm, onehot_x, r2_about_line,
 )
 from flexflip_cli.analysis.threads import one_blas_thread
 from flexflip_cli.analysis.xrule import x_interval_from_counts
@@ -588,17 +588,6 @@ def _basis_const(design: _Design, value: float) -> np.ndarray:
     return out
 
 
-def _check_fittable(configs: ConfigCounts) -> None:
-    n, k = int(configs.n.sum()), int(configs.k.sum())
-    if k == 0:
-        raise InputError(f"all {n} counted trials are failures: there is no band to fit")
-    if k == n:
-        raise InputError(f"all {n} counted trials are successes: the band's edges are not in the data")
-    if np.unique(configs.z_mm).size < 2:
-        raise InputError("the trials test a single z: a z–θ law needs at least two z values")
-    if np.unique(configs.theta_deg).size < 2:
-        raise InputError("the trials test a single θ: the band model needs at least two θ values")
-
 
 def fit_band_model(configs: ConfigCounts, *, active: tuple[str, ...] = (),
                    start: BandModel | None = None, floor_fixed: float | None = None,
@@ -754,7 +743,7 @@ def band_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHO
     configurations only, for the threshold method's bootstrap.
     """
     configs = df if isinstance(df, ConfigCounts) else count_configs(df)
-    _check_fittable(configs)
+    check_fittable(configs)
     design, beta, nll, converged = fit_band_model(configs)
     model = design.unpack(beta)
     band_term = (model.probability(configs.x_mm, configs.z_mm, configs.theta_deg) - model.floor) \

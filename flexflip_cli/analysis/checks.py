@@ -288,8 +288,9 @@ def band_misfit(fit: BandFit) -> str | None:
     return check_band(fit).misfit()
 
 
-def disagreement(threshold: LawFit, band: LawFit) -> list[str]:
-    """Warnings where the two methods' 95 % intervals do not overlap."""
+def disagreement(threshold: LawFit, band: LawFit, x_interval: bool = True) -> list[str]:
+    """Warnings where the two methods' 95 % intervals do not overlap, and (with `x_interval`)
+    where their x intervals differ."""
     out = []
     for name, a, b, ca, cb, unit in (
         ("slope", threshold.slope_deg_per_mm, band.slope_deg_per_mm, threshold.slope_ci95,
@@ -305,4 +306,9 @@ def disagreement(threshold: LawFit, band: LawFit) -> list[str]:
                        f"[{cb[0]:+.3f}, {cb[1]:+.3f}] {unit} (thresholding is pulled toward the "
                        "side of a clipped θ range with more room; see README, or a wrong band "
                        "shape biases the band model — look at --plot)")
+    ends = (threshold.x_interval_mm, band.x_interval_mm)
+    if x_interval and all(math.isfinite(v) for pair in ends for v in pair) and ends[0] != ends[1]:
+        out.append(f"threshold and band give different x intervals: {ends[0][0]:g}–{ends[0][1]:g} mm against "
+                   f"{ends[1][0]:g}–{ends[1][1]:g} mm (the band model's verdicts say which x are undecided "
+                   "or at the cut; see --method band)")
     return out

@@ -155,6 +155,19 @@ def onehot_x(configs: ConfigCounts) -> np.ndarray:
     return out
 
 
+def check_fittable(configs: ConfigCounts) -> None:
+    """Refuse counts no band model can be fitted to (InputError): no edge, one z or one θ."""
+    n, k = int(configs.n.sum()), int(configs.k.sum())
+    if k == 0:
+        raise InputError(f"all {n} counted trials are failures: there is no band to fit")
+    if k == n:
+        raise InputError(f"all {n} counted trials are successes: the band's edges are not in the data")
+    if np.unique(configs.z_mm).size < 2:
+        raise InputError("the trials test a single z: a z–θ law needs at least two z values")
+    if np.unique(configs.theta_deg).size < 2:
+        raise InputError("the trials test a single θ: the band model needs at least two θ values")
+
+
 @dataclass(frozen=True)
 class LawFit:
     """θ̂ = slope·z + intercept (deg, mm) and the x interval (mm), with 95 % intervals."""

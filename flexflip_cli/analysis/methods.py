@@ -14,6 +14,7 @@ from flexflip_cli.analysis.law import LawFit, count_configs
 from flexflip_cli.analysis.threshold import threshold_fit, validate_rule
 from flexflip_cli.analysis.threads import one_blas_thread
 from flexflip_cli.errors import InputError
+from flexflip_cli.model.fit import Context, ModelFit, model_fit
 
 METHODS: tuple[str, ...] = ("threshold", "band", "both")
 MAX_N_BOOT = 10_000  # each replicate holds a rate per configuration: 10k × 1820 × 8 B ≈ 150 MB
@@ -37,22 +38,43 @@ class FitReport:
     warnings: tuple[str, ...]
     source: str = ""
     errors: dict[str, str] = field(default_factory=dict)
+    # The band model's answer (its posterior; the design's model): the band method's law.
+    # `band` is its maximum-likelihood fit, kept for the model checks and the threshold method's bootstrap.
+    model: ModelFit | None = None
+    notes: tuple[str, ...] = ()
+
+    @property
+    def band_law(self) -> LawFit | None:
+        """The band method's law: the band model's posterior (or, without one, its ML fit)."""
+        if self.model is not None:
+            return self.model.law
+        return self.band.law if self.band is not None else None
 
     @property
     def law(self) -> LawFit:
         """The law of the chosen method (the threshold one for `both`)."""
         if self.method == "band":
-            assert self.band is not None
-            return self.band.law
+            law = self.band_law
+            assert law is not None
+            return law
         assert self.threshold is not None
         return self.threshold
+
+    def _band_json(self) -> dict[str, object] | None:
+        if self.model is not None:
+            return self.model.to_json()
+        return self.band.to_json() if self.band is not None else None
 
     def checks_json(self) -> dict[str, object]:
         return {
             "band_model": self.checks.to_json() if self.checks is not None else None,
             "band_describes_data": (self.checks.misfit() is None) if self.checks else None,
             "warnings": list(self.warnings),
+            "notes": list(self.notes),
             "errors": dict(self.errors),
+            # What the band model says of every x, beside whichever method's interval was asked for.
+            "band_model_x": None if self.model is None else {
+                "x_interval_mm": self.model.law.to_json()["x_interval_mm"], **self.model.x_json()},
         }
 
     def to_json(self) -> dict[str, object]:
@@ -60,11 +82,10 @@ class FitReport:
             out: dict[str, object] = {
                 "method": "both",
                 "threshold": self.threshold.to_json() if self.threshold else None,
-                "band": self.band.to_json() if self.band else None,
+                "band": self._band_json(),
             }
         elif self.method == "band":
-            assert self.band is not None
-            out = self.band.to_json()
+            out = self._band_json() or {}
         else:
             out = self.law.to_json()
         out["checks"] = self.checks_json()
@@ -75,8 +96,11 @@ class FitReport:
 @one_blas_thread
 def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = DEFAULT_THRESHOLD,
                x_fraction: float = DEFAULT_X_FRACTION, *, n_boot: int = 1000, seed: int = 0,
-               source: str = "", checks: bool = True) -> FitReport:
-    """Fit by `method`; the band model is fitted in every case for the checks and intervals."""
+               source: str = "", checks: bool = True, context: Context | None = None) -> FitReport:
+    """Fit by `method`; the band model is fitted in every case for the checks and intervals.
+
+    `context` (model/fit.py) is what the run says beyond its trials: the grid the band model's x
+    interval counts over, the x rule, and the random stream of the design's decision."""
     if method not in METHODS:
         raise InputError(f"unknown fit method {method!r}; choose one of {', '.join(METHODS)}")
     validate_fit_options(threshold, x_fraction, n_boot)
@@ -105,6 +129,13 @@ def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = D
             if method == "threshold" or band is None:
                 raise
             errors["threshold"] = str(exc)
+    model: ModelFit | None = None
+    try:
+        model = model_fit(configs, threshold, x_fraction, context)
+    except InputError as exc:
+        if method == "band":
+            raise
+        errors.setdefault("band", str(exc))
     band_checks = check_band(band, seed) if (band is not None and checks) else None
     warnings: list[str] = []
     if band is not None and not band.converged:
@@ -113,9 +144,40 @@ def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = D
         warnings += band_checks.warnings()
     if band is not None and not band.floor_identified and n_boot > 0:
         warnings.append(f"band model: chance-success floor {band.floor_note}")
-    if thr is not None and band is not None:
+    notes: list[str] = []
+    if thr is not None and model is not None:
+        partial = _partial_design_notes(thr, model)
+        warnings += disagreement(thr, model.law, x_interval=not partial)
+        notes += partial
+    elif thr is not None and band is not None:
         warnings += disagreement(thr, band.law)
-    return FitReport(method, thr, band, band_checks, tuple(warnings), source, errors)
+    if model is not None:
+        if context is not None and context.design_note:
+            notes.append(context.design_note)
+        notes += _verdict_notes(model)
+    return FitReport(method, thr, band, band_checks, tuple(warnings), source, errors, model, tuple(notes))
+
+
+def _partial_design_notes(thr: LawFit, model: ModelFit) -> list[str]:
+    """One line where the threshold method must differ from the band model: it counts the tested
+    cells only, and the run tested fewer than the grid holds."""
+    cells = len(model.cand)
+    if thr.n_configs >= cells:
+        return []
+    ours, theirs = _x_text(thr.x_interval_mm), _x_text(model.law.x_interval_mm)
+    return [f"the threshold method counts the {thr.n_configs} tested of the grid's {cells} cells "
+            f"(x {ours}); the band model counts all {cells} (x {theirs}): "
+            f"{'the same interval' if ours == theirs else 'use --method band for the grid'}"]
+
+
+def _verdict_notes(model: ModelFit) -> list[str]:
+    """The x the band model cannot call in or out: at the cut, or undecided."""
+    parts = [f"{x:g} mm {v} (P(in) {p:.2f})" for x, v, p in model.summary.x_verdicts if v in ("at the cut", "undecided")]
+    return [f"band model x: {'; '.join(parts)}"] if parts else []
+
+
+def _x_text(pair: tuple[float, float]) -> str:
+    return f"{pair[0]:g}–{pair[1]:g} mm" if all(math.isfinite(v) for v in pair) else "none"
 
 
 def fit_law(df: pd.DataFrame, method: str = "threshold", threshold: float = DEFAULT_THRESHOLD,
@@ -123,7 +185,7 @@ def fit_law(df: pd.DataFrame, method: str = "threshold", threshold: float = DEFA
             seed: int = 0) -> LawFit:
     """The z–θ law and x interval by `method` ('threshold' or 'band'), without the checks."""
     if method == "band":
-        return band_fit(df, threshold, x_fraction, n_draws=n_boot, seed=seed).law
+        return model_fit(count_configs(df), threshold, x_fraction, Context(seed=seed)).law
     if method == "threshold":
         return threshold_fit(df, threshold, x_fraction, n_boot=n_boot, seed=seed)
     raise InputError(f"unknown fit method {method!r}; choose one of threshold, band")
@@ -168,6 +230,20 @@ def format_fit(fit: LawFit) -> str:
     return "\n".join(lines)
 
 
+def format_model(model: ModelFit) -> str:
+    """The band model's posterior: floor, shape and, per grid x, peak, width and the x's verdict."""
+    m = model.model_json()
+    lo, hi = m["floor_ci95"]
+    lines = [f"band     {model.particles.frame.x_shape} x-shape; floor {100 * m['floor']:.2f} % [{100 * lo:.2f}, {100 * hi:.2f}] %;"
+             f" shape {m['shape']:.2f} (2 = Gaussian, larger = flatter top)",
+             f"   x (mm)  peak   width (deg)  verdict (x rule {model.context.x_rule}, tolerance "
+             f"{model.context.x_tolerance:g} of the cut)"]
+    verdicts = {x: v for x, v, _ in model.summary.x_verdicts}
+    for x, peak, width, p_in in model.per_x():
+        lines.append(f"   {x:6g}  {peak:5.3f}  {width:6.2f}       {verdicts.get(x, '?'):<10} P(in) {p_in:.2f}")
+    return "\n".join(lines)
+
+
 def format_band_model(band: BandFit) -> str:
     m = band.model
     if not band.floor_identified:
@@ -195,6 +271,7 @@ def format_checks(report: FitReport) -> str:
             f"{s.term} {s.p_value:.2g}" for s in c.shape))
     for name, message in report.errors.items():
         lines.append(f"         {name} method could not fit: {message}")
+    lines += [f"note     {n}" for n in report.notes]
     lines += [f"warning  {w}" for w in report.warnings]
     if not report.warnings:
         lines.append("         no warnings")
@@ -205,15 +282,18 @@ def format_report(report: FitReport) -> str:
     """The readable `flexflip fit` output for any method."""
     parts = [f"source   {report.source}"] if report.source else []
     if report.method == "both":
-        for law in (report.threshold, report.band.law if report.band else None):
+        for law in (report.threshold, report.band_law):
             if law is not None:
                 parts += [format_fit(law), ""]
-        if report.threshold is not None and report.band is not None:
-            parts += [_side_by_side(report.threshold, report.band.law), ""]
+        if report.threshold is not None and report.band_law is not None:
+            parts += [_side_by_side(report.threshold, report.band_law), ""]
     else:
         parts += [format_fit(report.law), ""]
-    if report.band is not None and report.method in ("band", "both"):
-        parts += [format_band_model(report.band), ""]
+    if report.method in ("band", "both"):
+        if report.model is not None:
+            parts += [format_model(report.model), ""]
+        elif report.band is not None:
+            parts += [format_band_model(report.band), ""]
     parts.append(format_checks(report))
     return "\n".join(parts)
 
@@ -226,6 +306,5 @@ def _side_by_side(thr: LawFit, band: LawFit) -> str:
              f"{band.intercept_deg:.2f} {_ci(band.intercept_ci95, '.2f')}"),
             (f"θ̂({thr.z_mid_mm:g}) (deg)", f"{thr.theta_mid_deg:.2f} {_ci(thr.theta_mid_ci95, '.2f')}",
              f"{band.theta_mid_deg:.2f} {_ci(band.theta_mid_ci95, '.2f')}"),
-            ("x interval (mm)", f"{thr.x_interval_mm[0]:g}–{thr.x_interval_mm[1]:g}",
-             f"{band.x_interval_mm[0]:g}–{band.x_interval_mm[1]:g}")]
+            ("x interval (mm)", _x_text(thr.x_interval_mm), _x_text(band.x_interval_mm))]
     return "\n".join(f"   {a:<18} {b:<30} {c}" for a, b, c in rows)

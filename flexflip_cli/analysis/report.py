@@ -45,14 +45,14 @@ class _Fits:
 
 
 def _fit_both(df: pd.DataFrame, threshold: float, x_fraction: float, n_boot: int,
-              seed: int, source: str) -> _Fits:
+              seed: int, source: str, context=None) -> _Fits:
     """Both fits with the checks; a method that cannot fit this run is reported, not raised."""
     try:
         rep = fit_report(df, "both", threshold, x_fraction, n_boot=n_boot, seed=seed,
-                         source=source)
+                         source=source, context=context)
     except InputError as exc:
         return _Fits(None, None, str(exc), str(exc))
-    return _Fits(rep.threshold, rep.band.law if rep.band else None,
+    return _Fits(rep.threshold, rep.band_law,
                  rep.errors.get("threshold", ""), rep.errors.get("band", ""), rep)
 
 
@@ -115,7 +115,7 @@ def _counts_section(df: pd.DataFrame) -> str:
 def _law_section(fits: _Fits) -> str:
     rows = []
     for name, fit, err in (("threshold (paper)", fits.threshold, fits.threshold_error),
-                           ("band (max. likelihood)", fits.band, fits.band_error)):
+                           ("band (model posterior)", fits.band, fits.band_error)):
         if fit is None:
             rows.append((name, f"not fitted: {err}", "", "", "", "", "", ""))
             continue
@@ -144,7 +144,18 @@ def _checks_html(fits: _Fits) -> str:
     if rep is None:
         return ""
     out = ""
-    if rep.band is not None:
+    if rep.model is not None:
+        m = rep.model.model_json()
+        lo, hi = m["floor_ci95"]
+        verdicts = {x: v for x, v, _ in rep.model.summary.x_verdicts}
+        out += (f"<h3>Band model</h3><p>{_e(rep.model.particles.frame.x_shape)} x-shape; chance-success floor "
+                f"{m['floor']:.3f} [{lo:.3f}, {hi:.3f}]; shape {m['shape']:.2f} (2 = Gaussian); x rule "
+                f"{_e(rep.model.context.x_rule)}, verdicts at P ≥ {rep.model.context.p_target:g} with a tolerance of "
+                f"{rep.model.context.x_tolerance:g} around the cut</p>"
+                + _table(("x (mm)", "peak", "width (deg)", "verdict", "P(in)"),
+                         [(x, round(pk, 3), round(wd, 2), verdicts.get(x, ""), round(p_in, 3))
+                          for x, pk, wd, p_in in rep.model.per_x()]))
+    elif rep.band is not None:
         b = rep.band
         floor = (f"{b.model.floor:.3f} {_ci(b.floor_ci95)}" if b.floor_identified
                  else b.floor_note)
@@ -161,6 +172,7 @@ def _checks_html(fits: _Fits) -> str:
              for c in rep.checks.calibration]
             + [(f"shape: {s.term}", round(s.lr_statistic, 2), float(f"{s.p_value:.3g}"))
                for s in rep.checks.shape])
+    out += "".join(f'<p class="note">note: {_e(n)}</p>' for n in rep.notes)
     if rep.warnings:
         out += "".join(f'<p class="warn">warning: {_e(w)}</p>' for w in rep.warnings)
     else:
@@ -286,7 +298,9 @@ def write_report(run_dir: Path | str, out_dir: Path | str, *,
                        f"{st.faults} faults retried, rig time {_e(format_duration(st.rig_time_s))}"
                        f", updated {_e(st.updated_at)}.</p>")
     source = source_of_manifest(manifest)
-    fits = _fit_both(df, threshold, x_fraction, n_boot, seed, source)
+    from flexflip_cli.model.fit import context_of
+
+    fits = _fit_both(df, threshold, x_fraction, n_boot, seed, source, context_of(run_dir, seed=seed))
     out_dir.mkdir(parents=True, exist_ok=True)
     title = str(manifest.get("label") or run_dir.name)
     sections = [

@@ -1,11 +1,13 @@
-"""A posterior over the robust band model, as weighted particles (Laplace + importance sampling).
+"""The band model and its posterior, as weighted particles (Laplace + importance sampling).
 
-The model (issue 9's parametrisation):
+The one band model of flexflip: the adaptive design chooses trials with it and `flexflip fit
+--method band` reports its law, intervals and x interval, so both give one answer. The model:
 
     P(success | x, z, θ) = γ + (peak(x) − γ) · exp(−½ |(θ − a (z − z_mid) − c) / w(x)|^κ)
 
-with γ = ½ · expit(h) a chance-success floor in [0, ½), logit(peak) and log w polynomials of
-degree ≤ 2 in u = (x − x_mid) / x_half (x_mid, x_half: the grid's centre and half range), so
+with γ = ½ · expit(h) a chance-success floor in [0, ½), logit(peak) and log w functions of x —
+by the x-shape: `smooth` (the default), polynomials of degree ≤ 2 in u = (x − x_mid) / x_half
+(x_mid, x_half: the grid's centre and half range); `free`, one value per grid x — so
 peak < 1 leaves room for lapses. c is θ̂ at mid-z (deg), a the slope (deg/mm). κ = 2 e^η is the
 band's shape across θ, one for the rig: 2 a Gaussian band, larger a flat top with steep edges.
 
@@ -16,7 +18,7 @@ of the benchmark's random bands) gets that width wrong by a few cells wherever t
 of 70 % (measured with the rule on the rates, before the `grid` x rule), and it settles the
 surrogate and the planted band in fewer trials (the benchmark).
 
-Why quadratic in x and not free per x as the band fit has it: the x interval is the threshold
+Why smooth in x by default and not free per x: the x interval is the threshold
 rule on predicted feasible cells, and each x's count hangs on where its peak crosses the
 threshold. Free per x, that count follows each x's own noise, and two full grids of the same rig
 give different intervals (the benchmark measured 20–35 % agreement on the planted band and the
@@ -32,13 +34,18 @@ honestly. Everything is vectorised over particles × configurations.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import optimize, special, stats
 
+X_SHAPES = ("auto", "smooth", "free")
+# `auto` takes `free` only where the trials reject `smooth` (likelihood ratio at the optima) at this level.
+X_SHAPE_LEVEL = 0.01
 _P_EPS = 1e-9
+_PMC_ROUNDS = 4
 _ETA_CAP = 2.0  # the band's shape κ = 2 e^η kept within 0.27–15 (a spike to a box)
 
 
@@ -53,9 +60,15 @@ class Frame:
     theta_hi_deg: float
     z_span_mm: float
     degree: int
+    # `smooth`: logit(peak) and log w polynomials of `degree` in u; `free`: one value per grid x;
+    # `auto`: smooth, unless the trials reject it for free (fit_posterior).
+    x_shape: str = "smooth"
+    grid_x_mm: tuple[float, ...] = ()
 
     @classmethod
-    def from_axes(cls, xs: np.ndarray, zs: np.ndarray, thetas: np.ndarray) -> Frame:
+    def from_axes(cls, xs: np.ndarray, zs: np.ndarray, thetas: np.ndarray, x_shape: str = "smooth") -> Frame:
+        if x_shape not in X_SHAPES:
+            raise ValueError(f"unknown x-shape {x_shape!r}")
         xs, zs, thetas = (np.asarray(v, float) for v in (xs, zs, thetas))
         return cls(
             x_mid_mm=float(0.5 * (xs.min() + xs.max())),
@@ -65,30 +78,52 @@ class Frame:
             theta_hi_deg=float(thetas.max()),
             z_span_mm=float(max(np.ptp(zs), 1e-9)),
             degree=int(min(2, np.unique(xs).size - 1)),
+            x_shape=x_shape,
+            grid_x_mm=tuple(float(v) for v in np.unique(xs)),
         )
 
     @property
+    def d(self) -> int:
+        """Coefficients of logit(peak) and of log w each."""
+        return len(self.grid_x_mm) if self.x_shape == "free" else self.degree + 1  # auto: as smooth until chosen
+
+    @property
     def n_params(self) -> int:
-        return 4 + 2 * (self.degree + 1)
+        return 4 + 2 * self.d
 
     def powers(self, x_mm: np.ndarray) -> np.ndarray:
-        """(n, degree+1) powers of u = (x − x_mid)/x_half."""
-        u = (np.asarray(x_mm, float) - self.x_mid_mm) / self.x_half_mm
+        """(n, d) basis rows at x: powers of u = (x − x_mid)/x_half (`smooth`), or the indicator
+        of the nearest grid x (`free`)."""
+        x = np.atleast_1d(np.asarray(x_mm, float))
+        if self.x_shape == "free":
+            grid = np.asarray(self.grid_x_mm)
+            out = np.zeros((x.size, grid.size))
+            out[np.arange(x.size), np.abs(x[:, None] - grid[None, :]).argmin(axis=1)] = 1.0
+            return out
+        u = (x - self.x_mid_mm) / self.x_half_mm
         return u[:, None] ** np.arange(self.degree + 1)[None, :]
+
+    def constant(self, value: float) -> np.ndarray:
+        """Basis coefficients that give `value` at every x."""
+        out = np.zeros(self.d)
+        if self.x_shape == "free":
+            out[:] = value
+        else:
+            out[0] = value
+        return out
 
     def prior(self) -> tuple[np.ndarray, np.ndarray]:
         """Mean and standard deviation of the independent Gaussian prior on β."""
         span = max(self.theta_hi_deg - self.theta_lo_deg, 1.0)
-        d = self.degree + 1
+        d = self.d
         mean = np.zeros(self.n_params)
         sd = np.zeros(self.n_params)
         mean[0], sd[0] = 0.0, max(2.0 * span / self.z_span_mm, 0.5)
         mean[1], sd[1] = 0.5 * (self.theta_lo_deg + self.theta_hi_deg), span
         mean[2], sd[2] = special.logit(0.08), 1.5          # floor γ ≈ 0.02 a priori, up to ~0.3
-        mean[3], sd[3] = 1.5, 1.5                          # peak ≈ 0.8, anywhere in (0.05, 0.99)
-        sd[4:3 + d] = 1.5
-        mean[3 + d], sd[3 + d] = math.log(max(span / 6.0, 0.25)), 0.8
-        sd[4 + d:3 + 2 * d] = 0.8
+        # peak ≈ 0.8, anywhere in (0.05, 0.99); width about a sixth of the θ span (0.45–5×)
+        mean[3:3 + d], sd[3:3 + d] = self.constant(1.5), 1.5
+        mean[3 + d:3 + 2 * d], sd[3 + d:3 + 2 * d] = self.constant(math.log(max(span / 6.0, 0.25))), 0.8
         mean[-1], sd[-1] = 0.0, 0.35                       # shape κ = 2 e^η: Gaussian (2) a priori, ~1–4
         return mean, sd
 
@@ -127,14 +162,12 @@ def probability(beta: np.ndarray, frame: Frame, powers: np.ndarray, zc: np.ndarr
     """P(success) for parameter rows β (m, p) at configurations (n,): an (m, n) array of dtype."""
     beta = np.atleast_2d(beta).astype(dtype, copy=False)
     zc, theta = np.asarray(zc, dtype), np.asarray(theta, dtype)
-    d = frame.degree + 1
+    d = frame.d
     # peak(x) and w(x) only vary with x, of which a grid has a handful: evaluate them once per x
     # and fill the output x by x (configurations of one x are usually contiguous: grid order).
-    ux, inverse = np.unique(powers[:, min(1, d - 1)], return_inverse=True)
-    inverse = inverse.reshape(-1)
-    first = np.zeros(ux.size, dtype=int)
-    first[inverse[::-1]] = np.arange(inverse.size)[::-1]
-    pw = powers[first].astype(dtype)
+    pw, inverse = _x_rows(powers)
+    pw = pw.astype(dtype)
+    ux = pw[:, 0]
     floor = 0.5 * special.expit(beta[:, 2:3])
     amp = special.expit(beta[:, 3:3 + d] @ pw.T) - floor
     out = np.empty((beta.shape[0], zc.size), dtype=dtype)
@@ -146,6 +179,16 @@ def probability(beta: np.ndarray, frame: Frame, powers: np.ndarray, zc: np.ndarr
         half_kappa = np.exp(np.clip(beta[:, -1:], -_ETA_CAP, _ETA_CAP))
         _fill(out, beta, zc, theta, inverse, ux.size, contiguous, inv_w, amp, floor, half_kappa)
     return out
+
+
+def _x_rows(powers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct basis rows (one per x), ordered by x, and each configuration's index into them."""
+    if powers.shape[1] > 1 and np.all(powers[:, 0] == 1.0):  # smooth: u, the linear term, orders them
+        key = powers[:, 1]
+    else:  # free (one indicator per row) or a single x
+        key = powers.argmax(axis=1).astype(float)
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    return powers[first], inverse.reshape(-1)
 
 
 def _fill(out, beta, zc, theta, inverse, n_x, contiguous, inv_w, amp, floor, half_kappa) -> None:
@@ -179,7 +222,7 @@ class _Objective:
 
     def parts(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """P per configuration and ∂P/∂β (n_configs × n_params)."""
-        d = self.frame.degree + 1
+        d = self.frame.d
         a, c, h = beta[0], beta[1], beta[2]
         g = special.expit(self.powers @ beta[3:3 + d])
         # Capped as in probability(): on its way the optimiser may narrow an x's band to nothing
@@ -205,6 +248,11 @@ class _Objective:
         np.multiply((amp * hk * qk)[:, None], self.powers, out=jac[:, 3 + d:3 + 2 * d])
         jac[:, -1] = -0.5 * amp * hk * qk * log_q
         return p, jac
+
+    def prior_term(self, beta: np.ndarray) -> float:
+        """The negative log prior (up to a constant): the objective less the likelihood's part."""
+        z = (beta - self.prior_mean) / self.prior_sd
+        return 0.5 * float(z @ z)
 
     def __call__(self, beta: np.ndarray) -> tuple[float, np.ndarray]:
         z = (beta - self.prior_mean) / self.prior_sd
@@ -250,8 +298,9 @@ def _starts(obj: _Objective) -> list[np.ndarray]:
         for width in (sd, 0.5 * sd):
             beta = obj.prior_mean.copy()
             beta[0], beta[1] = a, c
-            beta[3] = special.logit(min(max(float(w.max()), 0.1), 0.95))
-            beta[3 + obj.frame.degree + 1] = math.log(width)
+            d = obj.frame.d
+            beta[3:3 + d] = obj.frame.constant(special.logit(min(max(float(w.max()), 0.1), 0.95)))
+            beta[3 + d:3 + 2 * d] = obj.frame.constant(math.log(width))
             starts.append(beta)
     return starts
 
@@ -265,6 +314,8 @@ class Particles:
     weight: np.ndarray
     map_beta: np.ndarray
     ess: float
+    # With x-shape `auto`: the likelihood-ratio test of smooth against free (statistic, df, p).
+    x_shape_test: tuple[float, int, float] | None = None
 
     def trimmed(self, mass: float = 0.999) -> Particles:
         """The heaviest particles that carry `mass` of the weight, renormalised: the rest change
@@ -273,7 +324,7 @@ class Particles:
         keep = order[: int(np.searchsorted(np.cumsum(self.weight[order]), mass)) + 1]
         keep = np.sort(keep)
         w = self.weight[keep]
-        return Particles(self.frame, self.beta[keep], w / w.sum(), self.map_beta, self.ess)
+        return Particles(self.frame, self.beta[keep], w / w.sum(), self.map_beta, self.ess, self.x_shape_test)
 
     def probability(self, x_mm: np.ndarray, z_mm: np.ndarray, theta_deg: np.ndarray,
                     dtype: type = np.float32) -> np.ndarray:
@@ -299,17 +350,57 @@ def _local_optima(obj: _Objective, rng: np.random.Generator, n_random: int) -> l
         beta[3:] = obj.prior_mean[3:] + 0.7 * obj.prior_sd[3:] * rng.standard_normal(beta.size - 3)
         beta[0] += 0.1 * obj.prior_sd[0] * rng.standard_normal()
         starts.append(beta)
-    results = [optimize.minimize(obj, st, jac=True, method="BFGS", options={"gtol": 1e-5, "maxiter": 500})
-               for st in starts]
+    results = [_minimise(obj, st) for st in starts]
     return sorted(results, key=lambda r: r.fun)
+
+
+def _minimise(obj: _Objective, start: np.ndarray, rounds: int = 4) -> optimize.OptimizeResult:
+    """BFGS on the parameters scaled by the square root of their information at the start
+    (Jacobi preconditioning), restarted from where it stopped when its line search fails.
+
+    Unscaled, the parameters' curvatures differ by orders of magnitude once there are thousands
+    of trials (the slope per mm against a width's log): BFGS then stops on a line-search failure
+    far from any optimum, and which start happened to get furthest decided the answer.
+    """
+    x = np.asarray(start, float)
+    res = None
+    for _ in range(rounds):
+        diag = np.diag(obj.precision(x))
+        scale = np.sqrt(np.where(np.isfinite(diag) & (diag > 0), diag, 1.0))
+
+        def scaled(v: np.ndarray) -> tuple[float, np.ndarray]:
+            value, grad = obj(v / scale)
+            return value, grad / scale
+
+        r = optimize.minimize(scaled, x * scale, jac=True, method="BFGS", options={"gtol": 1e-5, "maxiter": 500})
+        moved = res is None or r.fun < res.fun - 1e-9
+        x = r.x / scale
+        r.x, r.jac = x, np.asarray(r.jac) * scale
+        if res is None or r.fun <= res.fun:
+            res = r
+        if r.success or not moved:
+            break
+    assert res is not None
+    return res
 
 
 def fit_posterior(frame: Frame, obs: Observations, rng: np.random.Generator, n_particles: int = 2000,
                   n_random_starts: int = 2) -> Particles:
     """The posterior as importance-weighted draws from a mixture of t proposals, one around the
-    Laplace fit of each distinct local optimum within 10 nats of the best."""
-    obj = _Objective(frame, obs)
-    optima = _local_optima(obj, rng, n_random_starts)
+    Laplace fit of each distinct local optimum within 10 nats of the best.
+
+    With x-shape `auto` the smooth and the free x-shape are both fitted and the free one taken
+    where a likelihood-ratio test at their optima rejects the smooth one at X_SHAPE_LEVEL: the
+    smooth shape carries sparse runs (an x with few trials borrows from its neighbours), the free
+    one a full grid whose peak and width follow no quadratic (whose centre line a wrong x-shape
+    would bias); the test says which the trials support.
+    """
+    test = None
+    if frame.x_shape == "auto":
+        frame, obj, optima, test = _choose_x_shape(frame, obs, rng, n_random_starts)
+    else:
+        obj = _Objective(frame, obs)
+        optima = _local_optima(obj, rng, n_random_starts)
     modes: list[tuple[np.ndarray, np.ndarray, float]] = []
     for res in optima:
         if res.fun > optima[0].fun + 10.0:
@@ -325,24 +416,74 @@ def fit_posterior(frame: Frame, obs: Observations, rng: np.random.Generator, n_p
     share = np.maximum(share / share.sum(), 0.1)
     share /= share.sum()
     chosen = None
-    # A wider proposal when the posterior is far from Gaussian (few trials, a bound nearby).
-    for inflate in (1.5, 3.0):
+    comps: list = []
+    # The Laplace fit's own scale first (the t's tails already cover a posterior a little wider
+    # than Gaussian: a wider proposal costs effective draws as its scale to the power of the
+    # dimension, 1.5 on 18 parameters leaving 4 % of them); wider ones where the posterior is far
+    # from Gaussian (few trials, a bound nearby).
+    for inflate in (1.1, 1.5, 3.0):
         comps = [stats.multivariate_t(loc=m, shape=c * inflate ** 2, df=5, allow_singular=True) for m, c, _ in modes]
-        counts = rng.multinomial(n_particles, share)
-        draws = np.concatenate([comp.rvs(size=max(n, 1), random_state=rng).reshape(-1, obj.prior_mean.size)[:n]
-                                for comp, n in zip(comps, counts)])
-        log_q = special.logsumexp(np.stack([np.log(s) + comp.logpdf(draws) for s, comp in zip(share, comps)]), axis=0)
-        logw = obj.log_posterior(draws) - log_q
-        logw -= logw.max()
-        w = np.exp(logw)
-        w /= w.sum()
-        ess = float(1.0 / np.sum(w * w))
+        draws, w, ess = _importance(obj, comps, share, n_particles, rng)
         if chosen is None or ess > chosen[2]:
             chosen = (draws, w, ess)
         if ess >= 0.1 * n_particles:
             break
+    # Still few effective draws (a posterior bent by bounds and sparse cells that no Gaussian
+    # around the optimum matches): adapt the proposal to the weighted draws themselves —
+    # population Monte Carlo, a t matched to their mean and covariance beside the Laplace
+    # components — until the weights even out.
+    for _ in range(_PMC_ROUNDS):
+        if chosen[2] >= 0.1 * n_particles:
+            break
+        d, w = chosen[0], chosen[1]
+        mean = w @ d
+        cov = np.cov(d.T, aweights=w) + 1e-9 * np.eye(d.shape[1])
+        matched = stats.multivariate_t(loc=mean, shape=cov * 1.2 ** 2, df=5, allow_singular=True)
+        draws, w, ess = _importance(obj, [*comps, matched], np.append(0.5 * share, 0.5), n_particles, rng)
+        if ess > chosen[2]:
+            chosen = (draws, w, ess)
     draws, w, ess = chosen
-    return Particles(frame, draws, w, modes[0][0], ess)
+    return Particles(frame, draws, w, modes[0][0], ess, test)
+
+
+def _importance(obj: _Objective, comps: list, share: np.ndarray, n: int,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """n draws from the mixture of `comps` (weights `share`), their normalised importance weights
+    (posterior / mixture density) and effective sample size."""
+    counts = rng.multinomial(n, share)
+    draws = np.concatenate([comp.rvs(size=max(k, 1), random_state=rng).reshape(-1, obj.prior_mean.size)[:k]
+                            for comp, k in zip(comps, counts)])
+    log_q = special.logsumexp(np.stack([np.log(s) + comp.logpdf(draws) for s, comp in zip(share, comps)]), axis=0)
+    logw = obj.log_posterior(draws) - log_q
+    logw -= logw.max()
+    w = np.exp(logw)
+    w /= w.sum()
+    return draws, w, float(1.0 / np.sum(w * w))
+
+
+def _choose_x_shape(frame: Frame, obs: Observations, rng: np.random.Generator, n_random_starts: int):
+    """(frame, objective, optima, (LR, df, p)) of the x-shape `auto` picks (see fit_posterior)."""
+    smooth = dataclasses.replace(frame, x_shape="smooth")
+    free = dataclasses.replace(frame, x_shape="free")
+    obj_s = _Objective(smooth, obs)
+    opt_s = _local_optima(obj_s, rng, n_random_starts)
+    df = free.n_params - smooth.n_params
+    if df <= 0 or not obs.n.size:
+        return smooth, obj_s, opt_s, (0.0, 0, 1.0)
+    obj_f = _Objective(free, obs)
+    # The free shape starts from the smooth optimum read per x (and its own usual starts).
+    start = opt_s[0].x.copy()
+    d_s, d_f = smooth.d, free.d
+    basis = smooth.powers(np.asarray(free.grid_x_mm))
+    seeded = np.concatenate([start[:3], basis @ start[3:3 + d_s], basis @ start[3 + d_s:3 + 2 * d_s], start[-1:]])
+    opt_f = sorted([_minimise(obj_f, seeded)] + _local_optima(obj_f, rng, 0), key=lambda r: r.fun)
+    nll_s = opt_s[0].fun - obj_s.prior_term(opt_s[0].x)
+    nll_f = opt_f[0].fun - obj_f.prior_term(opt_f[0].x)
+    lr = max(2.0 * (nll_s - nll_f), 0.0)
+    p = float(stats.chi2.sf(lr, df))
+    if p < X_SHAPE_LEVEL:
+        return free, obj_f, opt_f, (lr, df, p)
+    return smooth, obj_s, opt_s, (lr, df, p)
 
 
 def weighted_quantile(values: np.ndarray, weight: np.ndarray, q: np.ndarray | float) -> np.ndarray:
