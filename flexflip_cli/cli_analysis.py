@@ -30,6 +30,9 @@ XShapeOpt = Annotated[Optional[str], typer.Option(
 XRuleFitOpt = Annotated[Optional[str], typer.Option(
     "--x-rule", help="Band model's x interval: the one a full grid most likely reports (grid) or the rule on the "
     "rates (rates). Default: an adaptive run's own, else grid.")]
+ShapeOpt = Annotated[Optional[str], typer.Option(
+    "--shape", help="Band model across θ: plain, asymmetric (a half-width each side), curved (a quadratic "
+    "centre line) or auto (the plain band unless the trials reject it; default).")]
 XToleranceFitOpt = Annotated[Optional[float], typer.Option(
     "--x-tolerance", help="Band model: an x whose count/best lies within this of the cut (P ≥ 0.9) is 'at the cut'. "
     "Default: an adaptive run's own, else 0.05.")]
@@ -57,6 +60,7 @@ def fit(
     x_shape: XShapeOpt = None,
     x_rule: XRuleFitOpt = None,
     x_tolerance: XToleranceFitOpt = None,
+    shape: ShapeOpt = None,
 ) -> None:
     """Fit the z–θ law and the x interval, with the band model's checks. Exit 2 on bad input."""
     from flexflip_cli.analysis.load import check_fit_options, load_trials
@@ -67,7 +71,7 @@ def fit(
         check_fit_options(seed=seed, plot=plot)
         from flexflip_cli.model.fit import check_options, context_of
 
-        check_options(x_rule, x_tolerance, x_shape)
+        check_options(x_rule, x_tolerance, x_shape, shape)
         if by not in (None, "rig"):
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
         source = source_of(run, store, run_name, "a run directory or CSV")
@@ -82,7 +86,8 @@ def fit(
             for warning in comparison.warnings:
                 typer.echo(f"flexflip: warning: {warning}", err=True)
             return
-        context = context_of(source, x_rule=x_rule, x_tolerance=x_tolerance, x_shape=x_shape, seed=seed)
+        context = context_of(source, x_rule=x_rule, x_tolerance=x_tolerance, x_shape=x_shape, variant=shape,
+                             seed=seed)
         result = fit_report(df, method, threshold, x_fraction, n_boot=n_boot, seed=seed,
                             source=source_of_trials(source, df), context=context)
         paths = []

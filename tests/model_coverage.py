@@ -88,10 +88,11 @@ def one(design: str, family: str, seed: int, x_shape: str = "auto") -> dict[str,
     fit = model_fit(configs, 0.6, 0.7, Context(axes=axes, repeats=truth.repeats, x_shape=x_shape, seed=seed))
     law = fit.law
     z_mid = law.z_mid_mm
-    true_mid = truth.slope * z_mid + truth.intercept
+    true_mid = truth.centre_mid(z_mid)
     out: dict[str, object] = {"design": design, "family": family, "seed": seed, "n_trials": law.n_trials,
-                              "x_shape": fit.particles.frame.x_shape, "ess": fit.particles.ess}
-    for name, est, ci, true in (("slope", law.slope_deg_per_mm, law.slope_ci95, truth.slope),
+                              "x_shape": fit.particles.frame.x_shape, "variant": fit.particles.frame.variant,
+                              "ess": fit.particles.ess}
+    for name, est, ci, true in (("slope", law.slope_deg_per_mm, law.slope_ci95, truth.centre_line()[0]),
                                 ("mid", law.theta_mid_deg, law.theta_mid_ci95, true_mid)):
         half = 0.5 * (ci[1] - ci[0])
         out[f"{name}_covered"] = float(ci[0] <= true <= ci[1])

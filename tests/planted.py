@@ -72,6 +72,25 @@ class Truth:
                              "success": success.astype(float),
                              "outcome": np.where(success, "success", "failure")})
 
+    def centre_line(self) -> tuple[float, float]:
+        """(slope, intercept) of the least-squares line through the planted centre line over the
+        tested z (the line itself unless it is curved)."""
+        z = np.asarray(self.z_mm, float)
+        slope, intercept = np.polyfit(z, self.slope * z + self.intercept + self.curvature * (z - 125.5) ** 2, 1)
+        return float(slope), float(intercept)
+
+    def centre_mid(self, z_mid: float = 125.5) -> float:
+        """θ of the band's centre at z_mid (deg): the midpoint of its two half-peak edges at the x
+        of the highest peak, on the least-squares line through the centre over the tested z."""
+        slope, intercept = self.centre_line()
+        line = slope * z_mid + intercept
+        width = float(np.asarray(self.width_by_x)[int(np.argmax(self.peak_by_x))])
+        if self.flat_top:  # half-peak of the logistic edge: 1.3 widths out
+            half = 1.3 * width
+        else:
+            half = width * math.sqrt(2.0 * math.log(2.0))
+        return line + 0.5 * (self.width_ratio_above - 1.0) * half
+
     def rule_line(self, threshold: float = 0.6) -> tuple[float, float]:
         """The threshold rule's line when every configuration's true rate is known."""
         x, z, t = self.cells()
@@ -99,6 +118,8 @@ class Truth:
 FAMILIES: tuple[str, ...] = ("clipped", "floor_lapse", "x_varying", "three_repeats",
                              "other_law", "flat_top")
 MODEL_HOLDS = {f: f != "flat_top" for f in FAMILIES}
+# Bands the plain band model does not describe, for its asymmetric and curved variants.
+VARIANT_FAMILIES: tuple[str, ...] = ("lopsided", "curved")
 
 
 def _x_profile(rng: np.random.Generator, best_x: float, spread: float, peak_max: float,
@@ -136,6 +157,12 @@ def draw_truth(family: str, rng: np.random.Generator) -> Truth:
         kw = {"floor": rng.uniform(0.0, 0.08), "lapse": rng.uniform(0.0, 0.05)}
     elif family == "flat_top":
         kw = {"floor": rng.uniform(0.0, 0.05), "lapse": rng.uniform(0.0, 0.03), "flat_top": True}
+    elif family == "lopsided":  # one edge sharp, one soft: 1.6–2.5 times wider on one side
+        ratio = math.exp(rng.choice([-1.0, 1.0]) * rng.uniform(0.45, 0.9))
+        kw = {"floor": rng.uniform(0.0, 0.05), "lapse": rng.uniform(0.0, 0.03), "width_ratio_above": ratio}
+    elif family == "curved":  # the centre line bends by 1–3° at the ends of the z range
+        kw = {"floor": rng.uniform(0.0, 0.05), "lapse": rng.uniform(0.0, 0.03),
+              "curvature": rng.choice([-1.0, 1.0]) * rng.uniform(0.011, 0.033)}
     else:
         raise ValueError(family)
     return Truth(slope, intercept, peak, width, **kw)

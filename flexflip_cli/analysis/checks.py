@@ -63,7 +63,8 @@ class BandChecks:
     overall: CalibrationCheck
     shape: tuple[ShapeCheck, ...]
 
-    def warnings(self) -> list[str]:
+    def warnings(self, explained: tuple[str, ...] = ()) -> list[str]:
+        """One line per failed check; shape terms in `explained` (a variant fitted has them) are left out."""
         out = []
         bad_x = [c for c in self.calibration if c.p_value < WARN_P / max(len(self.calibration), 1)]
         if self.overall.p_value < WARN_P or bad_x:
@@ -71,14 +72,16 @@ class BandChecks:
                 f"overall p = {self.overall.p_value:.3g}"
             out.append(f"band model: observed rates do not match the predicted ones at {where}")
         for s in self.shape:
-            if s.p_value < WARN_P:
+            if s.p_value < WARN_P and s.term not in explained:
                 out.append(f"band model: the data look {_SHAPE_WORDS[s.term]} "
                            f"(likelihood-ratio p = {s.p_value:.2g})")
         return out
 
-    def misfit(self) -> str | None:
-        """Why the band model does not describe the data (p < REJECT_P), or None."""
-        reasons = [f"{s.term} p = {s.p_value:.2g}" for s in self.shape if s.p_value < REJECT_P]
+    def misfit(self, explained: tuple[str, ...] = ()) -> str | None:
+        """Why the band model does not describe the data (p < REJECT_P), or None; terms in
+        `explained` (a variant of the model has them) are not reasons."""
+        reasons = [f"{s.term} p = {s.p_value:.2g}" for s in self.shape
+                   if s.p_value < REJECT_P and s.term not in explained]
         if self.overall.p_value < REJECT_P:
             reasons.append(f"calibration p = {self.overall.p_value:.2g}")
         return "; ".join(reasons) or None
@@ -283,9 +286,13 @@ def check_band(fit: BandFit, seed: int = 0) -> BandChecks:
     return cached
 
 
-def band_misfit(fit: BandFit) -> str | None:
-    """Why the band model does not describe the data, or None."""
-    return check_band(fit).misfit()
+def band_misfit(fit: BandFit, explained: tuple[str, ...] = ()) -> str | None:
+    """Why the band model does not describe the data, or None (terms in `explained` excepted)."""
+    return check_band(fit).misfit(explained)
+
+
+# The check's term each variant of the band model (model/band.py) has as a parameter.
+VARIANT_TERMS = {"asymmetric": "skew", "curved": "curvature"}
 
 
 def disagreement(threshold: LawFit, band: LawFit, x_interval: bool = True) -> list[str]:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 from flexflip_cli.analysis.band import BandFit, band_fit
-from flexflip_cli.analysis.checks import BandChecks, check_band, disagreement
+from flexflip_cli.analysis.checks import VARIANT_TERMS, BandChecks, check_band, disagreement
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.law import LawFit, count_configs
 from flexflip_cli.analysis.threshold import threshold_fit, validate_rule
@@ -120,15 +120,6 @@ def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = D
         if method == "band":
             raise
         errors["band"] = str(exc)
-    thr: LawFit | None = None
-    if method != "band":
-        try:
-            thr = threshold_fit(configs, threshold, x_fraction, n_boot=n_boot, seed=seed,
-                                band=band if band is not None else errors.get("band"))
-        except InputError as exc:
-            if method == "threshold" or band is None:
-                raise
-            errors["threshold"] = str(exc)
     model: ModelFit | None = None
     try:
         model = model_fit(configs, threshold, x_fraction, context)
@@ -136,15 +127,31 @@ def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = D
         if method == "band":
             raise
         errors.setdefault("band", str(exc))
+    thr: LawFit | None = None
+    if method != "band":
+        variant = None
+        if model is not None and model.particles.frame.variant != "plain" and n_boot > 0:
+            variant = (model.particles.frame.variant, model.draws_at(configs, n_boot, seed))
+        try:
+            thr = threshold_fit(configs, threshold, x_fraction, n_boot=n_boot, seed=seed,
+                                band=band if band is not None else errors.get("band"), variant=variant)
+        except InputError as exc:
+            if method == "threshold" or band is None:
+                raise
+            errors["threshold"] = str(exc)
     band_checks = check_band(band, seed) if (band is not None and checks) else None
     warnings: list[str] = []
     if band is not None and not band.converged:
         warnings.append("band model: the optimiser did not converge; do not trust its numbers")
+    notes: list[str] = []
     if band_checks is not None:
-        warnings += band_checks.warnings()
+        explained = VARIANT_TERMS.get(model.particles.frame.variant) if model is not None else None
+        warnings += band_checks.warnings(explained=(explained,) if explained else ())
+        if explained:
+            notes.append(f"the plain band is rejected ({explained}); the band model's "
+                         f"{model.particles.frame.variant} variant describes it and is the one fitted (--shape)")
     if band is not None and not band.floor_identified and n_boot > 0:
         warnings.append(f"band model: chance-success floor {band.floor_note}")
-    notes: list[str] = []
     if thr is not None and model is not None:
         partial = _partial_design_notes(thr, model)
         warnings += disagreement(thr, model.law, x_interval=not partial)
@@ -234,10 +241,18 @@ def format_model(model: ModelFit) -> str:
     """The band model's posterior: floor, shape and, per grid x, peak, width and the x's verdict."""
     m = model.model_json()
     lo, hi = m["floor_ci95"]
-    lines = [f"band     {model.particles.frame.x_shape} x-shape; floor {100 * m['floor']:.2f} % [{100 * lo:.2f}, {100 * hi:.2f}] %;"
-             f" shape {m['shape']:.2f} (2 = Gaussian, larger = flatter top)",
-             f"   x (mm)  peak   width (deg)  verdict (x rule {model.context.x_rule}, tolerance "
-             f"{model.context.x_tolerance:g} of the cut)"]
+    frame, tests = model.particles.frame, model.particles.variant_test or {}
+    lines = [f"band     {frame.variant} band, {frame.x_shape} x-shape; floor {100 * m['floor']:.2f} % "
+             f"[{100 * lo:.2f}, {100 * hi:.2f}] %; shape {m['shape']:.2f} (2 = Gaussian, larger = flatter top)"]
+    if tests:
+        lines.append("         against the plain band (LR p): " + "  ".join(f"{v} {p:.2g}" for v, (_, p) in tests.items()))
+    if model.summary.variant is not None:
+        _, name, value, (vlo, vhi) = model.summary.variant
+        lines.append(f"         {name.replace('_', ' ')} {value:.4g} [{vlo:.4g}, {vhi:.4g}]"
+                     + ("; the law is the least-squares line through the curved centre over the tested z"
+                        if frame.variant == "curved" else "; θ̂ is the midpoint of the band's half-peak edges"))
+    lines.append(f"   x (mm)  peak   width (deg)  verdict (x rule {model.context.x_rule}, tolerance "
+                 f"{model.context.x_tolerance:g} of the cut)")
     verdicts = {x: v for x, v, _ in model.summary.x_verdicts}
     for x, peak, width, p_in in model.per_x():
         lines.append(f"   {x:6g}  {peak:5.3f}  {width:6.2f}       {verdicts.get(x, '?'):<10} P(in) {p_in:.2f}")

@@ -170,11 +170,15 @@ def validate_rule(threshold: float, x_fraction: float) -> None:
 @one_blas_thread
 def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_THRESHOLD,
                   x_fraction: float = DEFAULT_X_FRACTION, *, n_boot: int = DEFAULT_N_BOOT,
-                  seed: int = 0, band: BandFit | str | None = None) -> LawFit:
+                  seed: int = 0, band: BandFit | str | None = None,
+                  variant: tuple[str, np.ndarray] | None = None) -> LawFit:
     """The paper's fit; with n_boot > 0, intervals from the band model's parametric bootstrap.
 
     `band` is a fitted BandFit of the same data (one is fitted when needed and not given), or
-    an error message string saying why none could be fitted.
+    an error message string saying why none could be fitted. `variant` is the band model's
+    variant chosen for these data (model/fit.py) and draws of its success probabilities at the
+    tested configurations (n_boot × n_configs, from its posterior): where the plain band is
+    rejected for what that variant has (a lopsided or curved band), the bootstrap draws from it.
     """
     validate_rule(threshold, x_fraction)
     configs = df if isinstance(df, ConfigCounts) else count_configs(df)
@@ -195,7 +199,7 @@ def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_TH
     note: str | None = "intervals not computed (--n-boot 0)"
     method = ""
     if n_boot > 0:
-        note, reps = _bootstrap(configs, threshold, x_fraction, n_boot, seed, band)
+        note, reps, source = _bootstrap(configs, threshold, x_fraction, n_boot, seed, band, variant)
         if reps is not None:
             est, truth = reps
             slope_ci = corrected_interval(slope, est.slope, truth.slope)
@@ -206,7 +210,7 @@ def threshold_fit(df: pd.DataFrame | ConfigCounts, threshold: float = DEFAULT_TH
             x_ci = (_x_range(est.x_low_mm, float(observed.x_low_mm[0])),
                     _x_range(est.x_high_mm, float(observed.x_high_mm[0])))
             x_freq = (end_frequency(est.x_low_mm, grid), end_frequency(est.x_high_mm, grid))
-            method = (f"parametric bootstrap from the band model ({n_boot} replicates), "
+            method = (f"parametric bootstrap from {source} ({n_boot} replicates), "
                       "bias-corrected for the rule's estimand")
             if not all(math.isfinite(v) for v in (*slope_ci, *intercept_ci)):
                 note = "too many bootstrap replicates had no feasible line"
@@ -239,23 +243,37 @@ def _x_range(values: np.ndarray, estimate: float) -> tuple[float, float]:
 
 
 def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boot: int,
-               seed: int, band: BandFit | str | None,
-               ) -> tuple[str | None, tuple[RuleLines, RuleLines] | None]:
-    """(estimator replicates, estimand replicates), or the reason there are none."""
+               seed: int, band: BandFit | str | None, variant: tuple[str, np.ndarray] | None = None,
+               ) -> tuple[str | None, tuple[RuleLines, RuleLines] | None, str]:
+    """(reason there are none, (estimator replicates, estimand replicates), what they were drawn from)."""
+    from flexflip_cli.analysis.checks import VARIANT_TERMS
+
+    plain = "the band model"
     if band is None:
         try:
             band = band_fit(configs, threshold, x_fraction, n_draws=n_boot, seed=seed)
         except InputError as exc:
             band = str(exc)
     if isinstance(band, str):
-        return f"no interval: the band model the bootstrap draws from cannot be fitted ({band})", None
+        return f"no interval: the band model the bootstrap draws from cannot be fitted ({band})", None, plain
     misfit = band_misfit(band)
+    p_true = None
+    source = plain
+    if misfit and variant is not None and variant[0] in VARIANT_TERMS:
+        # The plain band is rejected; the variant chosen for these data has the rejected term.
+        remaining = band_misfit(band, (VARIANT_TERMS[variant[0]],))
+        if not remaining:
+            p_true, source = variant[1][:n_boot], f"the band model's {variant[0]} variant (its posterior)"
+            misfit = None
     if misfit:
-        return f"no interval: the band model does not describe these data ({misfit})", None
-    if band.draws is None or band.design is None:
-        return "no interval: the band model was fitted without parameter draws", None
+        return (f"no interval: the band model does not describe these data ({misfit}); "
+                "`--method band --shape auto` fits its asymmetric or curved variant"), None, plain
+    if p_true is None and (band.draws is None or band.design is None):
+        return "no interval: the band model was fitted without parameter draws", None, plain
     rng = np.random.default_rng(seed + 1)
-    if band.draw_probabilities is not None:
+    if p_true is not None:
+        pass
+    elif band.draw_probabilities is not None:
         p_true = band.draw_probabilities[:n_boot]
     else:
         p_true = band.design.probabilities(band.draws[:n_boot])
@@ -263,4 +281,4 @@ def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boo
     estimator, estimand = side_by_side(
         lambda: apply_rule(draw_feasible(rng, configs.n, p_true, threshold), configs, x_fraction),
         lambda: apply_rule(p_true >= threshold, configs, x_fraction))
-    return None, (estimator, estimand)
+    return None, (estimator, estimand), source

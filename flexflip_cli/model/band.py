@@ -42,6 +42,10 @@ import numpy as np
 from scipy import optimize, special, stats
 
 X_SHAPES = ("auto", "smooth", "free")
+VARIANTS = ("auto", "plain", "asymmetric", "curved")
+# `auto` takes the asymmetric or the curved band only where the trials reject the plain one
+# (a likelihood-ratio test, 1 df) at this level.
+VARIANT_LEVEL = 0.01
 # `auto` takes `free` only where the trials reject `smooth` (likelihood ratio at the optima) at this level.
 X_SHAPE_LEVEL = 0.01
 _P_EPS = 1e-9
@@ -64,11 +68,19 @@ class Frame:
     # `auto`: smooth, unless the trials reject it for free (fit_posterior).
     x_shape: str = "smooth"
     grid_x_mm: tuple[float, ...] = ()
+    # The band's variant across θ (SHAPES): `plain` (one half-width), `asymmetric` (a half-width on
+    # each side of the centre line, log ratio σ: w·e^{+σ/2} above, w·e^{−σ/2} below) or `curved`
+    # (a centre line with a quadratic term ρ·(z − z_mid)²). Their parameters sit before η.
+    variant: str = "plain"
+    z_values_mm: tuple[float, ...] = ()
 
     @classmethod
-    def from_axes(cls, xs: np.ndarray, zs: np.ndarray, thetas: np.ndarray, x_shape: str = "smooth") -> Frame:
+    def from_axes(cls, xs: np.ndarray, zs: np.ndarray, thetas: np.ndarray, x_shape: str = "smooth",
+                  variant: str = "plain") -> Frame:
         if x_shape not in X_SHAPES:
             raise ValueError(f"unknown x-shape {x_shape!r}")
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown band variant {variant!r}")
         xs, zs, thetas = (np.asarray(v, float) for v in (xs, zs, thetas))
         return cls(
             x_mid_mm=float(0.5 * (xs.min() + xs.max())),
@@ -80,6 +92,8 @@ class Frame:
             degree=int(min(2, np.unique(xs).size - 1)),
             x_shape=x_shape,
             grid_x_mm=tuple(float(v) for v in np.unique(xs)),
+            variant=variant,
+            z_values_mm=tuple(float(v) for v in np.unique(zs)),
         )
 
     @property
@@ -88,8 +102,17 @@ class Frame:
         return len(self.grid_x_mm) if self.x_shape == "free" else self.degree + 1  # auto: as smooth until chosen
 
     @property
+    def n_extra(self) -> int:
+        return 0 if self.variant == "plain" else 1
+
+    @property
+    def extra_index(self) -> int:
+        """Index of the variant's parameter (σ or ρ), just before η."""
+        return 3 + 2 * self.d
+
+    @property
     def n_params(self) -> int:
-        return 4 + 2 * self.d
+        return 4 + 2 * self.d + self.n_extra
 
     def powers(self, x_mm: np.ndarray) -> np.ndarray:
         """(n, d) basis rows at x: powers of u = (x − x_mid)/x_half (`smooth`), or the indicator
@@ -125,7 +148,31 @@ class Frame:
         mean[3:3 + d], sd[3:3 + d] = self.constant(1.5), 1.5
         mean[3 + d:3 + 2 * d], sd[3 + d:3 + 2 * d] = self.constant(math.log(max(span / 6.0, 0.25))), 0.8
         mean[-1], sd[-1] = 0.0, 0.35                       # shape κ = 2 e^η: Gaussian (2) a priori, ~1–4
+        if self.variant == "asymmetric":
+            sd[self.extra_index] = 0.7                     # one side up to ~4× the other's width
+        elif self.variant == "curved":
+            sd[self.extra_index] = 4.0 * span / self.z_span_mm ** 2  # a bend of a few θ spans over the z range
         return mean, sd
+
+    def centre_offset(self, beta: np.ndarray) -> np.ndarray:
+        """(m,) what moves the band's centre (the midpoint of its half-peak edges) off the
+        parameter line at mid-z (deg): for `asymmetric`, half the difference of the two half-peak
+        half-widths at the x of the highest peak; for `curved`, the mean of ρ·(z − z_mid)² over the
+        grid's z (the least-squares line through the curved centre over the z range has the
+        same slope); 0 for `plain`."""
+        beta = np.atleast_2d(beta)
+        if self.variant == "plain":
+            return np.zeros(beta.shape[0])
+        extra = beta[:, self.extra_index]
+        if self.variant == "curved":
+            zc = np.asarray(self.z_values_mm) - self.z_mid_mm
+            return extra * float(np.mean(zc * zc))
+        d = self.d
+        basis = self.powers(np.asarray(self.grid_x_mm))
+        best = np.argmax(beta[:, 3:3 + d] @ basis.T, axis=1)
+        log_w = np.take_along_axis(beta[:, 3 + d:3 + 2 * d] @ basis.T, best[:, None], axis=1)[:, 0]
+        kappa = 2.0 * np.exp(np.clip(beta[:, -1], -_ETA_CAP, _ETA_CAP))
+        return np.exp(log_w) * np.sinh(0.5 * extra) * (2.0 * math.log(2.0)) ** (1.0 / kappa)
 
 
 @dataclass(frozen=True)
@@ -177,7 +224,9 @@ def probability(beta: np.ndarray, frame: Frame, powers: np.ndarray, zc: np.ndarr
     with np.errstate(over="ignore"):
         inv_w = np.minimum(np.exp(-(beta[:, 3 + d:3 + 2 * d] @ pw.T)), 1e12)
         half_kappa = np.exp(np.clip(beta[:, -1:], -_ETA_CAP, _ETA_CAP))
-        _fill(out, beta, zc, theta, inverse, ux.size, contiguous, inv_w, amp, floor, half_kappa)
+        extra = beta[:, frame.extra_index:frame.extra_index + 1] if frame.n_extra else None
+        _fill(out, beta, zc, theta, inverse, ux.size, contiguous, inv_w, amp, floor, half_kappa,
+              frame.variant, extra)
     return out
 
 
@@ -191,15 +240,22 @@ def _x_rows(powers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return powers[first], inverse.reshape(-1)
 
 
-def _fill(out, beta, zc, theta, inverse, n_x, contiguous, inv_w, amp, floor, half_kappa) -> None:
+def _fill(out, beta, zc, theta, inverse, n_x, contiguous, inv_w, amp, floor, half_kappa,
+          variant: str = "plain", extra: np.ndarray | None = None) -> None:
     """The band term x by x into out (see probability)."""
+    if extra is not None and variant == "asymmetric":
+        above, below = np.exp(-0.5 * extra), np.exp(0.5 * extra)  # 1/w's factor on each side
     for j in range(n_x):
         cols = slice(int(np.searchsorted(inverse, j)), int(np.searchsorted(inverse, j, side="right"))) \
             if contiguous else np.flatnonzero(inverse == j)
         r = np.multiply(beta[:, 0:1], -zc[None, cols])
         r += theta[None, cols]
         r -= beta[:, 1:2]
+        if extra is not None and variant == "curved":
+            r -= extra * np.square(zc[None, cols])
         r *= inv_w[:, j:j + 1]
+        if extra is not None and variant == "asymmetric":
+            r *= np.where(r > 0, above, below)
         np.square(r, out=r)
         np.power(r, half_kappa, out=r)
         r *= -0.5
@@ -231,7 +287,14 @@ class _Objective:
         hk = math.exp(min(max(beta[-1], -_ETA_CAP), _ETA_CAP))  # κ / 2
         s = special.expit(h)
         floor = 0.5 * s
+        variant, ei = self.frame.variant, self.frame.extra_index
         r = self.theta - a * self.zc - c
+        if variant == "curved":
+            r = r - beta[ei] * self.zc * self.zc
+        side = None
+        if variant == "asymmetric":
+            side = np.where(r > 0, 1.0, -1.0)
+            inv_w2 = inv_w2 * np.exp(-side * beta[ei])
         q = np.minimum(r * r * inv_w2, 1e4)
         positive = q > 0
         log_q = np.log(np.where(positive, q, 1.0))
@@ -240,13 +303,17 @@ class _Objective:
         p = floor + (g - floor) * e
         amp = (g - floor) * e
         slope_q = np.where(positive, hk * qk / np.where(positive, q, 1.0), 0.0)  # d(q^hk)/dq
-        jac = np.empty((p.size, 4 + 2 * d))
+        jac = np.empty((p.size, self.frame.n_params))
         np.multiply(amp * r * slope_q, inv_w2, out=jac[:, 1])
         np.multiply(jac[:, 1], self.zc, out=jac[:, 0])
         np.multiply(1.0 - e, 0.5 * s * (1.0 - s), out=jac[:, 2])
         np.multiply((e * g * (1.0 - g))[:, None], self.powers, out=jac[:, 3:3 + d])
         np.multiply((amp * hk * qk)[:, None], self.powers, out=jac[:, 3 + d:3 + 2 * d])
         jac[:, -1] = -0.5 * amp * hk * qk * log_q
+        if variant == "curved":
+            jac[:, ei] = jac[:, 1] * self.zc * self.zc
+        elif variant == "asymmetric":
+            jac[:, ei] = 0.5 * side * amp * hk * qk
         return p, jac
 
     def prior_term(self, beta: np.ndarray) -> float:
@@ -316,6 +383,8 @@ class Particles:
     ess: float
     # With x-shape `auto`: the likelihood-ratio test of smooth against free (statistic, df, p).
     x_shape_test: tuple[float, int, float] | None = None
+    # With variant `auto`: each variant's likelihood-ratio test against the plain band (statistic, p).
+    variant_test: dict[str, tuple[float, float]] | None = None
 
     def trimmed(self, mass: float = 0.999) -> Particles:
         """The heaviest particles that carry `mass` of the weight, renormalised: the rest change
@@ -324,7 +393,8 @@ class Particles:
         keep = order[: int(np.searchsorted(np.cumsum(self.weight[order]), mass)) + 1]
         keep = np.sort(keep)
         w = self.weight[keep]
-        return Particles(self.frame, self.beta[keep], w / w.sum(), self.map_beta, self.ess, self.x_shape_test)
+        return Particles(self.frame, self.beta[keep], w / w.sum(), self.map_beta, self.ess, self.x_shape_test,
+                         self.variant_test)
 
     def probability(self, x_mm: np.ndarray, z_mm: np.ndarray, theta_deg: np.ndarray,
                     dtype: type = np.float32) -> np.ndarray:
@@ -395,12 +465,17 @@ def fit_posterior(frame: Frame, obs: Observations, rng: np.random.Generator, n_p
     one a full grid whose peak and width follow no quadratic (whose centre line a wrong x-shape
     would bias); the test says which the trials support.
     """
-    test = None
+    test = variant_test = None
+    wanted = frame.variant
+    if wanted == "auto":
+        frame = dataclasses.replace(frame, variant="plain")
     if frame.x_shape == "auto":
         frame, obj, optima, test = _choose_x_shape(frame, obs, rng, n_random_starts)
     else:
         obj = _Objective(frame, obs)
         optima = _local_optima(obj, rng, n_random_starts)
+    if wanted == "auto" and obs.n.size:
+        frame, obj, optima, variant_test = _choose_variant(frame, obj, optima, obs)
     modes: list[tuple[np.ndarray, np.ndarray, float]] = []
     for res in optima:
         if res.fun > optima[0].fun + 10.0:
@@ -443,7 +518,31 @@ def fit_posterior(frame: Frame, obs: Observations, rng: np.random.Generator, n_p
         if ess > chosen[2]:
             chosen = (draws, w, ess)
     draws, w, ess = chosen
-    return Particles(frame, draws, w, modes[0][0], ess, test)
+    return Particles(frame, draws, w, modes[0][0], ess, test, variant_test)
+
+
+def _choose_variant(frame: Frame, obj: _Objective, optima: list, obs: Observations):
+    """The plain band, or the asymmetric or curved one where a likelihood-ratio test at the
+    optima rejects the plain band (the smallest p below VARIANT_LEVEL); each variant fitted from
+    the plain optimum, which it nests (its parameter 0)."""
+    best = optima[0]
+    nll_plain = best.fun - obj.prior_term(best.x)
+    tests: dict[str, tuple[float, float]] = {}
+    fitted = {}
+    for variant in ("asymmetric", "curved"):
+        fv = dataclasses.replace(frame, variant=variant)
+        ov = _Objective(fv, obs)
+        start = np.insert(best.x, fv.extra_index, 0.0)
+        res = _minimise(ov, start)
+        lr = max(2.0 * (nll_plain - (res.fun - ov.prior_term(res.x))), 0.0)
+        tests[variant] = (lr, float(stats.chi2.sf(lr, 1)))
+        fitted[variant] = (fv, ov, res)
+    pick = min(tests, key=lambda v: tests[v][1])
+    if tests[pick][1] < VARIANT_LEVEL:
+        fv, ov, res = fitted[pick]
+        others = [r for r in (_minimise(ov, np.insert(o.x, fv.extra_index, 0.0)) for o in optima[1:3])]
+        return fv, ov, sorted([res, *others], key=lambda r: r.fun), tests
+    return frame, obj, optima, tests
 
 
 def _importance(obj: _Objective, comps: list, share: np.ndarray, n: int,
@@ -475,7 +574,8 @@ def _choose_x_shape(frame: Frame, obs: Observations, rng: np.random.Generator, n
     start = opt_s[0].x.copy()
     d_s, d_f = smooth.d, free.d
     basis = smooth.powers(np.asarray(free.grid_x_mm))
-    seeded = np.concatenate([start[:3], basis @ start[3:3 + d_s], basis @ start[3 + d_s:3 + 2 * d_s], start[-1:]])
+    seeded = np.concatenate([start[:3], basis @ start[3:3 + d_s], basis @ start[3 + d_s:3 + 2 * d_s],
+                             start[3 + 2 * d_s:]])
     opt_f = sorted([_minimise(obj_f, seeded)] + _local_optima(obj_f, rng, 0), key=lambda r: r.fun)
     nll_s = opt_s[0].fun - obj_s.prior_term(opt_s[0].x)
     nll_f = opt_f[0].fun - obj_f.prior_term(opt_f[0].x)

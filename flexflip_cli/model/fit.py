@@ -20,7 +20,7 @@ import numpy as np
 
 from flexflip_cli.analysis.law import NAN_PAIR, ConfigCounts, LawFit, check_fittable, r2_about_line
 from flexflip_cli.errors import InputError
-from flexflip_cli.model.band import X_SHAPES, Observations, Particles, fit_posterior, weighted_quantile
+from flexflip_cli.model.band import VARIANTS, X_SHAPES, Frame, Observations, Particles, fit_posterior, weighted_quantile
 from flexflip_cli.model.summary import (
     DEFAULT_P_TARGET, DEFAULT_X_TOLERANCE, X_RULES, Candidates, Evaluated, evaluate, feasible_counts,
     verdicts_json, x_intervals,
@@ -44,6 +44,9 @@ class Context:
     x_tolerance: float = DEFAULT_X_TOLERANCE
     p_target: float = DEFAULT_P_TARGET
     x_shape: str = "auto"
+    # The band across θ (model/band.py VARIANTS): `auto` takes the asymmetric or curved band where
+    # the trials reject the plain one.
+    variant: str = "auto"
     seed: int = 0
     batch: int = FIT_BATCH
     n_particles: int = N_PARTICLES
@@ -55,19 +58,22 @@ class Context:
             raise InputError(f"--x-rule takes {' or '.join(X_RULES)}, got {self.x_rule!r}")
         if self.x_shape not in X_SHAPES:
             raise InputError(f"--x-shape takes {' or '.join(X_SHAPES)}, got {self.x_shape!r}")
+        if self.variant not in VARIANTS:
+            raise InputError(f"--shape takes {' or '.join(VARIANTS)}, got {self.variant!r}")
         if not (math.isfinite(self.x_tolerance) and 0 <= self.x_tolerance < 1):
             raise InputError(f"--x-tolerance must be in [0, 1), got {self.x_tolerance:g}")
         return self
 
 
-def check_options(x_rule: str | None, x_tolerance: float | None, x_shape: str | None) -> None:
+def check_options(x_rule: str | None, x_tolerance: float | None, x_shape: str | None,
+                  variant: str | None = None) -> None:
     """Refuse bad band-model options before any run is opened (InputError)."""
     Context(x_rule=x_rule or "grid", x_tolerance=DEFAULT_X_TOLERANCE if x_tolerance is None else x_tolerance,
-            x_shape=x_shape or "smooth").checked()
+            x_shape=x_shape or "auto", variant=variant or "auto").checked()
 
 
 def context_of(source: object, *, x_rule: str | None = None, x_tolerance: float | None = None,
-               x_shape: str | None = None, seed: int = 0) -> Context:
+               x_shape: str | None = None, variant: str | None = None, seed: int = 0) -> Context:
     """The fit's context from a run (its manifest and design decisions); a CSV's from its trials."""
     from flexflip_cli.analysis.journal import read_manifest
 
@@ -110,6 +116,8 @@ def context_of(source: object, *, x_rule: str | None = None, x_tolerance: float 
         kw["x_tolerance"] = x_tolerance
     if x_shape is not None:
         kw["x_shape"] = x_shape
+    if variant is not None:
+        kw["variant"] = variant
     return Context(axes=axes, repeats=repeats, design_note=note, **kw).checked()
 
 
@@ -171,6 +179,24 @@ class ModelFit:
             "converged": True,
         }
 
+    def draws_at(self, configs: ConfigCounts, n: int, seed: int) -> np.ndarray:
+        """n posterior draws of the success probability at the configurations (n × n_configs):
+        particles resampled by weight."""
+        p = self.particles.trimmed()
+        idx = np.random.default_rng([seed, 0xB007]).choice(p.weight.size, size=n, p=p.weight)
+        return p.probability(configs.x_mm, configs.z_mm, configs.theta_deg, np.float64)[idx]
+
+    def variant_json(self) -> dict[str, object]:
+        frame, test = self.particles.frame, self.particles.variant_test
+        out: dict[str, object] = {"variant": frame.variant, "variant_asked": self.context.variant,
+                                  "variant_tests": None if test is None else {
+                                      v: {"lr_statistic": round(lr, 4), "p_value": p} for v, (lr, p) in test.items()}}
+        if self.summary.variant is not None:
+            _, name, value, ci = self.summary.variant
+            out[name] = value
+            out[f"{name}_ci95"] = list(ci)
+        return out
+
     def x_json(self) -> dict[str, object]:
         return {"x_rule": self.context.x_rule, "x_tolerance": self.context.x_tolerance,
                 "x_verdicts": verdicts_json(self.summary.x_verdicts),
@@ -180,6 +206,7 @@ class ModelFit:
     def to_json(self) -> dict[str, object]:
         out = self.law.to_json()
         out["model"] = self.model_json()
+        out["model"]["band"] = self.variant_json()
         out.update(self.x_json())
         return out
 
@@ -197,7 +224,8 @@ def model_fit(configs: ConfigCounts, threshold: float, x_fraction: float, contex
     obs = Observations(configs.x_mm.astype(float), configs.z_mm.astype(float), configs.theta_deg.astype(float),
                        configs.n.astype(float), configs.k.astype(float))
     rng = np.random.default_rng([ctx.seed, DESIGN_STREAM, ctx.batch])
-    particles = fit_posterior(cand.frame, obs, rng, ctx.n_particles)
+    frame = Frame.from_axes(cand.xs, cand.zs, cand.thetas, ctx.x_shape, ctx.variant)
+    particles = fit_posterior(frame, obs, rng, ctx.n_particles)
     ev = evaluate(particles, cand, obs.n_trials, threshold, x_fraction, ctx.x_rule, ctx.x_tolerance, ctx.p_target)
     s = ev.summary
     p_mean = ev.weight @ ev.p
@@ -238,12 +266,15 @@ def model_fit(configs: ConfigCounts, threshold: float, x_fraction: float, contex
 
 
 def _shape_text(particles: Particles, ctx: Context) -> str:
-    shape = particles.frame.x_shape
-    if ctx.x_shape != "auto" or particles.x_shape_test is None:
-        return f"{shape} x-shape"
-    lr, df, p = particles.x_shape_test
-    why = "the trials reject smooth" if shape == "free" else "the trials do not reject smooth"
-    return f"{shape} x-shape: {why}, LR {lr:.1f} on {df} df, p {p:.2g}"
+    shape, variant = particles.frame.x_shape, particles.frame.variant
+    text = f"{variant} band, {shape} x-shape"
+    if ctx.x_shape == "auto" and particles.x_shape_test is not None:
+        lr, df, p = particles.x_shape_test
+        why = "the trials reject smooth" if shape == "free" else "smooth not rejected"
+        text += f" ({why}: LR {lr:.1f} on {df} df, p {p:.2g})"
+    if ctx.variant == "auto" and particles.variant_test:
+        text += " (" + ", ".join(f"{v} LR p {p:.2g}" for v, (_, p) in particles.variant_test.items()) + ")"
+    return text
 
 
 def _covers(axes, configs: ConfigCounts) -> bool:

@@ -136,6 +136,8 @@ class Summary:
     # Per grid x: (x mm, verdict, P(in)), with the tolerance around the cut the verdicts used.
     x_verdicts: tuple[tuple[float, str, float], ...] = ()
     x_tolerance: float | None = None
+    # The band variant's own parameter: (variant, name, mean, 95 % interval), e.g. a curvature.
+    variant: tuple[str, str, float, tuple[float, float]] | None = None
 
     def undecided_x(self, p_target: float) -> list[tuple[float, float]]:
         """The grid x whose membership is not yet decided either way at p_target: (x mm, P(in))."""
@@ -173,6 +175,9 @@ class Summary:
             "x_membership": [{"x_mm": x, "p_in": round(p, 4), "ratio_q05": round(lo, 4), "ratio_q95": round(hi, 4)}
                              for x, p, lo, hi in self.x_membership],
         }
+        if self.variant is not None:
+            variant, name, value, (lo, hi) = self.variant
+            out["band_variant"] = {"variant": variant, name: round(value, 6), f"{name}_ci95": [round(lo, 6), round(hi, 6)]}
         if self.x_tolerance is not None:
             out["x_tolerance"] = self.x_tolerance
             out["x_verdicts"] = verdicts_json(self.x_verdicts)
@@ -194,6 +199,16 @@ class Evaluated:
     weight: np.ndarray        # (m,) the particles' weights, matching p
     interval_label: np.ndarray  # (m,) which x interval each particle gives (a code)
     inside: np.ndarray        # (m, n_x) whether each x lies in each particle's interval
+
+
+def _variant(frame, beta: np.ndarray, w: np.ndarray):
+    if frame.variant == "curved":
+        v, name = beta[:, frame.extra_index], "curvature_deg_per_mm2"
+    elif frame.variant == "asymmetric":
+        v, name = np.exp(beta[:, frame.extra_index]), "width_ratio_above_to_below"
+    else:
+        return None
+    return frame.variant, name, float(w @ v), _ci(v, w)
 
 
 def _ci(values: np.ndarray, w: np.ndarray) -> tuple[float, float]:
@@ -219,7 +234,8 @@ def evaluate(particles: Particles, cand: Candidates, n_trials: int, threshold: f
     top = int(np.argmax(mass))
     top_lo, top_hi = divmod(int(uniq[top]), cand.xs.size + 1)
     interval = None if top_lo == 0 else (float(cand.xs[top_lo - 1]), float(cand.xs[top_hi - 1]))
-    a, c = beta[:, 0], beta[:, 1]
+    # θ̂ is the band's centre: the line's θ at mid-z moved by what the variant adds (Frame.centre_offset).
+    a, c = beta[:, 0], beta[:, 1] + frame.centre_offset(beta)
     b = c - a * frame.z_mid_mm
     j = np.arange(cand.xs.size)[None, :]
     inside = (j >= lo[:, None]) & (j <= hi[:, None])
@@ -244,5 +260,6 @@ def evaluate(particles: Particles, cand: Candidates, n_trials: int, threshold: f
         x_membership=membership,
         x_verdicts=verdicts,
         x_tolerance=x_tolerance,
+        variant=_variant(frame, beta, w),
     )
     return Evaluated(summary, p, w, label.reshape(-1), inside)
