@@ -131,3 +131,21 @@ def format_table(table: pd.DataFrame) -> str:
                      f"| {r.slope_z_sd:.2f} | {100 * r.mid_coverage:.1f} % | {r.mid_z_sd:.2f} "
                      f"| {r.slope_half_width:.3f} | {r.mid_half_width:.2f} |")
     return "\n".join(lines)
+
+
+def one_threshold(family: str, seed: int, n_boot: int = 400) -> dict[str, object]:
+    """The paper's threshold method on a full planted grid, as `fit` runs it: whether its 95 %
+    intervals hold what the rule estimates (its line on the planted rates), or are refused."""
+    from flexflip_cli.analysis.methods import fit_report
+
+    truth, df = planted("full", family, seed)
+    axes = tuple(np.asarray(a, float) for a in (truth.x_mm, truth.z_mm, truth.theta_deg))
+    rep = fit_report(df, "threshold", n_boot=n_boot, seed=seed, context=Context(axes=axes, repeats=truth.repeats, seed=seed))
+    law = rep.threshold
+    slope, intercept = truth.rule_line()
+    mid = slope * law.z_mid_mm + intercept
+    refused = not all(math.isfinite(v) for v in law.slope_ci95)
+    return {"family": family, "seed": seed, "variant": rep.model.particles.frame.variant if rep.model else "",
+            "refused": float(refused),
+            "slope_covered": math.nan if refused else float(law.slope_ci95[0] <= slope <= law.slope_ci95[1]),
+            "mid_covered": math.nan if refused else float(law.theta_mid_ci95[0] <= mid <= law.theta_mid_ci95[1])}

@@ -295,6 +295,39 @@ def band_misfit(fit: BandFit, explained: tuple[str, ...] = ()) -> str | None:
 VARIANT_TERMS = {"asymmetric": "skew", "curved": "curvature"}
 
 
+def shape_checks_given(fit: BandFit, term: str) -> tuple[ShapeCheck, ...]:
+    """The likelihood-ratio test of each other added term on the model that has `term` (a
+    variant's): a curved band seen through a straight line also looks like a peak changing with
+    z, which the curved band no longer needs."""
+    key = f"shape_given_{term}"
+    if key not in fit.cache:
+        floor_fixed = None if fit.floor_identified else 0.0
+        design, beta, nll_base, _ = fit_band_model(fit.configs, active=(term,), start=replace(fit.model),
+                                                   floor_fixed=floor_fixed)
+        base = design.unpack(beta)
+        out = []
+        for other in EXTENSIONS:
+            if other == term:
+                continue
+            active = tuple(e for e in EXTENSIONS if e in (term, other))
+            d2, b2, nll, _ = fit_band_model(fit.configs, active=active, start=base, floor_fixed=floor_fixed)
+            lr = max(2.0 * (nll_base - nll), 0.0)
+            out.append(ShapeCheck(other, float(b2[d2.ext_index(other)]), lr, float(special.chdtrc(1, lr))))
+        fit.cache[key] = tuple(out)
+    return fit.cache[key]
+
+
+def misfit_given(fit: BandFit, variant: str) -> str | None:
+    """Why the band model's `variant` (asymmetric, curved) does not describe the data either: the
+    other shape terms tested on it, and the plain model's calibration; None when nothing rejects it."""
+    checks = check_band(fit)
+    reasons = [f"{s.term} p = {s.p_value:.2g}" for s in shape_checks_given(fit, VARIANT_TERMS[variant])
+               if s.p_value < REJECT_P]
+    if checks.overall.p_value < REJECT_P:
+        reasons.append(f"calibration p = {checks.overall.p_value:.2g}")
+    return "; ".join(reasons) or None
+
+
 def disagreement(threshold: LawFit, band: LawFit, x_interval: bool = True) -> list[str]:
     """Warnings where the two methods' 95 % intervals do not overlap, and (with `x_interval`)
     where their x intervals differ."""

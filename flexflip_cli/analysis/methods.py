@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import pandas as pd
 
 from flexflip_cli.analysis.band import BandFit, band_fit
-from flexflip_cli.analysis.checks import VARIANT_TERMS, BandChecks, check_band, disagreement
+from flexflip_cli.analysis.checks import VARIANT_TERMS, BandChecks, check_band, disagreement, shape_checks_given
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.law import LawFit, count_configs
 from flexflip_cli.analysis.threshold import threshold_fit, validate_rule
@@ -146,7 +146,13 @@ def fit_report(df: pd.DataFrame, method: str = "threshold", threshold: float = D
     notes: list[str] = []
     if band_checks is not None:
         explained = VARIANT_TERMS.get(model.particles.frame.variant) if model is not None else None
-        warnings += band_checks.warnings(explained=(explained,) if explained else ())
+        if explained:
+            # The other shape terms tested on the variant the band model chose, not on the plain band.
+            given = {c.term: c for c in shape_checks_given(band, explained)}
+            shown = replace(band_checks, shape=tuple(given.get(c.term, c) for c in band_checks.shape))
+            warnings += shown.warnings(explained=(explained,))
+        else:
+            warnings += band_checks.warnings()
         if explained:
             notes.append(f"the plain band is rejected ({explained}); the band model's "
                          f"{model.particles.frame.variant} variant describes it and is the one fitted (--shape)")

@@ -27,7 +27,6 @@ import pandas as pd
 from scipy import special
 
 from flexflip_cli.analysis.band import BandFit, band_fit
-from flexflip_cli.analysis.checks import band_misfit
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
 from flexflip_cli.analysis.intervals import end_frequency, percentile_ci95
 from flexflip_cli.analysis.law import (
@@ -246,7 +245,7 @@ def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boo
                seed: int, band: BandFit | str | None, variant: tuple[str, np.ndarray] | None = None,
                ) -> tuple[str | None, tuple[RuleLines, RuleLines] | None, str]:
     """(reason there are none, (estimator replicates, estimand replicates), what they were drawn from)."""
-    from flexflip_cli.analysis.checks import VARIANT_TERMS
+    from flexflip_cli.analysis.checks import VARIANT_TERMS, band_misfit
 
     plain = "the band model"
     if band is None:
@@ -261,7 +260,9 @@ def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boo
     source = plain
     if misfit and variant is not None and variant[0] in VARIANT_TERMS:
         # The plain band is rejected; the variant chosen for these data has the rejected term.
-        remaining = band_misfit(band, (VARIANT_TERMS[variant[0]],))
+        from flexflip_cli.analysis.checks import misfit_given
+
+        remaining = misfit_given(band, variant[0])
         if not remaining:
             p_true, source = variant[1][:n_boot], f"the band model's {variant[0]} variant (its posterior)"
             misfit = None

@@ -24,12 +24,31 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tests.model_coverage import DESIGNS, FAMILIES, format_table, study, summary  # noqa: E402
+from tests.model_coverage import DESIGNS, FAMILIES, format_table, one_threshold, study, summary  # noqa: E402
+from tests.planted import VARIANT_FAMILIES  # noqa: E402
 
 
 def _cell(args: tuple[str, str, int]) -> pd.DataFrame:
     design, family, n_sets = args
     return study((design,), (family,), n_sets=n_sets)
+
+
+def _variants(args: tuple[str, int]) -> pd.DataFrame:
+    family, n_sets = args
+    band = study(("full",), (family,), n_sets=n_sets)
+    thr = pd.DataFrame([one_threshold(family, s) for s in range(n_sets)])
+    return band.merge(thr, on=["family", "seed"], suffixes=("", "_thr"))
+
+
+def variant_lines(rows: pd.DataFrame) -> str:
+    out = []
+    for family, g in rows.groupby("family", sort=False):
+        chosen = g["variant"].value_counts().to_dict()
+        out.append(f"{family}: {len(g)} full grids, variant chosen {chosen}; band slope covered "
+                   f"{g.slope_covered.mean():.0%}, θ̂(mid-z) {g.mid_covered.mean():.0%} (error SD {g.slope_z.std():.2f}, "
+                   f"{g.mid_z.std():.2f}); threshold (its rule's line) slope {g.slope_covered_thr.mean():.0%}, "
+                   f"θ̂ {g.mid_covered_thr.mean():.0%}, refused {g.refused.mean():.0%}")
+    return "\n".join(out)
 
 
 def run(n_sets: int, jobs: int) -> pd.DataFrame:
@@ -49,7 +68,11 @@ def main(argv: list[str] | None = None) -> str:
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         rows.to_csv(args.out / "model_coverage.csv", index=False)
-    text = format_table(summary(rows))
+    with ProcessPoolExecutor(args.jobs) as pool:
+        variants = pd.concat(pool.map(_variants, [(f, args.sets) for f in VARIANT_FAMILIES]), ignore_index=True)
+    if args.out:
+        variants.to_csv(args.out / "model_coverage_variants.csv", index=False)
+    text = format_table(summary(rows)) + "\n\n" + variant_lines(variants)
     by_family = rows.groupby(["design", "family"])[["slope_covered", "mid_covered"]].mean().round(3)
     text += f"\n\nper design and family:\n{by_family.to_string()}\n({time.perf_counter() - t0:.0f} s)"
     print(text)
