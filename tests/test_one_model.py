@@ -54,14 +54,21 @@ def test_fit_status_and_the_design_give_one_answer_on_an_adaptive_run(tmp_path):
     assert both["checks"]["band_model_x"]["x_interval_mm"] == fit["x_interval_mm"]
 
 
-@given(p_in=st.floats(0, 1), p_near=st.floats(0, 1), target=st.floats(0.55, 0.99))
-def test_a_verdict_is_in_or_out_only_when_the_posterior_says_so(p_in, p_near, target):
-    v = verdict(p_in, p_near, target)
-    assert (v == "in") == (p_in >= target)
-    assert (v == "out") == (p_in <= 1 - target and p_in < target)
-    if v == "at the cut":
-        assert p_near >= target and 1 - target < p_in < target
+@given(p_in=st.floats(0, 1), below=st.floats(0, 1), above=st.floats(0, 1), target=st.floats(0.55, 0.99))
+def test_a_verdict_keeps_the_chance_of_an_error_beyond_the_tolerance_below_its_bound(p_in, below, above, target):
+    """below: P(count/best ≥ cut − tolerance); above: P(count/best ≤ cut + tolerance)."""
+    v = verdict(p_in, below, above, target)
     assert v in ("in", "out", "at the cut", "undecided")
+    if v == "in":  # wrong beyond the tolerance means count/best < cut − tolerance
+        assert p_in >= target or below >= target
+    if v == "out":
+        assert p_in <= 1 - target or above >= target
+    if v == "at the cut":
+        assert below >= target and above >= target and 1 - target < p_in < target
+    if p_in >= target:
+        assert v == "in"
+    if v == "undecided":
+        assert below < target and above < target
 
 
 @settings(max_examples=30, deadline=None)
@@ -116,7 +123,7 @@ def test_runs_made_before_verdicts_resume_with_their_own_rules():
     old = AdaptiveSettings.from_mapping({"target_slope": 0.05, "x_rule": "grid"})
     assert old.x_tolerance is None and old.x_shape == "smooth"
     new = AdaptiveSettings.from_mapping(AdaptiveSettings().to_mapping())
-    assert new.x_tolerance == 0.05 and new.x_shape == "auto"
+    assert new.x_tolerance == 0.05 and new.x_shape == "smooth"
 
 
 @pytest.mark.parametrize("args", [

@@ -63,9 +63,10 @@ def analyse(particles, cand: Candidates, n_trials: int, threshold: float, x_frac
     beta, w = particles.trimmed().beta, ev.weight
     interval = ev.interval_label
     if x_tolerance is not None:
+        # Where each undecided x's count/best lies: below the indifference zone, in it or above.
         open_x = [i for i, (_, v, _) in enumerate(ev.summary.x_verdicts) if v == "undecided"]
-        bits = ev.inside[:, open_x].astype(np.int64) @ (1 << np.arange(len(open_x), dtype=np.int64))
-        interval = np.unique(bits, return_inverse=True)[1].reshape(-1)
+        code = ev.zone[:, open_x] @ (3 ** np.arange(len(open_x), dtype=np.int64))
+        interval = np.unique(code, return_inverse=True)[1].reshape(-1)
     labels = {"slope": _quantile_bins(beta[:, 0], w, _BINS), "theta": _quantile_bins(beta[:, 1], w, _BINS),
               "interval": interval}
     return Analysis(ev.summary, ev.p, labels, w)

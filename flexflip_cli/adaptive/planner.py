@@ -53,9 +53,10 @@ class AdaptiveSettings:
     # count/best lies within it with P ≥ target_p_interval is `at the cut`, decided. None: the
     # rule of runs made before verdicts (the x interval settled with P ≥ target_p_interval).
     x_tolerance: float | None = 0.05
-    # The band model's x-shape (model/band.py): `auto` (smooth unless the trials reject it), as
-    # `fit` uses it. Runs made before the option was recorded used `smooth`.
-    x_shape: str = "auto"
+    # The band model's x-shape (model/band.py). `smooth`: the design's trials are sparse by
+    # intent, and a free shape's per-x counts, each from a few dozen trials, scatter the x interval
+    # (the best x's count is then the largest of noisy ones). `fit` of the run uses it too.
+    x_shape: str = "smooth"
 
     @property
     def first_batch(self) -> int:

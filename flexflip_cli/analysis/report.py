@@ -255,6 +255,16 @@ def _figures_section(df: pd.DataFrame, fit: LawFit | None, fig_dir: Path) -> str
     return "".join(out)
 
 
+def _x_cell(law: dict) -> str:
+    """A decision's x interval: the x that are `in` and what is not decided, or (older decisions)
+    the most likely interval."""
+    if "x_verdicts" in law:
+        from flexflip_cli.adaptive.text import verdicts_text
+
+        return verdicts_text(law)
+    return "–".join(f"{v:g}" for v in law["x_interval_mm"]) if law.get("x_interval_mm") else ""
+
+
 def _adaptive_section(run_dir: Path, df: pd.DataFrame, fig_dir: Path) -> str:
     """Each batch's decision and the law at that point, and where the trials went."""
     from flexflip_cli.adaptive.figures import write_adaptive_figures
@@ -267,7 +277,7 @@ def _adaptive_section(run_dir: Path, df: pd.DataFrame, fig_dir: Path) -> str:
         rows.append((d["batch"], d["n_trials_before"], d["n_chosen"], d["reason"],
                      _fmt(law.get("slope_deg_per_mm", math.nan)), _fmt(law.get("slope_half_width", math.nan)),
                      _fmt(law.get("theta_mid_deg", math.nan), 2), _fmt(law.get("theta_half_width", math.nan), 2),
-                     "–".join(f"{v:g}" for v in law["x_interval_mm"]) if law.get("x_interval_mm") else "",
+                     _x_cell(law),
                      _fmt(law.get("p_interval", math.nan), 2)))
     captions = {"adaptive_trials_by_batch": "Where the trials went: tested configurations coloured by batch.",
                 "adaptive_half_widths": "Posterior 95 % half-widths (slope, θ̂ at mid-z) and P(x interval)"

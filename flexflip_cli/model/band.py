@@ -560,6 +560,16 @@ def _importance(obj: _Objective, comps: list, share: np.ndarray, n: int,
     return draws, w, float(1.0 / np.sum(w * w))
 
 
+def log_evidence(obj: _Objective, optimum: optimize.OptimizeResult) -> float:
+    """Laplace approximation of log p(trials | shape): the log posterior density at the optimum,
+    the prior's normalisation included, plus the log volume of the Gaussian around it."""
+    sign, logdet = np.linalg.slogdet(obj.precision(optimum.x))
+    if sign <= 0:
+        return -math.inf
+    log_norm = float(np.sum(np.log(obj.prior_sd))) + 0.5 * obj.prior_sd.size * math.log(2.0 * math.pi)
+    return -optimum.fun - log_norm + 0.5 * obj.prior_sd.size * math.log(2.0 * math.pi) - 0.5 * logdet
+
+
 def _choose_x_shape(frame: Frame, obs: Observations, rng: np.random.Generator, n_random_starts: int):
     """(frame, objective, optima, (LR, df, p)) of the x-shape `auto` picks (see fit_posterior)."""
     smooth = dataclasses.replace(frame, x_shape="smooth")
@@ -581,7 +591,10 @@ def _choose_x_shape(frame: Frame, obs: Observations, rng: np.random.Generator, n
     nll_f = opt_f[0].fun - obj_f.prior_term(opt_f[0].x)
     lr = max(2.0 * (nll_s - nll_f), 0.0)
     p = float(stats.chi2.sf(lr, df))
-    if p < X_SHAPE_LEVEL:
+    # Free per x only where the trials reject smooth and also favour free by the Laplace
+    # approximation of their evidence (the priors' Occam factor: with few trials per x a free
+    # shape fits noise, and its per-x counts then scatter the x interval).
+    if p < X_SHAPE_LEVEL and log_evidence(obj_f, opt_f[0]) > log_evidence(obj_s, opt_s[0]):
         return free, obj_f, opt_f, (lr, df, p)
     return smooth, obj_s, opt_s, (lr, df, p)
 

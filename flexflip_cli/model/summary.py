@@ -9,10 +9,12 @@ the probability that a full grid's threshold method finds it feasible, P(Binomia
 one a full grid most likely reports. With x rule `rates` a cell counts when p ≥ threshold.
 
 The rule jumps when one x's count/best crosses the cut, so an x that sits on the cut is decided by
-no finite run. Every x therefore gets a verdict with its P(in): `in` or `out` when the posterior
-says so with probability ≥ p_target; `at the cut` when its count/best lies within ±tolerance of
-the cut with probability ≥ p_target, so that either answer is within the tolerance; `undecided`
-otherwise (more trials would tell). The interval reported is the run of x that are `in`.
+no finite run. Every x therefore gets a verdict with its P(in), in an indifference zone of
+±tolerance around the cut (verdict() below): `in` or `out` when the posterior says so, or when
+only that answer keeps the chance of an error beyond the tolerance below 1 − p_target; `at the
+cut` when its count/best lies within the tolerance of the cut on both sides (either answer is then
+within it); `undecided` otherwise (more trials would tell). The interval reported is the run of
+x that are `in`.
 """
 
 from __future__ import annotations
@@ -97,14 +99,24 @@ def x_intervals(p: np.ndarray, cand: Candidates, threshold: float, x_fraction: f
     return np.where(empty, -1, lo), np.where(empty, -1, hi)
 
 
-def verdict(p_in: float, p_near: float, p_target: float) -> str:
-    """An x's verdict from P(in the interval) and P(count/best within the tolerance of the cut)."""
+def verdict(p_in: float, p_not_below: float, p_not_above: float, p_target: float) -> str:
+    """An x's verdict from P(in the interval), P(count/best ≥ cut − tolerance) and P(count/best ≤
+    cut + tolerance), an indifference zone around the cut as in sequential tests: `in` or `out`
+    when the posterior says so with P ≥ p_target, or when the other answer would be wrong by more
+    than the tolerance with P ≤ 1 − p_target (the answer is then right, or within the
+    tolerance); `at the cut` when neither answer would be (the count lies within the tolerance of
+    the cut); `undecided` otherwise."""
     if p_in >= p_target:
         return "in"
     if p_in <= 1.0 - p_target:
         return "out"
-    if p_near >= p_target:
+    not_below, not_above = p_not_below >= p_target, p_not_above >= p_target
+    if not_below and not_above:
         return "at the cut"
+    if not_below:
+        return "in"
+    if not_above:
+        return "out"
     return "undecided"
 
 
@@ -199,6 +211,7 @@ class Evaluated:
     weight: np.ndarray        # (m,) the particles' weights, matching p
     interval_label: np.ndarray  # (m,) which x interval each particle gives (a code)
     inside: np.ndarray        # (m, n_x) whether each x lies in each particle's interval
+    zone: np.ndarray | None = None  # (m, n_x) 0 below the indifference zone, 1 in it, 2 above
 
 
 def _variant(frame, beta: np.ndarray, w: np.ndarray):
@@ -246,9 +259,10 @@ def evaluate(particles: Particles, cand: Candidates, n_trials: int, threshold: f
         for i, x in enumerate(cand.xs))
     verdicts: tuple[tuple[float, str, float], ...] = ()
     if x_tolerance is not None:
-        p_near = w @ (np.abs(ratio - x_fraction) <= x_tolerance)
-        verdicts = tuple((float(x), verdict(float(p_in[i]), float(p_near[i]), p_target), float(p_in[i]))
-                         for i, x in enumerate(cand.xs))
+        not_below = w @ (ratio >= x_fraction - x_tolerance)
+        not_above = w @ (ratio <= x_fraction + x_tolerance)
+        verdicts = tuple((float(x), verdict(float(p_in[i]), float(not_below[i]), float(not_above[i]), p_target),
+                          float(p_in[i])) for i, x in enumerate(cand.xs))
     summary = Summary(
         n_trials=n_trials,
         slope=float(w @ a), slope_ci95=_ci(a, w),
@@ -262,4 +276,6 @@ def evaluate(particles: Particles, cand: Candidates, n_trials: int, threshold: f
         x_tolerance=x_tolerance,
         variant=_variant(frame, beta, w),
     )
-    return Evaluated(summary, p, w, label.reshape(-1), inside)
+    zone = None if x_tolerance is None else (
+        (ratio >= x_fraction - x_tolerance).astype(np.int64) + (ratio > x_fraction + x_tolerance))
+    return Evaluated(summary, p, w, label.reshape(-1), inside, zone)
