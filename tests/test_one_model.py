@@ -140,3 +140,52 @@ def test_a_bad_or_misplaced_x_tolerance_writes_nothing(tmp_path, args):
     r = flexflip("sweep", "--out", tmp_path / "run", "--no-progress", *args)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert tree(tmp_path) == []
+
+
+class _AtTheCut:
+    """A planted band (written here) whose x = 80 mm sits exactly on the x rule's cut: its width
+    there is scaled until the count a full grid expects is 0.7 × the best x's."""
+
+    def __init__(self, grid) -> None:
+        from scipy.optimize import brentq
+        from scipy.stats import binom
+
+        self.scale = 1.0
+
+        def ratio(scale: float) -> float:
+            self.scale = scale
+            p = self.probability(*grid.configs().T)
+            counts = binom.sf(2, 5, p).reshape(grid.x.count, -1).sum(axis=1)
+            return float(counts[-1] / counts.max())
+
+        self.scale = brentq(lambda s: ratio(s) - 0.7, 0.2, 1.0)
+
+    def probability(self, x, z, theta):
+        x, z, theta = (np.asarray(v, float) for v in (x, z, theta))
+        width = np.where(x == 80, 1.6 * self.scale, 1.6)
+        peak = np.where(x == 40, 0.5, 0.9)
+        return 0.03 + (peak - 0.03) * np.exp(-0.5 * ((theta - (-0.7 * z + 89.6)) / width) ** 2)
+
+    def decide(self, x, z, theta, rng):
+        from flexflip_cli.backends.base import Judgement
+
+        ok = rng.random() < float(self.probability(x, z, theta))
+        return Judgement("success" if ok else "failure", None if ok else "no_contact", {})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 2])
+def test_an_x_on_the_cut_does_not_spend_the_budget(seed):
+    """No finite run decides an x on the cut; the design stops on its targets instead of running to
+    --max-trials, and every x clear of the tolerance gets its true verdict."""
+    from flexflip_cli.adaptive.planner import simulate
+    from flexflip_cli.grid import AxisRange, GridSpec
+
+    grid = GridSpec(AxisRange(40, 80, 10), AxisRange(110, 126, 1), AxisRange(0, 14, 1), 5)
+    band = _AtTheCut(grid)
+    sim = simulate(grid, AdaptiveSettings(), seed, band)
+    final = sim.decisions[-1]
+    assert final.reason == "targets met" and len(sim.trials) < 1000
+    verdicts = {x: v for x, v, _ in final.summary.x_verdicts}
+    assert verdicts[40.0] == "out" and all(verdicts[x] == "in" for x in (50.0, 60.0, 70.0))
+    assert verdicts[80.0] in ("in", "out", "at the cut")
