@@ -39,6 +39,12 @@ _STOP_DECEL_M_S2 = 10.0
 _POLL_S = 0.01
 _ARRIVE_MM, _ARRIVE_DEG = 1.0, 0.5
 _MOVE_SLACK_S = 2.0
+# The controller stamps every RTDE data package (125 Hz on CB3, 500 Hz on e-Series); a stream
+# whose stamp has not moved for this long has stalled. ur_rtde itself only notices after 2.5 s and
+# then reconnects from its own thread, and any command sent meanwhile waits up to 300 s for an
+# answer holding the GIL: so a stalled or lost link is a fault at once, and no stop is sent on it
+# (the controller's own RTDE watchdog, or the operator, has to stop the arm).
+_STALE_S = 0.5
 
 SAFETY_MODES = {
     1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
@@ -284,6 +290,7 @@ class UrArm:
     ) -> None:
         self.config = config
         self.safety = safety
+        self._link_lost: str | None = None  # why commands can no longer be sent, once they cannot
         real = control_factory is None and receive_factory is None
         if probe is None and real:
             probe = probe_rtde
@@ -416,15 +423,33 @@ class UrArm:
     def _watch_move(self, pose: Pose, deadline: float) -> None:
         """Poll an asynchronous move until it arrives; raise on a stop, a lost link or a timeout."""
         control, receive = self._control_(), self._receive_()
+        stamp, stamp_seen = None, time.monotonic()
         while True:
             try:
                 reason = self._stop_reason()
                 running = bool(control.getAsyncOperationProgressEx().isAsyncOperationRunning())
                 here = Pose.from_ur(receive.getActualTCPPose())
+                linked = bool(receive.isConnected() and control.isConnected())
+                playing = bool(control.isProgramRunning())
+                now_stamp = float(receive.getTimestamp())
             except RuntimeError as e:
+                self._link_lost = str(e)
                 raise HardwareError(f"UR arm: lost during the move to {_fmt(pose)}: {e}") from e
             if reason is not None:
                 raise SafetyStop(f"UR arm: {reason} during move to {_fmt(pose)}")
+            now = time.monotonic()
+            if now_stamp != stamp:
+                stamp, stamp_seen = now_stamp, now
+            elif now - stamp_seen > _STALE_S:
+                self._link_lost = "the RTDE stream stalled"
+                raise HardwareError(f"UR arm: the RTDE stream stalled during the move to {_fmt(pose)} "
+                                    f"(no data for {now - stamp_seen:.1f} s)")
+            if not linked:
+                self._link_lost = "the connection was lost"
+                raise HardwareError(f"UR arm: the connection was lost during the move to {_fmt(pose)}")
+            if not playing:
+                raise HardwareError(f"UR arm: the control script stopped during the move to {_fmt(pose)} "
+                                    "(program not running: stopped on the pendant or by the controller)")
             if here.distance_mm(pose) <= _ARRIVE_MM and here.angle_to_deg(pose) <= _ARRIVE_DEG:
                 # Not every controller reports moveL as an async operation; at rest is as good.
                 try:
@@ -446,11 +471,13 @@ class UrArm:
 
     def stop(self) -> None:
         """Decelerate the TCP to rest now."""
+        if self._link_lost is not None:
+            raise HardwareError(f"UR arm: cannot send a stop: {self._link_lost}; stop the arm on the pendant")
         self._call("stopL", lambda: self._control_().stopL(_STOP_DECEL_M_S2))
 
     def _stop_quietly(self) -> None:
         try:
-            if self._control is not None:
+            if self._control is not None and self._link_lost is None:
                 self._control.stopL(_STOP_DECEL_M_S2)
         except Exception:  # noqa: BLE001 - already on an error path; the first error wins
             pass

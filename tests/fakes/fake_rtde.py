@@ -119,6 +119,9 @@ class FakeRtdeControl:
         self._log("isPoseWithinSafetyLimits", list(arg0))
         return not self._ur.unsafe_poses
 
+    def isProgramRunning(self) -> bool:
+        return self._connected
+
     def isConnected(self) -> bool:
         return self._connected
 
@@ -144,6 +147,11 @@ class FakeRtdeReceive:
 
     def getActualTCPPose(self) -> list[float]:
         return self._ur.pose_now()
+
+    def getTimestamp(self) -> float:
+        # the controller's clock: each read a new data package
+        self._stamps = getattr(self, "_stamps", 0) + 1
+        return self._stamps * 0.002
 
     def isProtectiveStopped(self) -> bool:
         return self._ur.protective_stopped

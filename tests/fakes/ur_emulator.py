@@ -30,6 +30,8 @@ Where the documents are silent, this is what was chosen:
   the output set-up answers recipe id 0 and start answers failure;
 - input data packages are applied whether or not the sender has started synchronisation (ur_rtde's
   IO interface never sends start);
+- "stop" answers "Stopped" even when no program runs (ur_rtde stops its script, then sends "stop"
+  and throws on any other answer);
 - the controller's own state messages on 30001-30003 are not sent (ur_rtde never reads them).
 
 Run as a process (ur_rtde's calls hold the GIL while they wait, so the emulator cannot share a
@@ -581,6 +583,7 @@ class Controller:
                 self.pending = None
                 self.record("emergency_stop")
             elif fault == "stop_program":
+                self._halt()
                 self.runtime_state = STOPPED
                 self.control_program = False
                 self.pending = None
@@ -682,8 +685,8 @@ class Controller:
                 self.control_program = "rtde_control" in self.program_text.split("\n", 1)[0]
                 return "Starting program"
             if cmd == "stop":
-                if self.runtime_state == STOPPED:
-                    return "Failed to execute: stop"
+                # "Stopped" even when nothing runs: ur_rtde stops its own script and then sends
+                # "stop", and throws on any other answer.
                 self._halt()
                 self.runtime_state = STOPPED
                 return "Stopped"
@@ -976,8 +979,12 @@ class Emulator:
                 next_t = time.monotonic()
 
     def drop(self, refuse: bool) -> None:
-        """Close every client connection; with `refuse`, close new ones at once as well."""
+        """Close every client connection; with `refuse`, stop listening too (the controller is
+        gone: new connections are refused)."""
         self.refusing = refuse
+        if refuse:
+            for srv in self.listeners.values():
+                srv.close()
         for s in self.sessions:
             try:
                 s.conn.shutdown(socket.SHUT_RDWR)
