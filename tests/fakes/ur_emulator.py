@@ -1038,7 +1038,8 @@ def main() -> None:
     emulator = Emulator(json.loads(args.options))
     emulator.serve()
     ctl = emulator.controller
-    print(json.dumps({"host": emulator.host}), flush=True)
+    # t0: the emulator's clock origin on this machine's monotonic clock (log times count from it)
+    print(json.dumps({"host": emulator.host, "t0": ctl.t_start}), flush=True)
     for line in sys.stdin:
         try:
             req = json.loads(line)
@@ -1088,6 +1089,7 @@ class UrEmulator:
         self.options = options
         self.proc: subprocess.Popen[str] | None = None
         self.host = ""
+        self.t0 = 0.0
 
     def __enter__(self) -> UrEmulator:
         env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -1097,7 +1099,8 @@ class UrEmulator:
             stderr=None if os.environ.get("UR_EMULATOR_DEBUG") else subprocess.DEVNULL,
             text=True, env=env, cwd=ROOT)
         try:
-            self.host = self._read(30.0)["host"]
+            hello = self._read(30.0)
+            self.host, self.t0 = hello["host"], hello["t0"]
         except BaseException:
             self.__exit__()
             raise
