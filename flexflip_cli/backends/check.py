@@ -21,6 +21,7 @@ from flexflip_cli.backends.ur import (
     disconnect_quietly,
     probe_rtde,
     rehearse_connect,
+    remote_control_problem,
 )
 from flexflip_cli.backends.ur_analog import UrAnalogRegulators
 from flexflip_cli.errors import FlexflipError
@@ -52,11 +53,15 @@ def check_arm(
     *,
     receive_factory: Callable[[str, float], Any] | None = None,
     probe: Callable[[str, float], None] | None = None,
+    remote_check: Callable[[str, float], str | None] | None = None,
 ) -> CheckReport:
-    """Connect to the UR's RTDE receive interface and report robot mode, safety mode, TCP."""
+    """Connect to the UR's RTDE receive interface and report robot mode, safety mode, TCP;
+    ask its dashboard server whether a program can be sent (remote control)."""
     host, timeout_s = config.host, config.connect_timeout_s
     if probe is None and receive_factory is None:
         probe = probe_rtde
+    if remote_check is None and receive_factory is None:
+        remote_check = remote_control_problem
     make = receive_factory or _real_receive
     frequency = config.rtde_frequency_hz if config.rtde_frequency_hz is not None else -1.0
     try:
@@ -90,6 +95,18 @@ def check_arm(
         ok = False
         kind = "emergency" if emergency else "protective"
         lines.append(f"{kind} stop: clear it on the pendant")
+    elif robot != 7:  # RUNNING: powered on, brakes released; no program runs otherwise
+        ok = False
+        lines.append(f"the arm is not running (robot mode {ROBOT_MODES.get(robot, robot)}): power it on "
+                     "and release the brakes, or ur_rtde's control program cannot run")
+    if remote_check is not None:
+        try:
+            problem = remote_check(host, timeout_s)
+        except FlexflipError as e:
+            ok, problem = False, str(e)
+        if problem is not None:
+            ok = False
+            lines.append(problem)
     if safety is not None:
         problems = check_pose_limits(tcp, safety)
         lines.append("TCP inside the profile's limits" if not problems

@@ -13,6 +13,7 @@ a signal or a safety stop halts the arm mid-move.
 from __future__ import annotations
 
 import math
+import re
 import socket
 import struct
 import time
@@ -106,6 +107,67 @@ def probe_rtde(host: str, timeout_s: float, port: int = RTDE_PORT) -> None:
         raise HardwareError(f"{where} does not speak RTDE (reply type {kind})")
     if not accepted:
         raise HardwareError(f"{where} refused RTDE protocol version {_RTDE_PROTOCOL_VERSION}")
+
+
+DASHBOARD_PORT = 29999
+
+
+def dashboard_query(host: str, commands: Sequence[str], timeout_s: float,
+                    port: int = DASHBOARD_PORT) -> list[str]:
+    """Send each line to the UR dashboard server and return its one-line answers, within
+    `timeout_s` in all (UR's dashboard protocol: a welcome line, then one answer a command)."""
+    where = f"dashboard server at {host}:{port}"
+    deadline = time.monotonic() + timeout_s
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout_s)
+    except ConnectionRefusedError:
+        raise HardwareError(f"nothing listening at the {where} (connection refused)") from None
+    except OSError as e:
+        raise HardwareError(f"cannot reach the {where}: {e.strerror or e}") from None
+    buffer = b""
+
+    def line() -> str:
+        nonlocal buffer
+        while b"\n" not in buffer:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError
+            sock.settimeout(remaining)
+            chunk = sock.recv(4096)
+            if not chunk:
+                raise HardwareError(f"the {where} closed the connection")
+            buffer += chunk
+        text, buffer = buffer.split(b"\n", 1)
+        return text.decode("utf-8", "replace").strip()
+
+    with sock:
+        try:
+            line()  # "Connected: Universal Robots Dashboard Server"
+            answers = []
+            for command in commands:
+                sock.sendall(command.encode() + b"\n")
+                answers.append(line())
+        except TimeoutError:
+            raise HardwareError(f"no answer from the {where} within {timeout_s:g} s") from None
+        except OSError as e:
+            raise HardwareError(f"the {where} failed: {e}") from None
+    return answers
+
+
+def remote_control_problem(host: str, timeout_s: float) -> str | None:
+    """Why ur_rtde could not take the arm over from its dashboard's answers, or None.
+
+    PolyScope 5.6 and later run a program sent over the network only in Remote Control; earlier
+    versions have no such mode (and no query for it).
+    """
+    version_text, = dashboard_query(host, ["PolyscopeVersion"], timeout_s)
+    match = re.search(r"(\d+)\.(\d+)\.\d+", version_text)
+    if match is None or (int(match[1]), int(match[2])) < (5, 6):
+        return None
+    answer, = dashboard_query(host, ["is in remote control"], timeout_s)
+    if answer.strip().lower() != "true":
+        return "not in remote control: switch the pendant to Remote Control, or no program can be sent"
+    return None
 
 
 def construct_with_watchdog(build: Callable[[], Any], timeout_s: float, what: str,
