@@ -1,0 +1,130 @@
+"""A sweep on the paper's profile with the arm (and the regulators on the UR's analog outputs)
+real, through the installed ur_rtde, against the emulated controller; the camera, localizer and
+judge on their mocks. The twin records every command: the tests check what reached the
+controller against the plan, computed here from the profile's frames, not by flexflip."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from flexflip_cli.geometry import Pose
+from tests.fakes.ur_emulator import UrEmulator
+from tests.helpers import ROOT, Timing, interpreter_start
+from tests.test_ur_emulated_cli import FLANGE, emulator_profile
+
+pytestmark = pytest.mark.slow
+
+# From hardware_profiles/paper_ur10.toml
+ORIGIN_MM, PRE_APPROACH_MM = (600.0, 0.0, 0.0), 30.0
+TRAVEL, APPROACH, ACCEL = 0.250, 0.050, 1.000  # m/s, m/s, m/s²
+BOX_MIN, BOX_MAX, MIN_HEIGHT = (0.300, -0.300, 0.050), (0.900, 0.300, 0.600), 0.105
+
+
+def fast_profile(tmp_path: Path, host: str) -> Path:
+    """The emulator profile with the mock phases (localize, fix, flex, judge) made short."""
+    path = emulator_profile(tmp_path / "rig.toml", host)
+    text = path.read_text()
+    for key in ("localize_s", "fix_s", "flex_s", "judge_s", "reset_s", "move_overhead_s"):
+        text = "\n".join(f"{key} = 0.01" if line.startswith(f"{key} =") else line for line in text.splitlines())
+    path.write_text(text + "\n")
+    return path
+
+
+def hand_rotation(theta_deg: float) -> Pose:
+    """The hand in the strip frame (yaw 0: the base's axes): palm down, turned θ about Y."""
+    return Pose((0.0, 0.0, 0.0), (0.0, math.radians(theta_deg), 0.0)) @ Pose((0.0, 0.0, 0.0), (math.pi, 0.0, 0.0))
+
+
+def sweep(profile: Path, out: Path, *args: str) -> subprocess.Popen[str]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.Popen([sys.executable, "-m", "flexflip_cli", "sweep", "--profile", str(profile),
+                             "--out", str(out), "--no-progress", "--seed", "1", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def test_a_sweeps_moves_reach_the_controller_as_planned(tmp_path: Path) -> None:
+    with UrEmulator(flange_pose=FLANGE) as emu:
+        proc = sweep(fast_profile(tmp_path, emu.host), tmp_path / "run",
+                     "--x", "50:70:20", "--z", "125:125:1", "--theta", "-4:6:10", "--repeats", "1",
+                     "--order", "serpentine")
+        out, err = proc.communicate(timeout=600)
+        log = emu.log()
+    assert proc.returncode == 0, err
+    with sqlite3.connect(tmp_path / "run" / "trials.sqlite") as db:
+        trials = db.execute("SELECT x_mm, z_mm, theta_deg, outcome, tcp_x_mm, tcp_y_mm, tcp_z_mm "
+                            "FROM trials ORDER BY started_at").fetchall()
+    assert len(trials) == 4 and all(t[3] in ("success", "failure") for t in trials)
+    names = [e["kind"] for e in log]
+    moves = [e for e in log if e["kind"] == "moveL"]
+    # The profile's TCP before the first move; every command in metres and radians.
+    assert names.index("setTcp") < names.index("moveL")
+    assert {tuple(e["tcp"]) for e in moves} == {(0.0, 0.0, 0.18, 0.0, 0.0, 0.0)}
+    assert all(e["problems"] == [] for e in moves)
+    # Nothing left the profile's workspace or came nearer the table than the minimum height,
+    # and the controller's safety system never had to act.
+    for e in moves:
+        x, y, z = e["pose"][:3]
+        assert all(lo <= c <= hi for c, lo, hi in zip((x, y, z), BOX_MIN, BOX_MAX)) and z >= MIN_HEIGHT
+    assert "protective_stop" not in names and "safety_limit" not in names
+    # Each trial: down to the target at the approach speed from a pre-approach pose straight
+    # above it; the target is the planned (x, z, θ) in the strip frame.
+    targets = [i for i, e in enumerate(moves) if e["speed"] == pytest.approx(APPROACH)
+               and i > 0 and moves[i - 1]["pose"][2] > e["pose"][2]]
+    assert len(targets) == len(trials)
+    for i, (x_mm, z_mm, theta, _outcome, tx, ty, tz) in zip(targets, trials):
+        target, pre = Pose.from_ur(moves[i]["pose"]), Pose.from_ur(moves[i - 1]["pose"])
+        planned = Pose((ORIGIN_MM[0] + x_mm, ORIGIN_MM[1], ORIGIN_MM[2] + z_mm), hand_rotation(theta).rotvec)
+        assert target.angle_to_deg(planned) < 0.01
+        assert abs(target.t_mm[2] - planned.t_mm[2]) < 0.01
+        # x and y carry the mock localizer's sub-millimetre noise; nothing else may
+        assert math.dist(target.t_mm[:2], planned.t_mm[:2]) < 1.5
+        assert pre.angle_to_deg(target) < 0.01
+        assert pre.distance_mm(target.offset(0.0, 0.0, 0.0)) == pytest.approx(PRE_APPROACH_MM, abs=0.01)
+        assert abs(pre.t_mm[2] - target.t_mm[2] - PRE_APPROACH_MM) < 0.01
+        # The journal's TCP is the one the controller reported, at the target.
+        assert math.dist((tx, ty, tz), target.t_mm) < 0.01
+    # Travel at the profile's speed, the approach at its approach speed, one acceleration.
+    assert {round(e["speed"], 9) for e in moves} == {TRAVEL, APPROACH}
+    assert {round(e["accel"], 9) for e in moves} == {ACCEL}
+
+
+def test_sigterm_mid_move_stops_the_arm_then_sends_nothing_but_stops(tmp_path: Path) -> None:
+    baseline = interpreter_start()
+    before = baseline()
+    with UrEmulator(flange_pose=FLANGE) as emu:
+        proc = sweep(fast_profile(tmp_path, emu.host), tmp_path / "run",
+                     "--x", "50:50:1", "--z", "125:125:1", "--theta", "0:0:1", "--repeats", "3")
+        try:
+            # the second move of the first trial: from the observe pose down to the pre-approach
+            emu.wait_for(lambda st: st["moves_started"] >= 2 and st["moving"], timeout_s=120.0,
+                         what="a move in progress")
+            sent_at = time.monotonic() - emu.t0
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        log = emu.log()
+    assert proc.returncode == 130, err
+    after = [e for e in log if e["t"] >= sent_at and e["kind"] not in ("dashboard", "rtde_output_setup",
+                                                                         "at_rest")]
+    stops = [e for e in after if e["kind"] == "stopl"]
+    assert stops and stops[0]["moving"], after  # the arm was stopped mid-move
+    latency = stops[0]["t"] - sent_at
+    print(f"stop {latency * 1000:.1f} ms after SIGTERM")
+    assert Timing(latency, max(before, baseline())).within(0.1), latency
+    # After the signal: stops, the regulators vented (0 V on both outputs), nothing else.
+    assert {e["kind"] for e in after} <= {"stopl", "analog_out", "isSteady"}
+    assert all(e["value"] == 0.0 for e in after if e["kind"] == "analog_out")
+    assert "moveL" not in {e["kind"] for e in after}
+    assert "resume" in err.lower() or "--resume" in (out + err)
