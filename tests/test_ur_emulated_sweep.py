@@ -128,3 +128,50 @@ def test_sigterm_mid_move_stops_the_arm_then_sends_nothing_but_stops(tmp_path: P
     assert all(e["value"] == 0.0 for e in after if e["kind"] == "analog_out")
     assert "moveL" not in {e["kind"] for e in after}
     assert "resume" in err.lower() or "--resume" in (out + err)
+
+
+def recover(emu: UrEmulator, fault: str) -> None:
+    """What the operator does at the pendant, here through the dashboard server (UR's documented
+    recovery): unlock a protective stop; after an emergency stop, release the button, power on and
+    release the brakes."""
+    from flexflip_cli.backends.ur import dashboard_query
+
+    if fault == "protective_stop":
+        assert dashboard_query(emu.host, ["unlock protective stop"], 10.0) == ["Protective stop releasing"]
+    else:
+        emu.request("set", safety_mode=1)  # the emergency-stop button released
+        assert dashboard_query(emu.host, ["power on", "brake release"], 10.0) == ["Powering on", "Brake releasing"]
+
+
+@pytest.mark.parametrize("fault", ["protective_stop", "emergency_stop"])
+def test_a_safety_stop_mid_sweep_is_a_fault_the_rig_is_made_safe_and_the_sweep_resumes(
+        tmp_path: Path, fault: str) -> None:
+    run = tmp_path / "run"
+    with UrEmulator(flange_pose=FLANGE) as emu:
+        profile = fast_profile(tmp_path, emu.host)
+        emu.arm(fault, on_move=3, at_fraction=0.5)  # the first trial's descent to its target
+        proc = sweep(profile, run, "--x", "50:50:1", "--z", "125:125:1", "--theta", "0:6:6", "--repeats", "1")
+        out, err = proc.communicate(timeout=300)
+        stopped_log = emu.log()
+        recover(emu, fault)
+        resumed = subprocess.run([sys.executable, "-m", "flexflip_cli", "sweep", "--resume", str(run),
+                                  "--no-progress"], capture_output=True, text=True, timeout=300,
+                                 env={**os.environ, "PYTHONPATH": str(ROOT)})
+    words = fault.replace("_", " ")
+    assert proc.returncode == 3
+    assert err.strip().splitlines()[-1].startswith(f"flexflip: error: UR arm: {words} during move to (650.")
+    assert "Traceback" not in err
+    with sqlite3.connect(run / "trials.sqlite") as db:
+        attempts = db.execute("SELECT trial_index, attempt, outcome, reason FROM attempts ORDER BY id").fetchall()
+        trials = db.execute("SELECT trial_index, outcome, attempt FROM trials ORDER BY trial_index").fetchall()
+    assert attempts[0][2] == "fault" and f"{words} during move" in attempts[0][3]
+    # After the stop nothing moved, and both regulators were vented (0 V).
+    at = next(e["t"] for e in stopped_log if e["kind"] == fault)
+    after = [e for e in stopped_log if e["t"] > at and e["kind"] not in ("dashboard", "rtde_output_setup")]
+    assert "moveL" not in [e["kind"] for e in after]
+    vents = [e for e in after if e["kind"] == "analog_out"]
+    assert vents and all(e["value"] == 0.0 for e in vents)
+    # Resumed once the operator recovered: the faulted trial is done again, the sweep finishes.
+    assert resumed.returncode == 0, resumed.stderr
+    assert [t[1] in ("success", "failure") for t in trials] == [True, True]
+    assert trials[attempts[0][0]][2] == 2
