@@ -318,6 +318,7 @@ class Controller:
         self.moves_started = 0
         self.unlock_after_s = float(options.get("unlock_after_s", 0.0))
         self.stopped_at = 0.0
+        self.drop_requested: str | None = None  # the clock thread closes the connections
 
     def now(self) -> float:
         return time.monotonic() - self.t_start
@@ -599,8 +600,6 @@ class Controller:
                 self.drop_requested = fault
             else:
                 raise ValueError(f"unknown fault {fault!r}")
-
-    drop_requested: str | None = None
 
     # -- program upload (script interfaces) -----------------------------------------------------
 
