@@ -58,7 +58,8 @@ def kinds(entries: list[dict]) -> list[str]:
 def test_moves_arrive_in_metres_and_radians_after_the_tcp(emu: UrEmulator) -> None:
     targets = [Pose((600.0, 50.0, 250.0), tilted(10.0)), Pose((700.0, -80.0, 300.0), tilted(-6.5))]
     with UrArm(config(emu.host), SAFETY) as arm:
-        assert arm.read_pose().distance_mm(Pose((660.0, 0.0, 350.0), DOWN)) < 1e-6
+        # the profile's TCP, 180 mm below the flange, is what the controller now reports
+        assert Pose.from_ur(emu.state()["pose"]).distance_mm(Pose((660.0, 0.0, 350.0), DOWN)) < 1e-6
         for target in targets:
             arm.move_to(target, speed_mm_s=100.0, accel_mm_s2=500.0)
             assert arm.read_pose().distance_mm(target) <= 1.0  # arrived, as UrArm judges it
@@ -166,6 +167,16 @@ def test_remote_control_off_is_refused_at_connect_with_the_reason() -> None:
         with pytest.raises(HardwareError, match="Please enable remote control on the robot"):
             UrArm(config(emu.host), SAFETY)
         assert "moveL" not in kinds(emu.log())
+
+
+def test_a_control_script_that_never_starts_is_a_clear_connect_error() -> None:
+    with UrEmulator(flange_pose=FLANGE, run_programs=False) as emu:
+        with pytest.raises(HardwareError, match=r"RTDE control at .*: the controller answers RTDE but the "
+                                                r"connection did not complete within 3 s; ur_rtde waits up to "
+                                                r"5 s for its control script to start"):
+            UrArm(config(emu.host, connect_timeout_s=3.0), SAFETY)
+        log = emu.log()
+    assert [e["kind"] for e in log if e["kind"].startswith("program")] == ["program", "program_refused"]
 
 
 @pytest.mark.parametrize("version, hz", [("3.15.7.106331", 125.0), ("5.12.2.1101534", 500.0)])

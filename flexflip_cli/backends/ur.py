@@ -239,8 +239,10 @@ def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -
         if message == "ready":
             message = lines.next(timeout_s)
         if message is None:
+            hint = ("; ur_rtde waits up to 5 s for its control script to start: can the controller "
+                    "run a program (powered on, brakes released, Remote Control)?") if kind == "control" else ""
             raise HardwareError(f"{where}: the controller answers RTDE but the connection did not "
-                                f"complete within {timeout_s:g} s")
+                                f"complete within {timeout_s:g} s{hint}")
         if message != "ok":
             raise HardwareError(f"{where}: {message.removeprefix('error ')}")
     finally:
