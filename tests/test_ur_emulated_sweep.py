@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 
 from flexflip_cli.geometry import Pose
+from flexflip_cli.profile import load_profile
+from flexflip_cli.rig import build_mock_rig
 from tests.fakes.ur_emulator import UrEmulator
 from tests.helpers import ROOT, Timing, interpreter_start
 from tests.test_ur_emulated_cli import FLANGE, emulator_profile
@@ -53,7 +55,8 @@ def sweep(profile: Path, out: Path, *args: str) -> subprocess.Popen[str]:
 
 def test_a_sweeps_moves_reach_the_controller_as_planned(tmp_path: Path) -> None:
     with UrEmulator(flange_pose=FLANGE) as emu:
-        proc = sweep(fast_profile(tmp_path, emu.host), tmp_path / "run",
+        profile = fast_profile(tmp_path, emu.host)
+        proc = sweep(profile, tmp_path / "run",
                      "--x", "50:70:20", "--z", "125:125:1", "--theta", "-4:6:10", "--repeats", "1",
                      "--order", "serpentine")
         out, err = proc.communicate(timeout=600)
@@ -75,21 +78,23 @@ def test_a_sweeps_moves_reach_the_controller_as_planned(tmp_path: Path) -> None:
         x, y, z = e["pose"][:3]
         assert all(lo <= c <= hi for c, lo, hi in zip((x, y, z), BOX_MIN, BOX_MAX)) and z >= MIN_HEIGHT
     assert "protective_stop" not in names and "safety_limit" not in names
+    # Where the mock localizer found the strip, trial by trial: the profile's nominal strip
+    # jittered by its seeded noise (a partly mocked rig seeds its mocks with 0), once a trial.
+    localizer = build_mock_rig(load_profile(profile), 0).localizer
+    strips = [localizer.locate(None, None).base_strip for _ in trials]
     # Each trial: down to the target at the approach speed from a pre-approach pose straight
-    # above it; the target is the planned (x, z, θ) in the strip frame.
+    # above it; the target is the planned (x, z, θ) through the strip frame.
     targets = [i for i, e in enumerate(moves) if e["speed"] == pytest.approx(APPROACH)
                and i > 0 and moves[i - 1]["pose"][2] > e["pose"][2]]
     assert len(targets) == len(trials)
-    for i, (x_mm, z_mm, theta, _outcome, tx, ty, tz) in zip(targets, trials):
+    for i, strip, (x_mm, z_mm, theta, _outcome, tx, ty, tz) in zip(targets, strips, trials):
         target, pre = Pose.from_ur(moves[i]["pose"]), Pose.from_ur(moves[i - 1]["pose"])
-        planned = Pose((ORIGIN_MM[0] + x_mm, ORIGIN_MM[1], ORIGIN_MM[2] + z_mm), hand_rotation(theta).rotvec)
-        assert target.angle_to_deg(planned) < 0.01
-        assert abs(target.t_mm[2] - planned.t_mm[2]) < 0.01
-        # x and y carry the mock localizer's sub-millimetre noise; nothing else may
-        assert math.dist(target.t_mm[:2], planned.t_mm[:2]) < 1.5
+        assert strip.angle_to_deg(Pose()) < 1e-9 and abs(strip.t_mm[2]) < 1e-9  # on the table, yaw 0
+        assert math.dist(strip.t_mm, ORIGIN_MM) < 1.5
+        planned = Pose((strip.t_mm[0] + x_mm, strip.t_mm[1], strip.t_mm[2] + z_mm), hand_rotation(theta).rotvec)
+        assert target.distance_mm(planned) < 0.01 and target.angle_to_deg(planned) < 0.01
         assert pre.angle_to_deg(target) < 0.01
-        assert pre.distance_mm(target.offset(0.0, 0.0, 0.0)) == pytest.approx(PRE_APPROACH_MM, abs=0.01)
-        assert abs(pre.t_mm[2] - target.t_mm[2] - PRE_APPROACH_MM) < 0.01
+        assert math.dist(pre.t_mm, (*target.t_mm[:2], target.t_mm[2] + PRE_APPROACH_MM)) < 0.01
         # The journal's TCP is the one the controller reported, at the target.
         assert math.dist((tx, ty, tz), target.t_mm) < 0.01
     # Travel at the profile's speed, the approach at its approach speed, one acceleration.
