@@ -214,3 +214,14 @@ def test_analog_regulators_write_the_ratio_in_the_signals_domain(emu: UrEmulator
                       (1, pytest.approx(scale * 0.15 / 0.5), kind),
                       (0, pytest.approx(scale * 0.30 / 0.5), kind),
                       (1, 0.0, kind), (0, 0.0, kind)]                        # vented on close
+
+
+def test_analog_regulators_read_their_monitors_on_the_analog_inputs(emu: UrEmulator) -> None:
+    cfg = RegulatorConfig("ur_analog", 0.40, (0.001, 0.5), 0.01, None,
+                          UrAnalogSettings(host=emu.host, outputs=(0, 1), signal="0-10V",
+                                           monitor_inputs=(1, 0), monitor_signal="1-5V"))
+    emu.request("set", analog_in=[3.0, 2.2])  # volts on analog inputs 0 and 1
+    with UrAnalogRegulators(cfg, connect_timeout_s=10.0) as regs:
+        # finger #1's monitor on input 1, finger #2's on input 0: (V - 1) / 4 of 0.5 MPa
+        assert regs.read_pressure(1) == pytest.approx(0.15)
+        assert regs.read_pressure(2) == pytest.approx(0.25)

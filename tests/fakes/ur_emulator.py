@@ -481,6 +481,11 @@ class Controller:
             else:
                 self.pending = "motion"
             return True
+        if cmd == CMD["MOVEJ"]:
+            # The twin is Cartesian: a joint move is recorded and ends at once, the TCP unmoved.
+            q, v, a, is_async = self._pose_arg(), self._d(6), self._d(7), self._i(1) == 1
+            self.record("moveJ", q=list(q), speed=v, accel=a, asynchronous=is_async)
+            return True
         if cmd in (CMD["STOPL"], CMD["STOPJ"], CMD["SPEED_STOP"]):
             decel = self._d(0)
             is_async = cmd != CMD["SPEED_STOP"] and self._i(1) == 1
