@@ -220,3 +220,28 @@ def test_a_slow_pure_rotation_is_given_the_time_its_angle_needs(monkeypatch: pyt
     assert start.distance_mm(turned) == 0.0 and start.angle_to_deg(turned) > 9.0
     arm.move_to(turned, speed_mm_s=20.0, accel_mm_s2=250.0)
     assert arm.read_pose().angle_to_deg(turned) < 1e-4 and "stopL" not in _after_moveL(ur)
+
+
+def test_a_stopped_program_is_a_fault_unless_the_receive_stream_then_shows_a_safety_stop() -> None:
+    # The control interface's stream shows the program paused a package before the receive
+    # stream shows the protective stop that paused it: that is still a protective stop.
+    ur = FakeUr(move_time_s=5.0)
+    arm = connect(ur)
+    rx = arm.receive
+    stamp = rx.getTimestamp
+    reads = 0
+
+    def late_stop() -> float:
+        nonlocal reads
+        reads += 1
+        if reads == 3:
+            ur.protective_stopped = True
+        return stamp()
+
+    rx.getTimestamp = late_stop
+    ur.program_running = False
+    with pytest.raises(SafetyStop, match="protective stop during move"):
+        arm.move_to(GOOD, speed_mm_s=50.0, accel_mm_s2=100.0)
+    ur.protective_stopped = False
+    with pytest.raises(HardwareError, match="the control script stopped during the move"):
+        arm.move_to(GOOD.offset(10.0), speed_mm_s=50.0, accel_mm_s2=100.0)

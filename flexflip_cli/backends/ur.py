@@ -46,6 +46,9 @@ _MOVE_SLACK_S = 2.0
 # answer holding the GIL: so a stalled or lost link is a fault at once, and no stop is sent on it
 # (the controller's own RTDE watchdog, or the operator, has to stop the arm).
 _STALE_S = 0.5
+# The two RTDE streams (control, receive) are a package or so apart; this much controller time
+# covers that on a loaded machine.
+_CATCH_UP_S = 0.05
 
 SAFETY_MODES = {
     1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
@@ -512,6 +515,12 @@ class UrArm:
                 self._link_lost = "the connection was lost"
                 raise HardwareError(f"UR arm: the connection was lost during the move to {_fmt(pose)}")
             if not playing:
+                # A safety stop pauses the program, and the control interface's stream may show
+                # that before the receive stream shows the stop: give the receive stream time
+                # (the controller's clock) to catch up before calling it a stopped program.
+                reason = self._stop_reason_after(receive, now_stamp + _CATCH_UP_S)
+                if reason is not None:
+                    raise SafetyStop(f"UR arm: {reason} during move to {_fmt(pose)}")
                 raise HardwareError(f"UR arm: the control script stopped during the move to {_fmt(pose)} "
                                     "(program not running: stopped on the pendant or by the controller)")
             if here.distance_mm(pose) <= _ARRIVE_MM and here.angle_to_deg(pose) <= _ARRIVE_DEG:
@@ -526,6 +535,17 @@ class UrArm:
                                     f"(stopped {here.distance_mm(pose):.1f} mm and "
                                     f"{here.angle_to_deg(pose):.1f}° short)")
             time.sleep(_POLL_S)
+
+    def _stop_reason_after(self, receive: Any, stamp: float) -> str | None:
+        """The stop reason once the receive stream has reached controller time `stamp` (or has
+        not within _STALE_S: then what it says now)."""
+        give_up = time.monotonic() + _STALE_S
+        try:
+            while float(receive.getTimestamp()) < stamp and time.monotonic() < give_up:
+                time.sleep(_POLL_S / 5)
+            return self._stop_reason()
+        except RuntimeError:
+            return None
 
     def _stop_reason_quietly(self) -> str | None:
         try:

@@ -37,6 +37,7 @@ class FakeUr:
     protective_stop_on_move: bool = False  # the next moveL ends in a protective stop
     move_raises: bool = False  # the RTDE link drops during moveL
     io_returns: bool = True
+    program_running: bool = True  # the control script runs (isProgramRunning)
     # An asynchronous moveL takes this long (s) on the wall clock; 0 arrives at once.
     move_time_s: float = 0.0
     stall_moves: bool = False  # an asynchronous move starts, then never progresses
@@ -120,7 +121,7 @@ class FakeRtdeControl:
         return not self._ur.unsafe_poses
 
     def isProgramRunning(self) -> bool:
-        return self._connected
+        return self._connected and self._ur.program_running
 
     def isConnected(self) -> bool:
         return self._connected
