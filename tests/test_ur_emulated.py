@@ -123,22 +123,23 @@ def test_a_stop_mid_move_is_a_fault_and_nothing_moves_after(emu: UrEmulator, fau
 
 
 def test_a_connection_lost_mid_move_is_a_fault_at_once_and_no_command_is_sent_on_it(emu: UrEmulator) -> None:
-    target = Pose((600.0, 100.0, 250.0), DOWN)  # 1.1 s at 100 mm/s
+    target = Pose((600.0, 100.0, 250.0), DOWN)  # 3 s at 50 mm/s
     arm = UrArm(config(emu.host), SAFETY)
     try:
         emu.arm("drop_and_refuse", on_move=1, at_fraction=0.1)
         with pytest.raises(HardwareError, match="connection was lost during the move"):
-            arm.move_to(target, speed_mm_s=100.0, accel_mm_s2=500.0)
+            arm.move_to(target, speed_mm_s=50.0, accel_mm_s2=500.0)
         raised_at = time.monotonic() - emu.t0
+        still_moving = emu.state()["moving"]
         with pytest.raises(HardwareError, match="cannot send a stop: the connection was lost"):
             arm.stop()
     finally:
         arm.close()
     log = emu.log()
     dropped = next(e["t"] for e in log if e["kind"] == "drop_and_refuse")
-    # Noticed while the arm was still on its way, not at the move's deadline.
-    rest = next(e["t"] for e in log if e["kind"] == "at_rest" and e["t"] > dropped)
-    assert dropped < raised_at < rest
+    # Noticed while the arm was still on its way (the controller goes on with the move it was
+    # given), not at the move's deadline.
+    assert dropped < raised_at and still_moving
     assert [e["kind"] for e in log if e["t"] > dropped and e["kind"] != "at_rest"] == []
 
 

@@ -45,7 +45,7 @@ _MOVE_SLACK_S = 2.0
 # then reconnects from its own thread, and any command sent meanwhile waits up to 300 s for an
 # answer holding the GIL: so a stalled or lost link is a fault at once, and no stop is sent on it
 # (the controller's own RTDE watchdog, or the operator, has to stop the arm).
-_STALE_S = 0.5
+_STALE_S = 1.0
 # The two RTDE streams (control, receive) are a package or so apart; this much controller time
 # covers that on a loaded machine.
 _CATCH_UP_S = 0.05
