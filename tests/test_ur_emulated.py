@@ -226,3 +226,15 @@ def test_analog_regulators_read_their_monitors_on_the_analog_inputs(emu: UrEmula
         # finger #1's monitor on input 1, finger #2's on input 0: (V - 1) / 4 of 0.5 MPa
         assert regs.read_pressure(1) == pytest.approx(0.15)
         assert regs.read_pressure(2) == pytest.approx(0.25)
+
+
+def test_a_second_controller_client_holding_the_registers_is_a_clear_connect_error(emu: UrEmulator) -> None:
+    import rtde_control
+
+    holder = rtde_control.RTDEControlInterface(emu.host)  # another program drives the robot
+    try:
+        with pytest.raises(HardwareError, match="RTDE control at .*: One of the RTDE input registers are already in use"):
+            UrArm(config(emu.host), SAFETY)
+    finally:
+        holder.disconnect()
+    assert "moveL" not in kinds(emu.log())
