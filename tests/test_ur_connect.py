@@ -106,3 +106,21 @@ def test_a_host_that_answers_the_handshake_then_stalls_is_refused_in_time() -> N
     # The timeout runs once ur_rtde is imported in the child: one child start, then 1 s.
     assert 1.0 <= t.elapsed_s and t.within(1.0, baselines=3), t
     assert _rehearsal_children() == []
+
+
+def test_a_silent_dashboard_server_is_a_clear_error_within_the_timeout() -> None:
+    from flexflip_cli.backends.ur import dashboard_query
+
+    with tcp_listener("silent", port=29999) as host:
+        with timed() as t, pytest.raises(HardwareError) as err:
+            dashboard_query(host, ["PolyscopeVersion"], 0.3)
+    assert str(err.value) == f"no answer from the dashboard server at {host}:29999 within 0.3 s"
+    assert t.within(0.3), t
+
+
+def test_no_dashboard_server_is_a_clear_error_at_once() -> None:
+    from flexflip_cli.backends.ur import dashboard_query
+
+    host = unused_loopback_host(29999)
+    with pytest.raises(HardwareError, match=f"nothing listening at the dashboard server at {host}:29999"):
+        dashboard_query(host, ["PolyscopeVersion"], 1.0)
