@@ -104,3 +104,18 @@ def test_real_io_against_a_silent_controller_times_out() -> None:
         with timed() as t, pytest.raises(HardwareError, match=f"no RTDE answer from {host}:30004 within 0.4 s"):
             UrAnalogRegulators(cfg, connect_timeout_s=0.4)
     assert 0.4 * 0.95 <= t.elapsed_s and t.within(0.4), t
+
+
+def test_an_interface_whose_link_broke_is_never_disconnected() -> None:
+    # ur_rtde's IO interface ends the process (std::terminate) when disconnected, or destroyed,
+    # on a dead socket: after a write failed on a lost link it is left alone.
+    ur = FakeUr()
+    regs = open_regs(ur, config())
+    ur.io_raises = True
+    with pytest.raises(HardwareError, match=r"setAnalogOutputVoltage\(0\) failed: write: Broken pipe"):
+        regs.set_pressure(1, 0.15)
+    regs.close()
+    assert "io.disconnect" not in [name for name, _ in ur.calls]
+    healthy = FakeUr()
+    open_regs(healthy, config()).close()
+    assert "io.disconnect" in [name for name, _ in healthy.calls]

@@ -180,3 +180,23 @@ def test_a_safety_stop_mid_sweep_is_a_fault_the_rig_is_made_safe_and_the_sweep_r
     assert resumed.returncode == 0, resumed.stderr
     assert [t[1] in ("success", "failure") for t in trials] == [True, True]
     assert trials[attempts[0][0]][2] == 2
+
+
+def test_a_connection_lost_mid_sweep_is_a_fault_exit_3_and_says_the_rig_may_not_be_safe(tmp_path: Path) -> None:
+    # The controller goes away mid-move: nothing can stop the arm or vent the regulators (they
+    # hang on its analog outputs), and the sweep says so and ends as a hardware error.
+    run = tmp_path / "run"
+    with UrEmulator(flange_pose=FLANGE) as emu:
+        emu.arm("drop_and_refuse", on_move=3, at_fraction=0.3)
+        proc = sweep(fast_profile(tmp_path, emu.host), run, "--x", "50:50:1", "--z", "125:125:1",
+                     "--theta", "0:6:6", "--repeats", "1")
+        out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 3, err  # not an abort inside ur_rtde
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("flexflip: error: UR arm: the connection was lost during the move to (650.")
+    assert "cannot send a stop: the connection was lost; stop the arm on the pendant" in last
+    assert last.endswith("the rig may not be safe")
+    assert "Traceback" not in err
+    with sqlite3.connect(run / "trials.sqlite") as db:
+        (outcome, reason), = db.execute("SELECT outcome, reason FROM attempts").fetchall()
+    assert outcome == "fault" and reason.startswith("UR arm: the connection was lost during the move")

@@ -336,6 +336,16 @@ def _real_io(host: str) -> Any:
     return rtde_io.RTDEIOInterface(host)
 
 
+def abandon(iface: Any) -> None:
+    """Never disconnect or destroy a ur_rtde interface whose link broke under it: with the
+    socket gone, its disconnect() and its destructor write to it, and the exception boost throws
+    there ends the process (std::terminate; seen with RTDEIOInterface, ur_rtde 1.6.5). One extra
+    reference it never loses keeps the destructor from running; the controller closes its side."""
+    import ctypes
+
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(iface))
+
+
 def disconnect_quietly(iface: Any) -> None:
     try:
         iface.disconnect()

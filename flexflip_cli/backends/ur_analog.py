@@ -25,6 +25,7 @@ from flexflip_cli.backends.ur import (
     RTDE_PORT,
     _real_io,
     _real_receive,
+    abandon,
     construct_with_watchdog,
     disconnect_quietly,
     probe_rtde,
@@ -82,6 +83,7 @@ class UrAnalogRegulators:
             rehearse_connect("receive", host, -1.0, connect_timeout_s)
         make_io = io_factory or _real_io
         self._receive: Any = None
+        self._io_broken = False  # a write failed on a lost link: the interface must not be closed
         self._io: Any = construct_with_watchdog(
             lambda: make_io(host), connect_timeout_s, f"RTDE io at {where}", disconnect_quietly)
         try:
@@ -104,6 +106,7 @@ class UrAnalogRegulators:
         try:
             accepted = getattr(io, setter)(output, ratio)
         except RuntimeError as e:
+            self._io_broken = True
             raise HardwareError(f"regulators: {setter}({output}) failed: {e}") from e
         if not accepted:
             raise HardwareError(f"regulators: {setter}({output}, {ratio:.4f}) was refused")
@@ -156,7 +159,10 @@ class UrAnalogRegulators:
         io, receive = self._io, self._receive
         self._io = self._receive = None
         if io is not None:
-            disconnect_quietly(io)
+            if self._io_broken:
+                abandon(io)
+            else:
+                disconnect_quietly(io)
         if receive is not None:
             disconnect_quietly(receive)
 

@@ -37,6 +37,7 @@ class FakeUr:
     protective_stop_on_move: bool = False  # the next moveL ends in a protective stop
     move_raises: bool = False  # the RTDE link drops during moveL
     io_returns: bool = True
+    io_raises: bool = False  # the IO interface's link is gone: its writes raise
     program_running: bool = True  # the control script runs (isProgramRunning)
     # An asynchronous moveL takes this long (s) on the wall clock; 0 arrives at once.
     move_time_s: float = 0.0
@@ -193,11 +194,15 @@ class FakeRtdeIO:
 
     def setAnalogOutputVoltage(self, arg0: int, arg1: float) -> bool:
         self._ur.calls.append(("setAnalogOutputVoltage", (arg0, arg1)))
+        if self._ur.io_raises:
+            raise RuntimeError("write: Broken pipe")
         self._ur.analog_out[arg0] = ("voltage", arg1)
         return self._ur.io_returns
 
     def setAnalogOutputCurrent(self, arg0: int, arg1: float) -> bool:
         self._ur.calls.append(("setAnalogOutputCurrent", (arg0, arg1)))
+        if self._ur.io_raises:
+            raise RuntimeError("write: Broken pipe")
         self._ur.analog_out[arg0] = ("current", arg1)
         return self._ur.io_returns
 
