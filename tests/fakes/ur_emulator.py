@@ -946,22 +946,13 @@ class Emulator:
                 if not chunk:
                     return
                 buf += chunk.decode("utf-8", "replace")
-                # A program is "def name():" ... a line "end" at column 0.
+                # A program is "def name():" ... a line "end" at column 0 (its body is indented).
                 while True:
-                    start = buf.find("def ")
-                    if start < 0:
+                    begin = buf.find("def ")
+                    finish = buf.find("\nend\n", begin) if begin >= 0 else -1
+                    if finish < 0:
                         break
-                    end = buf.find("\nend", start)
-                    if end < 0 or (len(buf) > end + 4 and buf[end + 4] not in "\r\n"):
-                        if end >= 0 and len(buf) > end + 4:
-                            # "end" followed by more text on the line is not the program's end
-                            nxt = buf.find("\nend\n", end + 1)
-                            if nxt < 0:
-                                break
-                            end = nxt
-                        else:
-                            break
-                    program, buf = buf[start:end + 4], buf[end + 4:]
+                    program, buf = buf[begin:finish + 5], buf[finish + 5:]
                     self.controller.run_program(program)
         except OSError:
             return
