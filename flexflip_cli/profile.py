@@ -160,6 +160,8 @@ _ARM = {
     "pre_approach_mm": Key("float", 30.0, non_negative),
     "lift_mm": Key("float", 5.0, positive),
     "rtde_frequency_hz": _arm_key("rtde_frequency_hz"),
+    "payload_kg": _arm_key("payload_kg"),
+    "payload_cog_m": Key("vec3", None),
 }
 
 _SAFETY = {

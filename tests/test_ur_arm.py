@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -45,6 +46,21 @@ def test_connect_sets_the_tcp_offset_and_default_frequency() -> None:
         ("RTDEControlInterface", ("192.168.1.10", -1.0)),
         ("setTcp", ([0.0, 0.0, 0.185, 0.0, 0.0, 0.0],)),
     ]
+
+
+def test_connect_sets_the_payload_after_the_tcp_when_the_profile_gives_one() -> None:
+    ur = FakeUr()
+    cfg = dataclasses.replace(CONFIG, payload_kg=1.2, payload_cog_m=(0.0, 0.0, 0.06))
+    UrArm(cfg, SAFETY, control_factory=ur.control, receive_factory=ur.receive)
+    assert ur.calls[2:4] == [("setTcp", ([0.0, 0.0, 0.185, 0.0, 0.0, 0.0],)),
+                             ("setPayload", (1.2, [0.0, 0.0, 0.06]))]
+    ur = FakeUr()
+    UrArm(dataclasses.replace(CONFIG, payload_kg=0.8), SAFETY, control_factory=ur.control,
+          receive_factory=ur.receive)
+    assert ("setPayload", (0.8, [])) in ur.calls  # the controller keeps its centre of gravity
+    ur = FakeUr()
+    connect(ur)
+    assert "setPayload" not in ur.names()
 
 
 def test_move_converts_to_metres_only_at_the_boundary() -> None:

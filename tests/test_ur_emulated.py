@@ -57,7 +57,7 @@ def kinds(entries: list[dict]) -> list[str]:
 
 def test_moves_arrive_in_metres_and_radians_after_the_tcp(emu: UrEmulator) -> None:
     targets = [Pose((600.0, 50.0, 250.0), tilted(10.0)), Pose((700.0, -80.0, 300.0), tilted(-6.5))]
-    with UrArm(config(emu.host), SAFETY) as arm:
+    with UrArm(config(emu.host, payload_kg=1.2, payload_cog_m=(0.0, 0.0, 0.06)), SAFETY) as arm:
         # the profile's TCP, 180 mm below the flange, is what the controller now reports
         assert Pose.from_ur(emu.state()["pose"]).distance_mm(Pose((660.0, 0.0, 350.0), DOWN)) < 1e-6
         for target in targets:
@@ -66,10 +66,11 @@ def test_moves_arrive_in_metres_and_radians_after_the_tcp(emu: UrEmulator) -> No
         final = emu.state()
     log = emu.log()
     done = kinds(log)
-    # The control script's TCP is the profile's before anything moves.
+    # The control script's TCP and payload are the profile's before anything moves.
     first_move = done.index("moveL")
-    assert "setTcp" in done[:first_move]
+    assert "setTcp" in done[:first_move] and "setPayload" in done[:first_move]
     assert [e["tcp"] for e in log if e["kind"] == "setTcp"][-1] == list(TCP)
+    assert [(e["mass"], e["cog"]) for e in log if e["kind"] == "setPayload"] == [(1.2, [0.0, 0.0, 0.06])]
     moves = [e for e in log if e["kind"] == "moveL"]
     checks = [e for e in log if e["kind"] == "isPoseWithinSafetyLimits"]
     assert len(moves) == len(checks) == 2

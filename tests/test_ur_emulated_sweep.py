@@ -37,6 +37,8 @@ def fast_profile(tmp_path: Path, host: str) -> Path:
     text = path.read_text()
     for key in ("localize_s", "fix_s", "flex_s", "judge_s", "reset_s", "move_overhead_s"):
         text = "\n".join(f"{key} = 0.01" if line.startswith(f"{key} =") else line for line in text.splitlines())
+    # the hand's payload (the paper gives none: an estimate)
+    text = text.replace("lift_mm = 5.0\n", "lift_mm = 5.0\npayload_kg = 0.9\npayload_cog_m = [0.0, 0.0, 0.07]\n")
     path.write_text(text + "\n")
     return path
 
@@ -68,8 +70,9 @@ def test_a_sweeps_moves_reach_the_controller_as_planned(tmp_path: Path) -> None:
     assert len(trials) == 4 and all(t[3] in ("success", "failure") for t in trials)
     names = [e["kind"] for e in log]
     moves = [e for e in log if e["kind"] == "moveL"]
-    # The profile's TCP before the first move; every command in metres and radians.
-    assert names.index("setTcp") < names.index("moveL")
+    # The profile's TCP and payload before the first move; every command in metres and radians.
+    assert names.index("setTcp") < names.index("moveL") and names.index("setPayload") < names.index("moveL")
+    assert [(e["mass"], e["cog"]) for e in log if e["kind"] == "setPayload"] == [(0.9, [0.0, 0.0, 0.07])]
     assert {tuple(e["tcp"]) for e in moves} == {(0.0, 0.0, 0.18, 0.0, 0.0, 0.0)}
     assert all(e["problems"] == [] for e in moves)
     # Nothing left the profile's workspace or came nearer the table than the minimum height,

@@ -179,6 +179,7 @@ ARM_DEFAULTS: dict[str, Any] = {
     "approach_speed_mm_s": 50.0,
     "tcp_offset": (0.0,) * 6,
     "rtde_frequency_hz": None,  # None: ur_rtde chooses (500 Hz on e-Series, 125 Hz on CB3)
+    "payload_kg": None,  # None: the controller keeps its installation's payload
 }
 SAFETY_DEFAULTS: dict[str, Any] = {"table_z_mm": 0.0}
 # Their bounds (exclusive lower, inclusive upper): UR's tool speed limit is 1 m/s (5 m/s²
@@ -189,6 +190,7 @@ ARM_BOUNDS: dict[str, tuple[float, float]] = {
     "accel_mm_s2": (0.0, 5000.0),
     "approach_speed_mm_s": (0.0, 1000.0),
     "rtde_frequency_hz": (0.0, 500.0),
+    "payload_kg": (0.0, 50.0),
 }
 
 
@@ -216,6 +218,9 @@ class ArmConfig:
     approach_speed_mm_s: float = ARM_DEFAULTS["approach_speed_mm_s"]
     tcp_offset: tuple[float, float, float, float, float, float] = ARM_DEFAULTS["tcp_offset"]
     rtde_frequency_hz: float | None = ARM_DEFAULTS["rtde_frequency_hz"]
+    # The hand's mass (kg) and centre of gravity from the flange (m); set before the first move.
+    payload_kg: float | None = ARM_DEFAULTS["payload_kg"]
+    payload_cog_m: tuple[float, float, float] | None = None
 
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any], where: str = "arm") -> ArmConfig:
@@ -233,6 +238,8 @@ class ArmConfig:
             approach_speed_mm_s=bounded("approach_speed_mm_s"),
             tcp_offset=t.nums("tcp_offset", 6, a["tcp_offset"]),
             rtde_frequency_hz=bounded("rtde_frequency_hz"),
+            payload_kg=bounded("payload_kg"),
+            payload_cog_m=t.nums("payload_cog_m", 3, None),
         )
         t.finish()
         return cfg

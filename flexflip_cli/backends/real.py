@@ -12,7 +12,8 @@ from flexflip_cli.errors import HardwareError, InputError
 if TYPE_CHECKING:  # the profile validates its device tables with these functions: no import back
     from flexflip_cli.profile import Profile
 
-_ARM_KEYS = ("host", "connect_timeout_s", "speed_mm_s", "accel_mm_s2", "approach_speed_mm_s", "tcp_offset", "rtde_frequency_hz")
+_ARM_KEYS = ("host", "connect_timeout_s", "speed_mm_s", "accel_mm_s2", "approach_speed_mm_s", "tcp_offset", "rtde_frequency_hz",
+             "payload_kg", "payload_cog_m")
 _SAFETY_KEYS = ("workspace_min_mm", "workspace_max_mm", "table_z_mm", "min_tcp_height_mm")
 
 

@@ -391,6 +391,8 @@ class UrArm:
                 lambda: make_control(host, frequency), timeout_s, f"RTDE control at {where}",
                 disconnect_quietly)
             self.set_tcp(config.tcp_offset)
+            if config.payload_kg is not None:
+                self.set_payload(config.payload_kg, config.payload_cog_m)
         except BaseException:
             self.close()
             raise
@@ -455,6 +457,13 @@ class UrArm:
             raise ValueError(f"a TCP offset is a UR pose of 6 numbers, got {len(values)}")
         if not self._call("setTcp", lambda: self._control_().setTcp(values)):
             raise HardwareError("UR arm: setTcp was refused")
+
+    def set_payload(self, mass_kg: float, cog_m: Sequence[float] | None = None) -> None:
+        """The payload's mass (kg) and centre of gravity from the flange (m); without a centre
+        of gravity the controller keeps the one it has (e-Series)."""
+        cog = [float(v) for v in cog_m] if cog_m is not None else []
+        if not self._call("setPayload", lambda: self._control_().setPayload(float(mass_kg), cog)):
+            raise HardwareError("UR arm: setPayload was refused")
 
     def move_to(self, pose: Pose, *, speed_mm_s: float, accel_mm_s2: float) -> None:
         """Linear move to `pose` (base frame, mm); refuses (SafetyStop) before sending if unsafe."""

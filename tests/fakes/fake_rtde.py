@@ -117,6 +117,10 @@ class FakeRtdeControl:
         self._ur.tcp_offset = list(arg0)
         return True
 
+    def setPayload(self, arg0: float, arg1: list[float]) -> bool:
+        self._log("setPayload", float(arg0), list(arg1))
+        return True
+
     def isPoseWithinSafetyLimits(self, arg0: list[float]) -> bool:
         self._log("isPoseWithinSafetyLimits", list(arg0))
         return not self._ur.unsafe_poses
