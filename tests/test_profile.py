@@ -103,7 +103,8 @@ def _refusal(build) -> str | None:
     return None
 
 
-@given(st.sampled_from(["connect_timeout_s", "speed_mm_s", "accel_mm_s2", "approach_speed_mm_s", "rtde_frequency_hz"]),
+@given(st.sampled_from(["connect_timeout_s", "speed_mm_s", "accel_mm_s2", "approach_speed_mm_s", "rtde_frequency_hz",
+                        "payload_kg"]),
        st.floats(-10.0, 6000.0))
 def test_the_profile_and_the_real_arm_refuse_the_same_arm_values_in_the_same_words(key, value):
     """One schema for [arm]: what the real arm's settings refuse, every profile refuses (mock
