@@ -13,6 +13,7 @@ a signal or a safety stop halts the arm mid-move.
 from __future__ import annotations
 
 import math
+import re
 import socket
 import struct
 import time
@@ -39,6 +40,15 @@ _STOP_DECEL_M_S2 = 10.0
 _POLL_S = 0.01
 _ARRIVE_MM, _ARRIVE_DEG = 1.0, 0.5
 _MOVE_SLACK_S = 2.0
+# The controller stamps every RTDE data package (125 Hz on CB3, 500 Hz on e-Series); a stream
+# whose stamp has not moved for this long has stalled. ur_rtde itself only notices after 2.5 s and
+# then reconnects from its own thread, and any command sent meanwhile waits up to 300 s for an
+# answer holding the GIL: so a stalled or lost link is a fault at once, and no stop is sent on it
+# (the controller's own RTDE watchdog, or the operator, has to stop the arm).
+_STALE_S = 1.0
+# The two RTDE streams (control, receive) are a package or so apart; this much controller time
+# covers that on a loaded machine.
+_CATCH_UP_S = 0.05
 
 SAFETY_MODES = {
     1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
@@ -100,6 +110,67 @@ def probe_rtde(host: str, timeout_s: float, port: int = RTDE_PORT) -> None:
         raise HardwareError(f"{where} does not speak RTDE (reply type {kind})")
     if not accepted:
         raise HardwareError(f"{where} refused RTDE protocol version {_RTDE_PROTOCOL_VERSION}")
+
+
+DASHBOARD_PORT = 29999
+
+
+def dashboard_query(host: str, commands: Sequence[str], timeout_s: float,
+                    port: int = DASHBOARD_PORT) -> list[str]:
+    """Send each line to the UR dashboard server and return its one-line answers, within
+    `timeout_s` in all (UR's dashboard protocol: a welcome line, then one answer a command)."""
+    where = f"dashboard server at {host}:{port}"
+    deadline = time.monotonic() + timeout_s
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout_s)
+    except ConnectionRefusedError:
+        raise HardwareError(f"nothing listening at the {where} (connection refused)") from None
+    except OSError as e:
+        raise HardwareError(f"cannot reach the {where}: {e.strerror or e}") from None
+    buffer = b""
+
+    def line() -> str:
+        nonlocal buffer
+        while b"\n" not in buffer:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError
+            sock.settimeout(remaining)
+            chunk = sock.recv(4096)
+            if not chunk:
+                raise HardwareError(f"the {where} closed the connection")
+            buffer += chunk
+        text, buffer = buffer.split(b"\n", 1)
+        return text.decode("utf-8", "replace").strip()
+
+    with sock:
+        try:
+            line()  # "Connected: Universal Robots Dashboard Server"
+            answers = []
+            for command in commands:
+                sock.sendall(command.encode() + b"\n")
+                answers.append(line())
+        except TimeoutError:
+            raise HardwareError(f"no answer from the {where} within {timeout_s:g} s") from None
+        except OSError as e:
+            raise HardwareError(f"the {where} failed: {e}") from None
+    return answers
+
+
+def remote_control_problem(host: str, timeout_s: float) -> str | None:
+    """Why ur_rtde could not take the arm over from its dashboard's answers, or None.
+
+    PolyScope 5.6 and later run a program sent over the network only in Remote Control; earlier
+    versions have no such mode (and no query for it).
+    """
+    version_text, = dashboard_query(host, ["PolyscopeVersion"], timeout_s)
+    match = re.search(r"(\d+)\.(\d+)\.\d+", version_text)
+    if match is None or (int(match[1]), int(match[2])) < (5, 6):
+        return None
+    answer, = dashboard_query(host, ["is in remote control"], timeout_s)
+    if answer.strip().lower() != "true":
+        return "not in remote control: switch the pendant to Remote Control, or no program can be sent"
+    return None
 
 
 def construct_with_watchdog(build: Callable[[], Any], timeout_s: float, what: str,
@@ -171,8 +242,10 @@ def rehearse_connect(kind: str, host: str, frequency: float, timeout_s: float) -
         if message == "ready":
             message = lines.next(timeout_s)
         if message is None:
+            hint = ("; ur_rtde waits up to 5 s for its control script to start: can the controller "
+                    "run a program (powered on, brakes released, Remote Control)?") if kind == "control" else ""
             raise HardwareError(f"{where}: the controller answers RTDE but the connection did not "
-                                f"complete within {timeout_s:g} s")
+                                f"complete within {timeout_s:g} s{hint}")
         if message != "ok":
             raise HardwareError(f"{where}: {message.removeprefix('error ')}")
     finally:
@@ -263,6 +336,16 @@ def _real_io(host: str) -> Any:
     return rtde_io.RTDEIOInterface(host)
 
 
+def abandon(iface: Any) -> None:
+    """Never disconnect or destroy a ur_rtde interface whose link broke under it: with the
+    socket gone, its disconnect() and its destructor write to it, and the exception boost throws
+    there ends the process (std::terminate; seen with RTDEIOInterface, ur_rtde 1.6.5). One extra
+    reference it never loses keeps the destructor from running; the controller closes its side."""
+    import ctypes
+
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(iface))
+
+
 def disconnect_quietly(iface: Any) -> None:
     try:
         iface.disconnect()
@@ -284,6 +367,7 @@ class UrArm:
     ) -> None:
         self.config = config
         self.safety = safety
+        self._link_lost: str | None = None  # why commands can no longer be sent, once they cannot
         real = control_factory is None and receive_factory is None
         if probe is None and real:
             probe = probe_rtde
@@ -307,6 +391,8 @@ class UrArm:
                 lambda: make_control(host, frequency), timeout_s, f"RTDE control at {where}",
                 disconnect_quietly)
             self.set_tcp(config.tcp_offset)
+            if config.payload_kg is not None:
+                self.set_payload(config.payload_kg, config.payload_cog_m)
         except BaseException:
             self.close()
             raise
@@ -372,6 +458,13 @@ class UrArm:
         if not self._call("setTcp", lambda: self._control_().setTcp(values)):
             raise HardwareError("UR arm: setTcp was refused")
 
+    def set_payload(self, mass_kg: float, cog_m: Sequence[float] | None = None) -> None:
+        """The payload's mass (kg) and centre of gravity from the flange (m); without a centre
+        of gravity the controller keeps the one it has (e-Series)."""
+        cog = [float(v) for v in cog_m] if cog_m is not None else []
+        if not self._call("setPayload", lambda: self._control_().setPayload(float(mass_kg), cog)):
+            raise HardwareError("UR arm: setPayload was refused")
+
     def move_to(self, pose: Pose, *, speed_mm_s: float, accel_mm_s2: float) -> None:
         """Linear move to `pose` (base frame, mm); refuses (SafetyStop) before sending if unsafe."""
         problems = check_pose_limits(pose, self.safety)
@@ -416,15 +509,39 @@ class UrArm:
     def _watch_move(self, pose: Pose, deadline: float) -> None:
         """Poll an asynchronous move until it arrives; raise on a stop, a lost link or a timeout."""
         control, receive = self._control_(), self._receive_()
+        stamp, stamp_seen = None, time.monotonic()
         while True:
             try:
                 reason = self._stop_reason()
                 running = bool(control.getAsyncOperationProgressEx().isAsyncOperationRunning())
                 here = Pose.from_ur(receive.getActualTCPPose())
+                linked = bool(receive.isConnected() and control.isConnected())
+                playing = bool(control.isProgramRunning())
+                now_stamp = float(receive.getTimestamp())
             except RuntimeError as e:
+                self._link_lost = str(e)
                 raise HardwareError(f"UR arm: lost during the move to {_fmt(pose)}: {e}") from e
             if reason is not None:
                 raise SafetyStop(f"UR arm: {reason} during move to {_fmt(pose)}")
+            now = time.monotonic()
+            if now_stamp != stamp:
+                stamp, stamp_seen = now_stamp, now
+            elif now - stamp_seen > _STALE_S:
+                self._link_lost = "the RTDE stream stalled"
+                raise HardwareError(f"UR arm: the RTDE stream stalled during the move to {_fmt(pose)} "
+                                    f"(no data for {now - stamp_seen:.1f} s)")
+            if not linked:
+                self._link_lost = "the connection was lost"
+                raise HardwareError(f"UR arm: the connection was lost during the move to {_fmt(pose)}")
+            if not playing:
+                # A safety stop pauses the program, and the control interface's stream may show
+                # that before the receive stream shows the stop: give the receive stream time
+                # (the controller's clock) to catch up before calling it a stopped program.
+                reason = self._stop_reason_after(receive, now_stamp + _CATCH_UP_S)
+                if reason is not None:
+                    raise SafetyStop(f"UR arm: {reason} during move to {_fmt(pose)}")
+                raise HardwareError(f"UR arm: the control script stopped during the move to {_fmt(pose)} "
+                                    "(program not running: stopped on the pendant or by the controller)")
             if here.distance_mm(pose) <= _ARRIVE_MM and here.angle_to_deg(pose) <= _ARRIVE_DEG:
                 # Not every controller reports moveL as an async operation; at rest is as good.
                 try:
@@ -438,6 +555,17 @@ class UrArm:
                                     f"{here.angle_to_deg(pose):.1f}° short)")
             time.sleep(_POLL_S)
 
+    def _stop_reason_after(self, receive: Any, stamp: float) -> str | None:
+        """The stop reason once the receive stream has reached controller time `stamp` (or has
+        not within _STALE_S: then what it says now)."""
+        give_up = time.monotonic() + _STALE_S
+        try:
+            while float(receive.getTimestamp()) < stamp and time.monotonic() < give_up:
+                time.sleep(_POLL_S / 5)
+            return self._stop_reason()
+        except RuntimeError:
+            return None
+
     def _stop_reason_quietly(self) -> str | None:
         try:
             return self._stop_reason()
@@ -446,11 +574,13 @@ class UrArm:
 
     def stop(self) -> None:
         """Decelerate the TCP to rest now."""
+        if self._link_lost is not None:
+            raise HardwareError(f"UR arm: cannot send a stop: {self._link_lost}; stop the arm on the pendant")
         self._call("stopL", lambda: self._control_().stopL(_STOP_DECEL_M_S2))
 
     def _stop_quietly(self) -> None:
         try:
-            if self._control is not None:
+            if self._control is not None and self._link_lost is None:
                 self._control.stopL(_STOP_DECEL_M_S2)
         except Exception:  # noqa: BLE001 - already on an error path; the first error wins
             pass

@@ -37,6 +37,8 @@ class FakeUr:
     protective_stop_on_move: bool = False  # the next moveL ends in a protective stop
     move_raises: bool = False  # the RTDE link drops during moveL
     io_returns: bool = True
+    io_raises: bool = False  # the IO interface's link is gone: its writes raise
+    program_running: bool = True  # the control script runs (isProgramRunning)
     # An asynchronous moveL takes this long (s) on the wall clock; 0 arrives at once.
     move_time_s: float = 0.0
     stall_moves: bool = False  # an asynchronous move starts, then never progresses
@@ -115,9 +117,16 @@ class FakeRtdeControl:
         self._ur.tcp_offset = list(arg0)
         return True
 
+    def setPayload(self, arg0: float, arg1: list[float]) -> bool:
+        self._log("setPayload", float(arg0), list(arg1))
+        return True
+
     def isPoseWithinSafetyLimits(self, arg0: list[float]) -> bool:
         self._log("isPoseWithinSafetyLimits", list(arg0))
         return not self._ur.unsafe_poses
+
+    def isProgramRunning(self) -> bool:
+        return self._connected and self._ur.program_running
 
     def isConnected(self) -> bool:
         return self._connected
@@ -144,6 +153,11 @@ class FakeRtdeReceive:
 
     def getActualTCPPose(self) -> list[float]:
         return self._ur.pose_now()
+
+    def getTimestamp(self) -> float:
+        # the controller's clock: each read a new data package
+        self._stamps = getattr(self, "_stamps", 0) + 1
+        return self._stamps * 0.002
 
     def isProtectiveStopped(self) -> bool:
         return self._ur.protective_stopped
@@ -184,11 +198,15 @@ class FakeRtdeIO:
 
     def setAnalogOutputVoltage(self, arg0: int, arg1: float) -> bool:
         self._ur.calls.append(("setAnalogOutputVoltage", (arg0, arg1)))
+        if self._ur.io_raises:
+            raise RuntimeError("write: Broken pipe")
         self._ur.analog_out[arg0] = ("voltage", arg1)
         return self._ur.io_returns
 
     def setAnalogOutputCurrent(self, arg0: int, arg1: float) -> bool:
         self._ur.calls.append(("setAnalogOutputCurrent", (arg0, arg1)))
+        if self._ur.io_raises:
+            raise RuntimeError("write: Broken pipe")
         self._ur.analog_out[arg0] = ("current", arg1)
         return self._ur.io_returns
 
