@@ -138,11 +138,20 @@ def utc_now() -> str:
     return f"{_utc_second(second)}.{ns // 1_000_000:03d}+00:00"
 
 
+# Keys added to the profile after rigs had runs: left unset they leave the rig's hash as it was,
+# so a rig's trials before and after the key existed read as one rig.
+_HASHED_ONLY_WHEN_SET = (("arm", "payload_kg"), ("arm", "payload_cog_m"))
+
+
 def profile_hash(profile_data: dict[str, Any]) -> str:
     """A short digest of a profile as loaded (defaults filled in): equal profiles, equal hash."""
     import hashlib
 
-    text = json.dumps(profile_data, sort_keys=True, separators=(",", ":"), default=str)
+    data = profile_data
+    for section, key in _HASHED_ONLY_WHEN_SET:
+        if isinstance(data.get(section), dict) and data[section].get(key, 0) is None:
+            data = {**data, section: {k: v for k, v in data[section].items() if k != key}}
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

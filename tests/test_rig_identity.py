@@ -137,3 +137,15 @@ def test_fit_by_rig_on_a_csv_prints_json_and_warns(tmp_path):
     assert out["pairs"][0]["differ"] is True and out["test"].startswith("Cochran-Mantel-Haenszel")
     bad = invoke("fit", str(path), "--by", "worker")
     assert bad.exit_code == 2
+
+
+def test_an_unset_payload_leaves_a_rigs_profile_hash_as_it_was_before_the_keys_existed():
+    from flexflip_cli.store import profile_hash
+    from flexflip_cli.sweeps import prepare_profile
+
+    data = prepare_profile(None, False).data
+    assert data["arm"]["payload_kg"] is None
+    before = {**data, "arm": {k: v for k, v in data["arm"].items() if k not in ("payload_kg", "payload_cog_m")}}
+    assert profile_hash(data) == profile_hash(before)
+    loaded = {**data, "arm": {**data["arm"], "payload_kg": 0.8}}
+    assert profile_hash(loaded) != profile_hash(data)
