@@ -123,7 +123,7 @@ def test_runs_made_before_verdicts_resume_with_their_own_rules():
     old = AdaptiveSettings.from_mapping({"target_slope": 0.05, "x_rule": "grid"})
     assert old.x_tolerance is None and old.x_shape == "smooth"
     new = AdaptiveSettings.from_mapping(AdaptiveSettings().to_mapping())
-    assert new.x_tolerance == 0.05 and new.x_shape == "smooth"
+    assert new.x_tolerance == 0.05 and new.x_shape == "pooled"
 
 
 @pytest.mark.parametrize("args", [

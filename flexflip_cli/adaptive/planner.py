@@ -53,10 +53,12 @@ class AdaptiveSettings:
     # count/best lies within it with P ≥ target_p_interval is `at the cut`, decided. None: the
     # rule of runs made before verdicts (the x interval settled with P ≥ target_p_interval).
     x_tolerance: float | None = 0.05
-    # The band model's x-shape (model/band.py). `smooth`: the design's trials are sparse by
-    # intent, and a free shape's per-x counts, each from a few dozen trials, scatter the x interval
-    # (the best x's count is then the largest of noisy ones). `fit` of the run uses it too.
-    x_shape: str = "smooth"
+    # The band model's x-shape (model/band.py). `pooled`: the quadratic of `smooth` plus each x's
+    # own departure from it, pooled toward it. The design's trials are sparse by intent: a free
+    # shape's per-x counts, each from a few dozen trials, scatter the x interval, and a quadratic
+    # alone reads a plateau or a cliff in x with false confidence, so that x verdicts came out
+    # wrong in a fifth of benchmark runs (bench_verdicts.py). `fit` of the run uses it too.
+    x_shape: str = "pooled"
 
     @property
     def first_batch(self) -> int:

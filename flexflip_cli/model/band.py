@@ -41,7 +41,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import optimize, special, stats
 
-X_SHAPES = ("auto", "smooth", "free")
+X_SHAPES = ("auto", "smooth", "free", "pooled")
+# `pooled`: the quadratic plus each x's own departure from it, N(0, sd) in logit(peak) and log w:
+# a peak or width that no quadratic follows (a plateau, a cliff) is followed where its trials say
+# so, while an x with few trials stays near the quadratic of its neighbours.
+POOLED_SD = (0.8, 0.3)
 VARIANTS = ("auto", "plain", "asymmetric", "curved")
 # `auto` takes the asymmetric or the curved band only where the trials reject the plain one
 # (a likelihood-ratio test, 1 df) at this level.
@@ -99,7 +103,11 @@ class Frame:
     @property
     def d(self) -> int:
         """Coefficients of logit(peak) and of log w each."""
-        return len(self.grid_x_mm) if self.x_shape == "free" else self.degree + 1  # auto: as smooth until chosen
+        if self.x_shape == "free":
+            return len(self.grid_x_mm)
+        if self.x_shape == "pooled":
+            return self.degree + 1 + len(self.grid_x_mm)
+        return self.degree + 1  # smooth, and auto until chosen
 
     @property
     def n_extra(self) -> int:
@@ -118,13 +126,14 @@ class Frame:
         """(n, d) basis rows at x: powers of u = (x − x_mid)/x_half (`smooth`), or the indicator
         of the nearest grid x (`free`)."""
         x = np.atleast_1d(np.asarray(x_mm, float))
+        grid = np.asarray(self.grid_x_mm)
+        onehot = np.zeros((x.size, grid.size))
+        onehot[np.arange(x.size), np.abs(x[:, None] - grid[None, :]).argmin(axis=1)] = 1.0
         if self.x_shape == "free":
-            grid = np.asarray(self.grid_x_mm)
-            out = np.zeros((x.size, grid.size))
-            out[np.arange(x.size), np.abs(x[:, None] - grid[None, :]).argmin(axis=1)] = 1.0
-            return out
+            return onehot
         u = (x - self.x_mid_mm) / self.x_half_mm
-        return u[:, None] ** np.arange(self.degree + 1)[None, :]
+        powers = u[:, None] ** np.arange(self.degree + 1)[None, :]
+        return np.hstack([powers, onehot]) if self.x_shape == "pooled" else powers
 
     def constant(self, value: float) -> np.ndarray:
         """Basis coefficients that give `value` at every x."""
@@ -147,6 +156,9 @@ class Frame:
         # peak ≈ 0.8, anywhere in (0.05, 0.99); width about a sixth of the θ span (0.45–5×)
         mean[3:3 + d], sd[3:3 + d] = self.constant(1.5), 1.5
         mean[3 + d:3 + 2 * d], sd[3 + d:3 + 2 * d] = self.constant(math.log(max(span / 6.0, 0.25))), 0.8
+        if self.x_shape == "pooled":  # each x's own departure from the quadratic, pooled toward it
+            q = self.degree + 1
+            sd[3 + q:3 + d], sd[3 + d + q:3 + 2 * d] = POOLED_SD
         mean[-1], sd[-1] = 0.0, 0.35                       # shape κ = 2 e^η: Gaussian (2) a priori, ~1–4
         if self.variant == "asymmetric":
             sd[self.extra_index] = 0.7                     # one side up to ~4× the other's width
