@@ -12,9 +12,12 @@ import json
 import os
 import subprocess
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
+
+from flexflip_cli.errors import Interrupted
 
 EVENTS_FILE = "events.jsonl"
 KINDS = ("start", "resume", "fault", "retry", "pause", "continue", "alarm", "stop", "abort", "finish", "notify_failed")
@@ -71,7 +74,10 @@ def read_events(run_dir: Path) -> list[dict[str, Any]]:
 class Notifier:
     """Runs a shell command for the events in NOTIFY_KINDS with the event as JSON on stdin.
 
-    It runs under a timeout (its whole process group is killed then); a failure goes to
+    The command runs in a process group of its own, under a timeout (the whole group is killed
+    then); only the last NOTIFY_OUTPUT_LIMIT bytes of its stderr are kept, and once the shell has
+    exited the sweep does not wait for whatever it left holding its output. A stop signal
+    (SIGTERM, a second Ctrl-C) during a notification kills the group at once. A failure goes to
     `on_failure` (the event log) and one stderr line, and never reaches the sweep.
     """
 
@@ -94,37 +100,111 @@ class Notifier:
         if event.kind not in self.kinds:
             return
         body = {**event.to_json(), "run": str(self.run_dir) if self.run_dir else None}
-        problem = self._run(json.dumps(body, default=str, ensure_ascii=False) + "\n")
+        try:
+            problem = self._run(json.dumps(body, default=str, ensure_ascii=False) + "\n")
+        except (KeyboardInterrupt, Interrupted):
+            self._failed(event, f"{self.command!r} killed, with its process group, by the stop signal")
+            raise
         if problem:
-            from flexflip_cli.store import utc_now
+            self._failed(event, problem)
 
-            print(f"flexflip: warning: notify command failed for the {event.kind} event: {problem}", file=sys.stderr)
-            self.on_failure(Event("notify_failed", utc_now(), problem, {"for_event": event.kind, "command": self.command}))
+    def _failed(self, event: Event, problem: str) -> None:
+        from flexflip_cli.store import utc_now
+
+        print(f"flexflip: warning: notify command failed for the {event.kind} event: {problem}", file=sys.stderr)
+        self.on_failure(Event("notify_failed", utc_now(), problem, {"for_event": event.kind, "command": self.command}))
 
     def _run(self, payload: str) -> str:
         """Run the command once; '' if it succeeded, else what went wrong."""
-        import signal
-
         try:
             proc = subprocess.Popen(
                 self.command, shell=True, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE, start_new_session=True, text=True,
+                stderr=subprocess.PIPE, start_new_session=True,
             )  # fmt: skip
         except OSError as exc:
             return f"cannot start {self.command!r}: {exc.strerror}"
+        assert proc.stdin is not None and proc.stderr is not None
         try:
-            _, err = proc.communicate(payload, timeout=self.timeout_s)
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            proc.communicate()
-            return f"{self.command!r} did not finish within {self.timeout_s:g} s (killed)"
-        if proc.returncode != 0:
-            last = (err or "").strip().splitlines()[-1:] or [""]
-            return f"{self.command!r} exited with {proc.returncode}" + (f": {last[0][:200]}" if last[0] else "")
+            returncode, tail = _watch(proc, payload.encode(), time.monotonic() + self.timeout_s)
+        except BaseException:
+            _kill_group(proc)
+            raise
+        finally:
+            proc.stdin.close()
+            proc.stderr.close()
+        last = tail.decode("utf-8", errors="replace").strip().splitlines()[-1:] or [""]
+        said = f": {last[0][:200]}" if last[0] else ""
+        if returncode is None:
+            return f"{self.command!r} did not finish within {self.timeout_s:g} s (killed, with its process group){said}"
+        if returncode != 0:
+            return f"{self.command!r} exited with {returncode}{said}"
         return ""
+
+
+# What a notify command's stderr may hold in memory: the reason quotes its last line.
+NOTIFY_OUTPUT_LIMIT = 64 * 1024
+# How long output is still read after the shell exited (from what it left running in the background).
+_AFTER_EXIT_S = 0.2
+_POLL_S = 0.05
+
+
+def _watch(proc: subprocess.Popen, payload: bytes, deadline: float) -> tuple[int | None, bytes]:
+    """Feed `payload` to the command and keep the tail of its stderr until it exits (its exit
+    status) or the deadline passes (None: its process group is killed)."""
+    import selectors
+
+    stdin, stderr = proc.stdin, proc.stderr
+    assert stdin is not None and stderr is not None
+    os.set_blocking(stdin.fileno(), False)
+    os.set_blocking(stderr.fileno(), False)
+    tail = bytearray()
+    with selectors.DefaultSelector() as sel:
+        sel.register(stderr, selectors.EVENT_READ)
+        if payload:
+            sel.register(stdin, selectors.EVENT_WRITE)
+        else:
+            stdin.close()
+        exited_at: float | None = None
+        while True:
+            now = time.monotonic()
+            if proc.poll() is not None:
+                exited_at = exited_at or now
+                if not sel.get_map() or now - exited_at >= _AFTER_EXIT_S:
+                    return proc.returncode, bytes(tail)
+            elif now >= deadline:
+                _kill_group(proc)
+                return None, bytes(tail)
+            for key, _ in sel.select(min(_POLL_S, max(0.0, deadline - now))):
+                if key.fileobj is stdin:
+                    try:
+                        payload = payload[os.write(stdin.fileno(), payload):]
+                    except BrokenPipeError:
+                        payload = b""  # it does not read its stdin: its own business
+                    if not payload:
+                        sel.unregister(stdin)
+                        stdin.close()
+                    continue
+                chunk = os.read(stderr.fileno(), NOTIFY_OUTPUT_LIMIT)
+                if not chunk:
+                    sel.unregister(stderr)
+                    continue
+                tail += chunk
+                if len(tail) > NOTIFY_OUTPUT_LIMIT:
+                    del tail[:-NOTIFY_OUTPUT_LIMIT]
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL the command's process group (it leads it) and reap the shell."""
+    import signal
+
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    try:
+        proc.wait(timeout=1.0)
+    except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL is not ignored
+        pass
 
 
 def fan_out(*sinks: Callable[[Event], None] | None) -> Callable[[Event], None]:

@@ -179,6 +179,7 @@ class Sweep:
         # The sentinel's monitor (sentinel.py): told each judged sentinel trial, it may alarm.
         self.monitor = monitor
         self._progress: tuple[int, int] = (0, 0)
+        self._ended = ""  # the final status once recorded: no `abort` may follow its event
         self.arm_cfg = profile.section("arm")
         self.timing = profile.section("timing")
         self.runner_cfg = profile.section("runner")
@@ -312,6 +313,11 @@ class Sweep:
         try:
             return self._run()
         except BaseException as exc:
+            if self._ended:
+                # The run ended and says so; a stop signal during its notification stops only that.
+                if isinstance(exc, (Interrupted, KeyboardInterrupt)):
+                    raise Interrupted(f"interrupted after the run was recorded as {self._ended}") from exc
+                raise
             self._record_end(exc)
             raise
 
@@ -476,6 +482,7 @@ class Sweep:
             finished = n_done == len(plan) and planned_out[0]
             final = "finished" if finished else {"alarm": "stopped"}.get(status, status)
             store.set_status(final, current_trial="", rig_time_s=f"{rig_now():.3f}", reason=message)
+            self._ended = final
         if not finished and status == "finished":
             status, message = "stopped", "stopped before the design was done; resume with --resume"
         self._emit("finish" if final == "finished" else "stop", message, counts=counts, rig_time_s=round(rig_now(), 3))

@@ -2,12 +2,15 @@
 
 import json
 import os
+import signal
+import subprocess
 import sys
 import textwrap
+import time
 
 import psutil
 import pytest
-from helpers import MOCK_PROFILE, flexflip
+from helpers import MOCK_PROFILE, ROOT, flexflip, interpreter_start, timed
 
 from flexflip_cli import sweeps
 from flexflip_cli.events import read_events
@@ -117,7 +120,7 @@ def test_a_hanging_command_is_killed_at_its_timeout(tmp_path):
     run = tmp_path / "run"
     r = flexflip("sweep", "--profile", profile, "--out", run, "--no-progress", *GRID)
     assert r.returncode == 0, r.stderr
-    assert "did not finish within 1 s (killed)" in r.stderr
+    assert "did not finish within 1 s (killed, with its process group)" in r.stderr
     (failed,) = [e for e in read_events(run) if e["event"] == "notify_failed"]
     assert failed["for_event"] == "finish"
     pid = int(pid_file.read_text())
@@ -146,3 +149,89 @@ def test_notify_on_resume(tmp_path, recorder):
     assert r.returncode == 0, r.stderr
     assert [e["event"] for e in received()] == ["finish"]
     assert os.path.exists(run / "events.jsonl")
+
+
+def notifier_in_a_child(command: str, timeout_s: float) -> dict:
+    """Run one notification in a fresh interpreter: what it reported and the child's peak memory."""
+    code = textwrap.dedent(f"""
+        import json, resource, sys
+        from flexflip_cli.events import Event, Notifier
+        failed = []
+        Notifier({command!r}, timeout_s={timeout_s}, on_failure=failed.append)(Event("finish", "now"))
+        print(json.dumps({{"failed": [e.to_json() for e in failed],
+                          "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, r.stderr
+    return {**json.loads(r.stdout), "stderr": r.stderr}
+
+
+@pytest.mark.parametrize("then, reason", [
+    ("exit 1", "exited with 1: smtp: refused"),
+    ("sleep 60", "did not finish within 3 s (killed, with its process group): smtp: refused"),
+])  # fmt: skip
+def test_a_flood_on_stderr_is_kept_bounded_and_still_reported(then, reason):
+    quiet = notifier_in_a_child("exit 0", 3.0)
+    # 200 MB on stderr, then a last line: only the tail is kept, and the reason quotes it.
+    flood = notifier_in_a_child(f"{{ head -c 200000000 /dev/zero | tr '\\0' x; echo; echo 'smtp: refused'; }} >&2; {then}", 3.0)
+    assert flood["peak_kib"] - quiet["peak_kib"] < 32 * 1024, (flood["peak_kib"], quiet["peak_kib"])
+    (failed,) = flood["failed"]
+    assert failed["event"] == "notify_failed" and failed["for_event"] == "finish"
+    assert failed["reason"].endswith(reason) and failed["reason"] in flood["stderr"], failed
+
+
+def test_a_child_that_leaves_the_group_holding_stderr_does_not_hold_the_sweep(tmp_path):
+    pid_file = tmp_path / "pid"
+    # The shell succeeds at once; what it detached (a new session) keeps stderr open for a minute.
+    command = f"setsid sh -c 'echo $$ > {pid_file}; exec sleep 60' & exit 0"
+    profile = profile_with(tmp_path, f"on_event = {json.dumps(command)}\non_event_timeout_s = 30.0\n")
+    run = tmp_path / "run"
+    try:
+        with timed(interpreter_start("flexflip_cli.cli")) as t:
+            r = flexflip("sweep", "--profile", profile, "--out", run, "--no-progress", *GRID)
+        assert r.returncode == 0, r.stderr
+        assert "notify" not in r.stderr and "notify_failed" not in [e["event"] for e in read_events(run)]
+        assert t.within(0.0), t  # neither the 30 s timeout nor the detached child's minute
+    finally:
+        if pid_file.exists():
+            os.kill(int(pid_file.read_text()), signal.SIGKILL)
+
+
+@pytest.mark.parametrize("stop", ["sigterm", "second_ctrl_c"])
+def test_a_stop_signal_during_a_hanging_notification_kills_it_at_once(tmp_path, stop):
+    pid_file = tmp_path / "pid"
+    hang = tmp_path / "hang.py"
+    hang.write_text(f"import os, sys, time\nsys.stdin.read()\nopen({str(pid_file)!r}, 'w').write(str(os.getpid()))\n"
+                    "time.sleep(3600)\n")
+    profile = profile_with(tmp_path, f"on_event = {json.dumps(f'{sys.executable} {hang}')}\non_event_timeout_s = 60.0\n")
+    run = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "flexflip_cli", "sweep", "--profile", str(profile), "--out", str(run),
+                             "--no-progress", *GRID], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not pid_file.exists() or not pid_file.read_text():
+            assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read() if proc.poll() else "timed out"
+            time.sleep(0.01)
+        hung = psutil.Process(int(pid_file.read_text()))
+        with timed() as t:
+            if stop == "second_ctrl_c":
+                proc.send_signal(signal.SIGINT)
+                time.sleep(0.2)
+            proc.send_signal(signal.SIGTERM if stop == "sigterm" else signal.SIGINT)
+            _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 130, err
+        assert "Traceback" not in err and "interrupted after the run was recorded as finished" in err
+        assert t.within(0.2 if stop == "second_ctrl_c" else 0.0), t  # not another 60 s timeout
+        assert not hung.is_running() or hung.status() == psutil.STATUS_ZOMBIE
+        kinds = [e["event"] for e in read_events(run)]
+        assert kinds[-2:] == ["finish", "notify_failed"] and "abort" not in kinds, kinds
+        assert "stop signal" in read_events(run)[-1]["reason"]
+        r = flexflip("status", run, "--json")
+        assert json.loads(r.stdout)["state"] == "finished", r.stdout
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if pid_file.exists() and pid_file.read_text() and psutil.pid_exists(int(pid_file.read_text())):
+            os.kill(int(pid_file.read_text()), signal.SIGKILL)
