@@ -46,28 +46,49 @@ class EventLog:
         self.path = Path(run_dir) / EVENTS_FILE
 
     def __call__(self, event: Event) -> None:
-        line = json.dumps(event.to_json(), default=str, ensure_ascii=False) + "\n"
+        line = (json.dumps(event.to_json(), default=str, ensure_ascii=False) + "\n").encode("utf-8")
         try:
             # Opened per event: a line is whole on disk before the sweep goes on, and an event
             # log that cannot be written (disk full) never stops the sweep; the journal rules.
-            with open(self.path, "a", encoding="utf-8") as f:
+            with open(self.path, "a+b") as f:
+                if f.seek(0, os.SEEK_END) > 0:
+                    f.seek(-1, os.SEEK_END)
+                    if f.read(1) != b"\n":
+                        # A torn last line (a kill mid-write): end it, or this event joins it.
+                        line = b"\n" + line
                 f.write(line)
                 f.flush()
         except OSError as exc:
             print(f"flexflip: warning: cannot append to {self.path}: {exc.strerror}", file=sys.stderr)
 
 
+_EVENT_START = '{"event": '
+
+
 def read_events(run_dir: Path) -> list[dict[str, Any]]:
-    """The events of a run, oldest first (a torn last line, from a kill, is skipped)."""
+    """The events of a run, oldest first. A torn line (from a kill) is skipped, and only it: an
+    event that a writer without the torn-line check appended onto it is still read."""
     path = Path(run_dir) / EVENTS_FILE
     if not path.is_file():
         return []
+    decoder = json.JSONDecoder()
     out = []
     for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
         try:
             out.append(json.loads(line))
-        except json.JSONDecodeError:
             continue
+        except json.JSONDecodeError:
+            pass
+        at = line.find(_EVENT_START, 1)
+        while at > 0:
+            try:
+                event, end = decoder.raw_decode(line, at)
+            except json.JSONDecodeError:
+                event, end = None, -1
+            if isinstance(event, dict) and not line[end:].strip():
+                out.append(event)
+                break
+            at = line.find(_EVENT_START, at + 1)
     return out
 
 

@@ -13,7 +13,7 @@ from helpers import MOCK_PROFILE, flexflip
 from hypothesis import given
 from hypothesis import strategies as st
 
-from flexflip_cli.events import EVENTS_FILE, read_events
+from flexflip_cli.events import EVENTS_FILE, Event, EventLog, read_events
 from flexflip_cli.progress import ProgressLines, fit_line, progress_fields, terminal_bar
 from flexflip_cli.runner import SweepProgress
 
@@ -147,3 +147,28 @@ def test_stop_and_resume_are_logged(tmp_path):
     assert kinds[0] == "start" and "stop" in kinds and kinds[kinds.index("stop") + 1] == "resume" and kinds[-1] == "finish"
     stop = read_events(run)[kinds.index("stop")]
     assert "resume" in stop["reason"] and 0 < stop["done"] < stop["total"]
+
+
+def test_a_torn_last_line_is_ended_before_the_next_event(tmp_path):
+    run = tmp_path / "run"
+    r = flexflip("sweep", "--out", run, "--no-progress", "--x", "60", "--z", "127", "--theta", "6", "--repeats", "2")
+    assert r.returncode == 0, r.stderr
+    path = run / EVENTS_FILE
+    whole = path.read_bytes()
+    finish = whole.splitlines()[-1]
+    path.write_bytes(whole + finish[: len(finish) // 2])  # a kill in the middle of a write
+    EventLog(run)(Event("stop", "2026-12-25T10:00:00Z", "a later event", {"done": 2, "total": 2}))
+    lines = path.read_bytes().splitlines()
+    assert lines[-2] == finish[: len(finish) // 2] and json.loads(lines[-1])["reason"] == "a later event"
+    assert [e["event"] for e in read_events(run)] == ["start", "finish", "stop"]
+
+
+def test_readers_skip_only_the_torn_part_of_a_line(tmp_path):
+    # What a writer without the torn-line check left: an event appended onto a torn one.
+    events = [{"event": "start", "time": "t0", "reason": "", "done": 0, "total": 3},
+              {"event": "fault", "time": "t1", "reason": 'tag "7" lost {"event": x}', "done": 1, "total": 3},
+              {"event": "finish", "time": "t2", "reason": "", "done": 3, "total": 3}]
+    lines = [json.dumps(e, ensure_ascii=False) for e in events]
+    torn = lines[1][:40] + lines[1]  # the torn attempt, then the whole event
+    (tmp_path / EVENTS_FILE).write_text("\n".join([lines[0], torn, lines[2][:25] + lines[2], lines[0][:10]]) + "\n")
+    assert read_events(tmp_path) == events  # the last line is torn with nothing after it: skipped
