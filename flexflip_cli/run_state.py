@@ -51,11 +51,14 @@ class Owner:
 
 
 def process_start_time(pid: int) -> float | None:
-    """When process `pid` of this host started (s since the epoch); None if there is none."""
+    """When process `pid` of this host started (s since the epoch); None if there is none, or
+    only its zombie (killed, not yet reaped by its parent: it runs nothing any more)."""
     import psutil
 
     try:
-        return psutil.Process(pid).create_time()
+        proc = psutil.Process(pid)
+        with proc.oneshot():
+            return None if proc.status() == psutil.STATUS_ZOMBIE else proc.create_time()
     except (psutil.NoSuchProcess, psutil.ZombieProcess):
         return None
     except psutil.AccessDenied:

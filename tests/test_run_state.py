@@ -10,6 +10,7 @@ import textwrap
 import time
 from datetime import datetime, timedelta, timezone
 
+import psutil
 import pytest
 from helpers import MOCK_PROFILE, ROOT, flexflip
 
@@ -70,6 +71,21 @@ def test_a_killed_owner_is_gone_and_a_live_one_is_not():
     live = judge_liveness(state)
     assert (live.state, live.process_gone) == ("stopped", True)
     assert live.describe() == "stopped (process gone since 2026-01-01T00:00:00+00:00)"
+
+
+def test_a_killed_owner_not_yet_reaped_is_gone():
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        wait_for(lambda: process_start_time(child.pid) is not None, "the child")
+        owner = Owner(this_process().host, child.pid, process_start_time(child.pid))
+        state = {"status": "running", "updated_at": "2026-01-01T00:00:00+00:00", **owner.state_values()}
+        os.kill(child.pid, signal.SIGKILL)  # and not reaped: a zombie until `wait`
+        wait_for(lambda: psutil.Process(child.pid).status() == psutil.STATUS_ZOMBIE, "the zombie")
+        live = judge_liveness(state)
+        assert (live.state, live.process_gone) == ("stopped", True)
+    finally:
+        child.kill()
+        child.wait()
 
 
 def test_a_reused_pid_is_not_the_owner():
