@@ -10,10 +10,14 @@ from typing import Annotated, Optional
 import typer
 
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
+from flexflip_cli.cli_common import check_bounds
 from flexflip_cli.errors import FlexflipError, InputError
 
 # pandas, scipy.stats and matplotlib are imported by each command when it runs: importing them
 # here cost every flexflip command (check, sweep, ...) about 1.5 s of start-up.
+
+
+MAX_INTERVAL_S = 3600.0  # `status --watch`: refreshed at least hourly
 
 
 def _fail(exc: FlexflipError) -> typer.Exit:
@@ -53,6 +57,12 @@ def fit(
 
     try:
         check_fit_options(seed=seed, plot=plot)
+        from flexflip_cli.analysis.methods import METHODS, validate_fit_options
+
+        # Every option before the input is opened (a reader maps the journal's index files).
+        if method not in METHODS:
+            raise InputError(f"unknown fit method {method!r}; choose one of {', '.join(METHODS)}")
+        validate_fit_options(threshold, x_fraction, n_boot)
         if by not in (None, "rig"):
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
         source = source_of(run, store, run_name, "a run directory or CSV")
@@ -208,7 +218,7 @@ def _run_gsm(manifest: dict) -> float | None:
 def status(
     run: Annotated[Optional[Path], typer.Argument(help="Run directory, possibly being written.")] = None,
     watch: Annotated[bool, typer.Option(help="Refresh until the run reaches a final state.")] = False,
-    interval_s: Annotated[float, typer.Option(help="Refresh period with --watch (s).")] = 2.0,
+    interval_s: Annotated[float, typer.Option(help="Refresh period with --watch (s, at most 3600).")] = 2.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print the status as one JSON object (a run directory).")]
     = False,
     max_updates: Annotated[int, typer.Option(hidden=True)] = 0,
@@ -221,6 +231,7 @@ def status(
     from flexflip_cli.cli_status import directory_status
 
     try:
+        check_bounds("--interval-s", interval_s, 0.0, MAX_INTERVAL_S, unit=" s", low_open=True)
         source = source_of(run, store, run_name, "a run directory")
     except FlexflipError as exc:
         raise _fail(exc) from None

@@ -8,7 +8,10 @@ from typing import Annotated, Iterator, Optional
 
 import typer
 
+from flexflip_cli.cli_common import check_bounds
 from flexflip_cli.errors import FlexflipError, InputError
+
+MAX_REAL_TIME_FACTOR = 100.0  # `worker --real-time-factor`: a mock trial paced at most 100 × its rig time
 
 def _fail(exc: FlexflipError) -> typer.Exit:
     typer.echo(f"flexflip: error: {exc}", err=True)
@@ -119,16 +122,15 @@ def worker(
     profile: Annotated[Optional[Path], typer.Option("--profile", "-p", help="This rig's hardware profile TOML.")] = None,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Mock every device but keep the profile's limits.")] = False,
     real_time_factor: Annotated[float, typer.Option(
-        "--real-time-factor", help="Mock rig only: phase waits also take this × their rig time in wall time.")] = 0.0,
+        "--real-time-factor", help="Mock rig only: phase waits also take this × their rig time in wall time (0 to 100).")] = 0.0,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the progress bar.")] = True,
 ) -> None:
     """Join a shared run from this rig and work it until no trial is left. Exit 3 if the store is unreachable."""
     from flexflip_cli import sweeps
 
     try:
+        check_bounds("--real-time-factor", real_time_factor, 0.0, MAX_REAL_TIME_FACTOR)
         ref = shared_ref(store, run_name)
-        if real_time_factor < 0:
-            raise InputError(f"--real-time-factor must be >= 0, got {real_time_factor:g}")
         prof = sweeps.prepare_profile(profile, dry_run)
         if real_time_factor and not prof.is_mock:
             raise InputError("--real-time-factor paces a mock rig; use it with --dry-run or a mock profile")

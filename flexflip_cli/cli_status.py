@@ -119,12 +119,10 @@ def snapshot(run: Path) -> tuple[Any, Any, dict[str, Any] | None]:
 
 
 def directory_status(run: Path, *, watch: bool, interval_s: float, as_json: bool, max_updates: int = 0) -> None:
-    """`flexflip status RUN_DIR`: print the state (once, or until a final state with `watch`)."""
+    """`flexflip status RUN_DIR`: print the state (once, or until a final state with `watch`,
+    every `interval_s`, which the command has checked)."""
     from flexflip_cli.analysis.status import format_status
 
-    if not interval_s > 0:
-        typer.echo(f"flexflip: error: --interval-s must be > 0, got {interval_s:g}", err=True)
-        raise typer.Exit(2)
     updates = 0
     while True:
         try:
