@@ -14,11 +14,11 @@ import json
 import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from flexflip_cli.errors import StoreError
+from flexflip_cli.files import atomic_directory
 
 TRIAL_OUTCOMES: tuple[str, ...] = ("success", "failure", "fault", "excluded")
 ATTEMPT_OUTCOMES: tuple[str, ...] = ("fault", "aborted")
@@ -127,13 +127,8 @@ def write_package(run_dir: Path, out_dir: Path) -> list[Path]:
     except ImportError:
         raise StoreError("the package's Parquet files need pyarrow (pip install pyarrow)") from None
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=parent))
-    try:
+    with atomic_directory(out_dir, fresh=True) as tmp:  # whole, or nothing (a full disk: exit 4)
         _build(tmp, run_dir, manifest, trials, attempts, FAILURE_MODES)
-        os.rename(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return sorted(p for p in out_dir.rglob("*") if p.is_file())
 
 
@@ -191,7 +186,7 @@ def _figures(tmp: Path, trials) -> tuple[list[Path], str]:
     from flexflip_cli.analysis.figures import write_figures
     from flexflip_cli.analysis.threshold import threshold_fit
     from flexflip_cli.analysis.load import counted_trials
-    from flexflip_cli.errors import FlexflipError
+    from flexflip_cli.errors import FlexflipError, StorageError
 
     counted = counted_trials(trials)
     if counted.empty:
@@ -199,6 +194,8 @@ def _figures(tmp: Path, trials) -> tuple[list[Path], str]:
     try:
         fit = threshold_fit(counted, n_boot=0)
         return write_figures(counted, fit, tmp / "figures"), "figures/: Fig. 5 and the rate figures of the threshold fit."
+    except StorageError:
+        raise  # a full disk is not a fit that is undefined: the package fails whole
     except (FlexflipError, ValueError) as err:
         shutil.rmtree(tmp / "figures", ignore_errors=True)
         return [], f"No figures: the threshold fit is not defined for this run ({err})."

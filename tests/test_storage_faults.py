@@ -268,3 +268,66 @@ def test_theory_map_on_a_full_disk_leaves_no_partial_file(tmp_path):
             fsize=16 * 1024)
     assert "cannot write" in one_line(r, 4)
     assert list(tmp_path.iterdir()) == []
+
+
+def _can_mount_tmpfs() -> bool:
+    try:
+        return subprocess.run(["unshare", "-rm", "sh", "-c", "mount -t tmpfs -o size=4k tmpfs /mnt"],
+                              capture_output=True).returncode == 0
+    except OSError:
+        return False
+
+
+def on_small_tmpfs(size: str, mount: Path, *args: object) -> tuple[subprocess.CompletedProcess, list[str]]:
+    """The real entry point with `mount` a tmpfs of `size` (a mount namespace of its own, no root
+    needed): what it printed, and what it left on the tmpfs (which goes with the namespace)."""
+    mount.mkdir(exist_ok=True)
+    listing = mount.parent / f"{mount.name}.listing"
+    script = 'mount -t tmpfs -o size="$0" tmpfs "$1" || exit 99; m=$1; l=$2; shift 2; "$@"; rc=$?; ' \
+             '(cd "$m" && find . | sort) > "$l"; exit $rc'
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run(["unshare", "-rm", "sh", "-c", script, size, str(mount), str(listing),
+                        sys.executable, "-m", "flexflip_cli", *map(str, args)], capture_output=True, text=True, env=env)
+    assert r.returncode != 99, r.stderr
+    return r, listing.read_text().split()
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("full") / "run"
+    assert flexflip("sweep", "--out", run, *SMALL).returncode == 0
+    return run
+
+
+WRITERS = {
+    "package": ["export", "{run}", "--package", "{out}/pkg"],
+    "report": ["report", "{run}", "--out", "{out}/rep", "--n-boot", "10"],
+    "csv": ["export", "{run}", "--csv", "{out}/t.csv"],
+    "parquet": ["export", "{run}", "--parquet", "{out}/t.parquet"],
+    "figures": ["fit", "{run}", "--plot", "{out}/figs", "--n-boot", "10"],
+}
+
+
+@pytest.mark.skipif(not _can_mount_tmpfs(), reason="no mount namespace for a small tmpfs here")
+@pytest.mark.parametrize("what", WRITERS)
+def test_every_writer_on_a_full_tmpfs_exits_4_and_leaves_nothing(small_run, tmp_path, what):
+    failed = 0
+    for size in ("8k", "40k", "120k", "400k"):
+        args = [a.format(run=small_run, out=tmp_path / "small") for a in WRITERS[what]]
+        r, left = on_small_tmpfs(size, tmp_path / "small", *args)
+        if r.returncode == 0:
+            assert len(left) > 1 and not any(".partial" in p for p in left), (size, left)
+            if what == "package":  # whole: the figures too, the run supports a fit
+                assert "./pkg/figures/fig5_feasible_3d.png" in left, (size, left)
+            continue
+        failed += 1
+        assert "the disk is full" in one_line(r, 4), (size, r.stderr)
+        assert left == ["."], (size, left)  # no half-written file, no empty folder
+    assert failed >= 1  # the smallest tmpfs is too small for any of them
+
+
+def test_a_report_cut_short_by_the_file_size_limit_leaves_nothing(small_run, tmp_path):
+    # The page is the largest file (its figures are embedded): the limit cuts it, not a figure.
+    r = cli("report", small_run, "--out", tmp_path / "rep", "--n-boot", "10", fsize=200 * 1024)
+    assert "cannot write" in one_line(r, 4)
+    assert list(tmp_path.iterdir()) == []

@@ -21,6 +21,7 @@ from flexflip_cli.analysis.methods import FitReport, fit_report
 from flexflip_cli.analysis.provenance import source_of_manifest
 from flexflip_cli.analysis.status import format_duration, read_status
 from flexflip_cli.errors import InputError
+from flexflip_cli.files import atomic_directory
 
 PHASES: tuple[str, ...] = ("move", "localize", "fix", "flex", "judge", "reset")
 
@@ -287,24 +288,28 @@ def write_report(run_dir: Path | str, out_dir: Path | str, *,
                        f", updated {_e(st.updated_at)}.</p>")
     source = source_of_manifest(manifest)
     fits = _fit_both(df, threshold, x_fraction, n_boot, seed, source)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_directory(out_dir) as into:  # a full disk leaves neither a page nor an empty folder
+        _write_page(into, run_dir, df, manifest, fits, status_html, source)
+    return out_dir / "report.html"
+
+
+def _write_page(into: Path, run_dir: Path, df: pd.DataFrame, manifest: dict, fits, status_html: str, source: str) -> None:
+    """report.html and its figures (under figures/), into the directory `into`."""
     title = str(manifest.get("label") or run_dir.name)
     sections = [
         ("Run", status_html + _manifest_section(manifest)),
         ("Outcomes", _counts_section(df)),
         ("Law", _law_section(fits)),
         ("Recommended configurations", _recommend_section(df, fits)),
-        ("Figures", _figures_section(df, fits.threshold or fits.band, out_dir / "figures")),
+        ("Figures", _figures_section(df, fits.threshold or fits.band, into / "figures")),
         ("Timing per phase", _timing_section(df, manifest)),
     ]
     if manifest.get("adaptive"):
-        sections.insert(3, ("Adaptive design", _adaptive_section(run_dir, df, out_dir / "figures")))
+        sections.insert(3, ("Adaptive design", _adaptive_section(run_dir, df, into / "figures")))
     body = "".join(f"<h2>{_e(name)}</h2>{content}" for name, content in sections)
     page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>flexflip report: {_e(title)}</title><style>{_CSS}</style></head>"
             f"<body><h1>flexflip report: {_e(title)}</h1>"
             f'<p class="note">{_e(run_dir)}</p>'
             f'<p class="source">Outcomes from: <b>{_e(source)}</b></p>{body}</body></html>\n')
-    path = out_dir / "report.html"
-    path.write_text(page, encoding="utf-8")
-    return path
+    (into / "report.html").write_text(page, encoding="utf-8")
