@@ -33,6 +33,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import socket
 import sqlite3
@@ -289,7 +290,7 @@ class RunStore:
         try:
             parent.mkdir(parents=True, exist_ok=True)
             _remove_abandoned_partials(parent, path.name)
-            tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=parent))
+            tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{_creator_tag()}.", suffix=".partial", dir=parent))
         except OSError as exc:
             raise storage_error(exc, str(path)) from None
         lock_fd = -1
@@ -623,12 +624,42 @@ class _Transaction:
             raise journal_error(exc, self.db) from None
 
 
+def _creator_tag() -> str:
+    """`HOST-PID-START` (start in centiseconds since the epoch): a partial directory's name says
+    who is creating it from the instant it exists, before any lock is taken in it."""
+    from flexflip_cli.run_state import this_process
+
+    me = this_process()
+    return f"{_host_tag(me.host)}-{me.pid}-{round(me.started * 100)}"
+
+
+def _host_tag(host: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]", "_", host)[:32]  # a file name's characters, and short
+
+
+def _partial_creator_gone(partial: Path, name: str) -> bool | None:
+    """Whether the creator its name records has gone (dead, a zombie, or its pid reused); None if
+    that cannot be told here: another host's, or a name without the tag (an older flexflip)."""
+    from flexflip_cli.run_state import Owner, owner_alive, this_process
+
+    middle = partial.name[len(name) + 2 : -len(".partial")]
+    m = re.fullmatch(r"(?P<host>.+)-(?P<pid>\d+)-(?P<started>\d+)\.\w+", middle)
+    if m is None:
+        return None
+    me = this_process()
+    if m["host"] != _host_tag(me.host):
+        return None
+    return not owner_alive(Owner(me.host, int(m["pid"]), int(m["started"]) / 100))
+
+
 def _remove_abandoned_partials(parent: Path, name: str, min_age_s: float = 60.0) -> None:
     """Remove `.NAME.*.partial` directories beside a new run whose creator is gone.
 
     A creator holds the lock file in its partial directory until it is renamed into place, so a
-    lock we can take means the creator was killed. One without a lock file (killed between
-    mkdtemp and taking the lock, or made by an older flexflip) must be older than `min_age_s`.
+    lock we can take means the creator was killed. Before the lock is in place, the directory's
+    name tells (its creator's host, pid and start time): one whose creator is gone is removed,
+    one whose creator lives is kept. One that says neither (another host's, or made by an older
+    flexflip) must be older than `min_age_s`.
     """
     import time
 
@@ -638,8 +669,9 @@ def _remove_abandoned_partials(parent: Path, name: str, min_age_s: float = 60.0)
         try:
             fd = os.open(partial / LOCK, os.O_RDWR)
         except FileNotFoundError:
+            gone = _partial_creator_gone(partial, name)
             try:
-                if time.time() - partial.stat().st_mtime > min_age_s:
+                if gone or (gone is None and time.time() - partial.stat().st_mtime > min_age_s):
                     shutil.rmtree(partial, ignore_errors=True)
             except OSError:
                 pass

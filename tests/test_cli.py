@@ -60,7 +60,7 @@ def test_default_sweep_reproduces_the_papers_law(tmp_path):
         (["sweep", "--resume", "{missing}"], "run directory not found"),
         (["fit", "{missing}"], "does not exist"),
         (["fit", "{bad_csv}"], "theta_deg"),
-        (["fit", "{bad_csv}", "--threshold", "0"], "theta_deg"),
+        (["fit", "{bad_csv}", "--threshold", "0"], "threshold must be in (0, 1]"),  # options before the input is read
         (["export", "{missing}", "--csv", "{out_csv}"], "run directory not found"),
         (["sweep", "--nonsense"], "No such option"),
         (["plan", "--profile", "{low_table}"], "violation"),

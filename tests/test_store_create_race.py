@@ -136,3 +136,50 @@ def test_partials_of_killed_creators_are_removed_and_live_ones_kept(tmp_path):
             live.kill()
             live.communicate()
     assert sorted(p.name for p in tmp_path.iterdir()) == [".other.x.partial", ".run.new0.partial", "run"]
+
+
+KILLED_BEFORE_THE_LOCK = """
+import os, signal, sys
+from pathlib import Path
+from flexflip_cli import sweeps
+from flexflip_cli.profile import load_profile
+from helpers import small_grid
+real_open = os.open
+def open_(path, flags, *a, **k):
+    if str(path).endswith(".lock.new"):  # the partial directory exists; its lock does not yet
+        print("partial made", flush=True)
+        if sys.argv[2] == "die":
+            os.kill(os.getpid(), signal.SIGKILL)
+        sys.stdin.readline()
+    return real_open(path, flags, *a, **k)
+os.open = open_
+sweeps.create_run(Path(sys.argv[1]), load_profile(), small_grid(1), "random", 0)
+"""
+
+
+def test_a_creator_killed_before_its_lock_is_known_by_the_partials_name(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests")])}
+
+    def creator(how):
+        proc = subprocess.Popen([sys.executable, "-c", KILLED_BEFORE_THE_LOCK, str(out), how], env=env,
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "partial made", proc.communicate()
+        return proc
+
+    killed = creator("die")
+    killed.communicate(timeout=30)
+    assert killed.returncode == -signal.SIGKILL
+    (dead,) = [p.name for p in tmp_path.iterdir()]
+    assert not (tmp_path / dead / ".lock").exists()  # just made, no lock in it: only its name tells
+    live = creator("wait")  # its creation removes the killed one's at once (no minute's wait)
+    try:
+        (mine,) = [p.name for p in tmp_path.iterdir()]
+        assert mine != dead
+        r = subprocess.run([sys.executable, "-m", "flexflip_cli", "sweep", "--out", str(out), *SMALL],
+                           env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted([mine, "run"])  # the live one's is kept
+    finally:
+        live.kill()
+        live.communicate()
