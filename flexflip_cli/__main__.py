@@ -1,3 +1,3 @@
-from flexflip_cli.cli import main
+from flexflip_cli.entry import main
 
 main()

@@ -518,35 +518,36 @@ def _register() -> None:
 _register()
 
 
-def _terminate(signum: int, frame: Any) -> None:
-    raise Interrupted("terminated (SIGTERM)")
-
-
 def main(argv: list[str] | None = None) -> None:
     """Entry point: usage errors become one line and exit 2, like every other bad input.
 
     SIGTERM unwinds like Ctrl-C (exit 130): clean-up runs, so no child process (the UR
     connection check) or temporary file outlives the command. A sweep installs its own policy.
+    The console script (entry.py) installs the handlers before this module is imported.
     """
-    import signal
+    from flexflip_cli.stop_control import ProcessSignals, run_command
 
+    signals = ProcessSignals.installed()
+    sys.exit(run_command(lambda: run_cli(sys.argv[1:] if argv is None else list(argv)), signals))
+
+
+def run_cli(args: list[str]) -> int:
+    """Run one command line; its exit code (a stop signal's Interrupted is the caller's)."""
     command = typer.main.get_command(app)
-    signal.signal(signal.SIGTERM, _terminate)
-    args = sys.argv[1:] if argv is None else list(argv)
     try:
         # Bare `flexflip` shows the help, as asked for, not an (empty) usage error.
         rv = command.main(args=args or ["--help"], prog_name="flexflip", standalone_mode=False)
     except typer.Exit as exc:
-        sys.exit(exc.exit_code)
+        return exc.exit_code
     except typer.Abort:
-        sys.exit(EXIT_INTERRUPTED)
+        return EXIT_INTERRUPTED
     except typer.TyperException as exc:  # usage errors: unknown option, bad value, missing argument
         typer.echo(f"flexflip: error: {exc.format_message()}", err=True)
-        sys.exit(EXIT_INPUT if exc.exit_code in (1, 2) else exc.exit_code)
-    except (FlexflipError, Interrupted) as exc:
+        return EXIT_INPUT if exc.exit_code in (1, 2) else exc.exit_code
+    except FlexflipError as exc:
         typer.echo(f"flexflip: error: {exc}", err=True)
-        sys.exit(exc.exit_code)
-    sys.exit(rv if isinstance(rv, int) else EXIT_OK)
+        return exc.exit_code
+    return rv if isinstance(rv, int) else EXIT_OK
 
 
 __all__ = ["app", "main", "SafetyError"]

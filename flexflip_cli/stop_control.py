@@ -1,6 +1,9 @@
-"""What a stop signal does to a sweep: Ctrl-C once finishes the trial, twice (or SIGTERM) stops now.
+"""What a stop signal does: to a sweep, Ctrl-C once finishes the trial, twice (or SIGTERM) stops
+now; to the process, outside a sweep, it unwinds and exits 130 at any moment.
 
-`StopControl` installs the handlers for a sweep; `signals_held` (the rig's safing) and
+`ProcessSignals` is the process's handler from its first line (entry.py), and `run_command` /
+`exit_now` turn whatever a signal did into exit 130 with one line. `StopControl` installs the
+handlers for a sweep over them; `signals_held` (the rig's safing) and
 `StopControl.critical` (each journal write) hold an immediate stop back until their block is
 done, so a signal never cuts a stop, a vent or a commit short.
 """
@@ -13,6 +16,88 @@ from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
 from flexflip_cli.errors import Interrupted
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class ProcessSignals:
+    """The process's SIGINT / SIGTERM handler: raise `Interrupted` once, then only count."""
+
+    def __init__(self) -> None:
+        self.caught = 0
+        self.quiet = False  # set once the exit code is being decided: nothing may raise then
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.caught += 1
+        if self.quiet or self.caught > 1:
+            return
+        self.quiet = True  # the clean-up this starts must not be cut short by the next one
+        raise Interrupted("terminated (SIGTERM)" if signum == signal.SIGTERM else "interrupted (Ctrl-C)")
+
+    @classmethod
+    def installed(cls) -> ProcessSignals:
+        """The handler in place (main thread), installed now if it is not yet."""
+        current = signal.getsignal(signal.SIGINT)
+        if isinstance(current, cls):
+            return current
+        handler = cls()
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, handler)
+        return handler
+
+
+def run_command(command: Callable[[], int], signals: ProcessSignals) -> int:
+    """The exit code of `command`, or 130 if a stop signal reached the process at any moment."""
+    try:
+        try:
+            code = command()
+        finally:
+            signals.quiet = True  # a signal before this line raises here, and is caught below
+    except BaseException as exc:
+        stop = _stop_in(exc)
+        if stop is None:
+            raise
+        print(f"flexflip: error: {stop}", file=sys.stderr)
+        return Interrupted.exit_code
+    return _late(code, signals.caught > 0)
+
+
+def _stop_in(exc: BaseException | None) -> Interrupted | KeyboardInterrupt | None:
+    """The stop signal's exception, `exc` itself or the one it was raised from: a signal can land
+    where Python wraps what is raised (a class body's `__set_name__` makes it a RuntimeError)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, (Interrupted, KeyboardInterrupt)):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def _late(code: int, signalled: bool) -> int:
+    """A stop signal once the command was done still makes the exit 130, said in one line."""
+    if signalled and code != Interrupted.exit_code:
+        print("flexflip: error: interrupted as the command ended", file=sys.stderr)
+        return Interrupted.exit_code
+    return code
+
+
+def exit_now(code: int, signals: ProcessSignals) -> None:
+    """Leave with `code`, or 130 if a stop signal came up to this instant, skipping the
+    interpreter's finalization (every command has closed what it opened; only the standard
+    streams are left to flush): a signal during those last tens of milliseconds would otherwise
+    be lost, or be taken by the default action."""
+    import os
+
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)  # from here a signal waits, and is seen below
+    code = _late(code, signals.caught > 0 or bool(set(signal.sigpending()) & set(STOP_SIGNALS)))
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`| head`), a closed stream
+            pass
+    os._exit(code)
+
 
 # The StopControl whose handlers are installed, if any: `signals_held` defers its immediate stop.
 _ACTIVE_CONTROL: StopControl | None = None

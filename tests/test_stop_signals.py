@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import sqlite3
 import subprocess
@@ -91,3 +92,88 @@ def test_a_stop_signal_during_a_held_reply_commands_nothing_but_vent(tmp_path, s
     assert proc.returncode == 0, err
     conn = sqlite3.connect(run / "trials.sqlite")
     assert [r[0] for r in conn.execute("SELECT trial_index FROM trials ORDER BY trial_index")] == [0, 1]
+
+
+def _handles(pid: int, signum: int) -> bool:
+    """Whether process `pid` has a handler for `signum` (Linux: SigCgt in /proc/PID/status)."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    caught = int(next(line.split()[1] for line in text.splitlines() if line.startswith("SigCgt:")), 16)
+    return bool(caught >> (signum - 1) & 1)
+
+
+SIGNALS = {"ctrl_c": [signal.SIGINT], "sigterm": [signal.SIGTERM], "double_ctrl_c": [signal.SIGINT, signal.SIGINT]}
+
+
+@pytest.mark.parametrize("stop", SIGNALS)
+def test_a_stop_signal_at_any_moment_exits_130_without_a_traceback(tmp_path, stop):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    grid = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:6", "--repeats", "1", "--no-progress"]
+
+    def start(name: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "flexflip_cli", "sweep", "--out", str(tmp_path / name), *grid],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def started(proc: subprocess.Popen) -> float:
+        """The moment the program handles SIGTERM (before it, the interpreter's start-up has it)."""
+        while not _handles(proc.pid, signal.SIGTERM) and proc.poll() is None:
+            time.sleep(0.001)
+        return time.monotonic()
+
+    whole = start("whole")
+    t0 = started(whole)
+    whole.communicate(timeout=120)
+    length = time.monotonic() - t0
+    assert whole.returncode == 0
+    rng = random.Random(stop)
+    # In its imports (the first 0.1 s), anywhere, and in the last trials.
+    moments = ([rng.uniform(0.0, 0.1) for _ in range(4)] + [rng.uniform(0.0, length) for _ in range(4)]
+               + [length - rng.uniform(0.0, 0.2) for _ in range(4)])
+    landed = 0
+    for i, at in enumerate(moments):
+        proc = start(f"run{i}")
+        t_start = started(proc)
+        for n, signum in enumerate(SIGNALS[stop]):
+            while time.monotonic() < t_start + at + 0.03 * n:
+                pass
+            if proc.poll() is not None:
+                break
+            proc.send_signal(signum)
+            landed += n == 0
+        _, err = proc.communicate(timeout=120)
+        assert "Traceback" not in err, (at, err)
+        if proc.returncode == 0:  # it had finished when the signal came: the run is whole
+            continue
+        assert proc.returncode == 130, (at, proc.returncode, err)
+        assert err.strip().splitlines()[-1].startswith("flexflip: "), (at, err)
+    assert landed >= 6  # most moments fell inside the program's life
+
+
+SLOW_TYPER = """
+import sys, time
+class SlowTyper:
+    def find_spec(self, name, path=None, target=None):
+        if name == "typer":
+            sys.stderr.write("importing typer\\n")
+            sys.stderr.flush()
+            time.sleep(1.0)
+        return None
+sys.meta_path.insert(0, SlowTyper())
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_signal_while_typer_is_imported_exits_130_with_one_line(tmp_path, signum):
+    (tmp_path / "sitecustomize.py").write_text(SLOW_TYPER)  # `import typer` takes a second here
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
+    proc = subprocess.Popen([sys.executable, "-m", "flexflip_cli", "sweep", "--out", str(tmp_path / "run"), *GRID],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr.readline() == "importing typer\n"
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (proc.returncode, err)
+    assert err.strip().splitlines() == ["flexflip: error: " + ("interrupted (Ctrl-C)" if signum == signal.SIGINT
+                                                               else "terminated (SIGTERM)")], err
+    assert not (tmp_path / "run").exists()
