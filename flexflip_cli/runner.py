@@ -21,7 +21,7 @@ from flexflip_cli.grid import PlannedTrial
 from flexflip_cli.profile import PlanCheck, Profile
 # The rig and the stop policy have modules of their own; their names are the runner's too.
 from flexflip_cli.rig import Rig, build_mock_rig, outcome_model  # noqa: F401
-from flexflip_cli.stop_control import StopControl, signals_held  # noqa: F401
+from flexflip_cli.stop_control import DecisionStopped, StopControl, signals_held, stop_in  # noqa: F401
 
 if TYPE_CHECKING:  # the journal is imported where a sweep runs, not where a plan is checked
     from flexflip_cli.store import RunStore
@@ -360,9 +360,17 @@ class Sweep:
         total = [len(plan) if self.planner is None else max(self.planner.budget, len(plan))]
 
         def pending() -> Iterable[PlannedTrial]:
+            nonlocal status, message
             yield from remaining
             while self.planner is not None and not control.stop_requested:
-                batch = self.planner.next_batch(store)
+                try:
+                    with control.deciding():
+                        batch = self.planner.next_batch(store)
+                except BaseException as exc:
+                    if stop_in(exc, DecisionStopped) is None:
+                        raise
+                    status, message = "stopped", "stopped while the next batch was chosen; resume with --resume"
+                    return
                 if batch is not None:
                     with control.critical():
                         store.append_batch(batch.number, batch.trials, batch.decision)

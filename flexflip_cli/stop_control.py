@@ -54,7 +54,7 @@ def run_command(command: Callable[[], int], signals: ProcessSignals) -> int:
         finally:
             signals.quiet = True  # a signal before this line raises here, and is caught below
     except BaseException as exc:
-        stop = _stop_in(exc)
+        stop = stop_in(exc)
         if stop is None:
             raise
         print(f"flexflip: error: {stop}", file=sys.stderr)
@@ -62,12 +62,12 @@ def run_command(command: Callable[[], int], signals: ProcessSignals) -> int:
     return _late(code, signals.caught > 0)
 
 
-def _stop_in(exc: BaseException | None) -> Interrupted | KeyboardInterrupt | None:
+def stop_in(exc: BaseException | None, kinds: Any = (Interrupted, KeyboardInterrupt)) -> BaseException | None:
     """The stop signal's exception, `exc` itself or the one it was raised from: a signal can land
     where Python wraps what is raised (a class body's `__set_name__` makes it a RuntimeError)."""
     seen = set()
     while exc is not None and id(exc) not in seen:
-        if isinstance(exc, (Interrupted, KeyboardInterrupt)):
+        if isinstance(exc, kinds):
             return exc
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
@@ -97,6 +97,12 @@ def exit_now(code: int, signals: ProcessSignals) -> None:
         except (OSError, ValueError):  # a closed pipe (`| head`), a closed stream
             pass
     os._exit(code)
+
+
+class DecisionStopped(BaseException):
+    """A first Ctrl-C while the next batch was being chosen: stop now, as after a trial.
+
+    A BaseException, like Interrupted, so no `except Exception` in the planner takes it."""
 
 
 # The StopControl whose handlers are installed, if any: `signals_held` defers its immediate stop.
@@ -132,6 +138,7 @@ class StopControl:
         self._pending = False  # an immediate stop held back by a critical section
         self._notify = notify or (lambda msg: print(msg, file=sys.stderr))
         self._section = _CriticalSection(self)
+        self._deciding = False  # choosing the next batch: no trial to finish, so a stop ends it now
 
     def request_stop(self) -> None:
         self.stop_requested = True
@@ -149,9 +156,22 @@ class StopControl:
     def _on_sigint(self, signum: int, frame: Any) -> None:
         if not self.stop_requested:
             self.stop_requested = True
+            if self._deciding and self._critical == 0:
+                self._notify("flexflip: stopping (the next batch was being chosen; no trial was running)")
+                raise DecisionStopped()
             self._notify("flexflip: finishing the current trial, then stopping (Ctrl-C again to stop now)")
             return
         self.request_abort()
+
+    @contextmanager
+    def deciding(self) -> Iterator[None]:
+        """A block choosing the next batch: a first Ctrl-C in it raises DecisionStopped at once
+        (there is no trial to finish first), instead of waiting for the decision to be made."""
+        self._deciding = True
+        try:
+            yield
+        finally:
+            self._deciding = False
 
     def _on_sigterm(self, signum: int, frame: Any) -> None:
         self.stop_requested = True

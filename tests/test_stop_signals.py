@@ -177,3 +177,49 @@ def test_a_stop_signal_while_typer_is_imported_exits_130_with_one_line(tmp_path,
     assert err.strip().splitlines() == ["flexflip: error: " + ("interrupted (Ctrl-C)" if signum == signal.SIGINT
                                                                else "terminated (SIGTERM)")], err
     assert not (tmp_path / "run").exists()
+
+
+SLOW_DECISION = """
+import sys, time
+from flexflip_cli.adaptive import planner
+real = planner.AdaptivePlanner.next_batch
+def next_batch(self, store):
+    if store.done_indices():  # each batch after the space-filling first one takes a minute here
+        print("deciding", file=sys.stderr, flush=True)
+        end = time.monotonic() + 60
+        while time.monotonic() < end:
+            sum(range(1000))
+    return real(self, store)
+planner.AdaptivePlanner.next_batch = next_batch
+from flexflip_cli.entry import main  # the console script's way in and out
+sys.argv = ["flexflip", *sys.argv[1:]]
+main()
+"""
+
+
+@pytest.mark.parametrize("stop", ["ctrl_c", "sigterm"])
+def test_a_stop_while_the_next_batch_is_chosen_ends_the_decision_at_once(tmp_path, stop):
+    from helpers import interpreter_start, timed
+
+    run = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_DECISION, "sweep", "--adaptive", "--out", str(run),
+                             "--max-trials", "160", "--no-progress"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: proc.stderr.readline().strip() == "deciding")
+        with timed(interpreter_start()) as t:
+            proc.send_signal(signal.SIGINT if stop == "ctrl_c" else signal.SIGTERM)
+            _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert t.within(0.0), t  # not the rest of the minute's decision
+    state = json.loads(subprocess.run([sys.executable, "-m", "flexflip_cli", "status", str(run), "--json"], env=env,
+                                      capture_output=True, text=True).stdout)
+    assert state["state"] == ("stopped" if stop == "ctrl_c" else "interrupted"), state
+    r = subprocess.run([sys.executable, "-m", "flexflip_cli", "sweep", "--resume", str(run), "--no-progress"], env=env,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
