@@ -93,6 +93,10 @@ XRuleOpt = typer.Option(None, "--x-rule", help="Adaptive: the x interval the ful
                         "or the rule on the success rates (rates). Default grid.")
 
 
+# The adaptive targets' bounds: a half-width wider than these says nothing of the law.
+MAX_TARGET_SLOPE, MAX_TARGET_THETA = 10.0, 90.0
+
+
 def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | None, target_theta: float | None,
                        max_trials: int | None, batch: int | None, targets: str | None = None, x_rule: str | None = None):
     """The adaptive settings from the options (None for a grid sweep); misuse is bad input."""
@@ -105,6 +109,15 @@ def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | 
         return None
     if order is not None:
         raise InputError("--adaptive chooses the order itself (serpentine within each batch); drop --order")
+    from flexflip_cli.cli_common import check_bounds
+    from flexflip_cli.grid import MAX_TRIALS
+
+    if target_slope is not None:
+        check_bounds("--target-slope", target_slope, 0.0, MAX_TARGET_SLOPE, unit=" deg/mm", low_open=True)
+    if target_theta is not None:
+        check_bounds("--target-theta", target_theta, 0.0, MAX_TARGET_THETA, unit=" deg", low_open=True)
+    if max_trials is not None and max_trials > MAX_TRIALS:
+        raise InputError(f"--max-trials {max_trials:,} is above the bound of {MAX_TRIALS:,} trials per run")
     from flexflip_cli.adaptive.planner import AdaptiveSettings
 
     defaults = AdaptiveSettings()

@@ -61,3 +61,16 @@ def test_the_status_interval_is_finite_and_bounded(value):
         r = invoke("status", *source, "--watch", "--interval-s", value)
         assert r.exit_code == 2, r.output
         assert r.stderr.strip() == f"flexflip: error: --interval-s must be > 0 and <= 3600 s, got {float(value):g}"
+
+
+@pytest.mark.parametrize("args, said", [
+    (["--target-slope", "1e308"], "--target-slope must be > 0 and <= 10 deg/mm, got 1e+308"),
+    (["--target-slope", "nan"], "--target-slope must be > 0 and <= 10 deg/mm, got nan"),
+    (["--target-theta", "inf"], "--target-theta must be > 0 and <= 90 deg, got inf"),
+    (["--max-trials", str(10**12)], "--max-trials 1,000,000,000,000 is above the bound of 200,000 trials per run"),
+])  # fmt: skip
+def test_the_adaptive_targets_are_finite_and_bounded(tmp_path, args, said):
+    for command in (["plan"], ["sweep", "--out", str(tmp_path / "run"), "--no-progress"]):
+        r = invoke(*command, "--adaptive", *args)
+        assert r.exit_code == 2 and r.stderr.strip() == f"flexflip: error: {said}", r.output
+    assert not (tmp_path / "run").exists()
