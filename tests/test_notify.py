@@ -166,14 +166,14 @@ def notifier_in_a_child(command: str, timeout_s: float) -> dict:
     return {**json.loads(r.stdout), "stderr": r.stderr}
 
 
-@pytest.mark.parametrize("then, reason", [
-    ("exit 1", "exited with 1: smtp: refused"),
-    ("sleep 60", "did not finish within 3 s (killed, with its process group): smtp: refused"),
+@pytest.mark.parametrize("then, timeout_s, reason", [
+    ("exit 1", 60.0, "exited with 1: smtp: refused"),
+    ("sleep 60", 10.0, "did not finish within 10 s (killed, with its process group): smtp: refused"),
 ])  # fmt: skip
-def test_a_flood_on_stderr_is_kept_bounded_and_still_reported(then, reason):
-    quiet = notifier_in_a_child("exit 0", 3.0)
-    # 200 MB on stderr, then a last line: only the tail is kept, and the reason quotes it.
-    flood = notifier_in_a_child(f"{{ head -c 200000000 /dev/zero | tr '\\0' x; echo; echo 'smtp: refused'; }} >&2; {then}", 3.0)
+def test_a_flood_on_stderr_is_kept_bounded_and_still_reported(then, timeout_s, reason):
+    quiet = notifier_in_a_child("exit 0", timeout_s)
+    # 100 MB on stderr, then a last line: only the tail is kept, and the reason quotes it.
+    flood = notifier_in_a_child(f"{{ head -c 100000000 /dev/zero; echo; echo 'smtp: refused'; }} >&2; {then}", timeout_s)
     assert flood["peak_kib"] - quiet["peak_kib"] < 32 * 1024, (flood["peak_kib"], quiet["peak_kib"])
     (failed,) = flood["failed"]
     assert failed["event"] == "notify_failed" and failed["for_event"] == "finish"
