@@ -95,6 +95,10 @@ XToleranceOpt = typer.Option(None, "--x-tolerance", help="Adaptive: an x whose c
                              "(P ≥ 0.9) is 'at the cut', decided. Default 0.05.")
 
 
+# The adaptive targets' bounds: a half-width wider than these says nothing of the law.
+MAX_TARGET_SLOPE, MAX_TARGET_THETA = 10.0, 90.0
+
+
 def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | None, target_theta: float | None,
                        max_trials: int | None, batch: int | None, targets: str | None = None, x_rule: str | None = None,
                        x_tolerance: float | None = None):
@@ -108,6 +112,15 @@ def _adaptive_settings(adaptive: bool, order: str | None, target_slope: float | 
         return None
     if order is not None:
         raise InputError("--adaptive chooses the order itself (serpentine within each batch); drop --order")
+    from flexflip_cli.cli_common import check_bounds
+    from flexflip_cli.grid import MAX_TRIALS
+
+    if target_slope is not None:
+        check_bounds("--target-slope", target_slope, 0.0, MAX_TARGET_SLOPE, unit=" deg/mm", low_open=True)
+    if target_theta is not None:
+        check_bounds("--target-theta", target_theta, 0.0, MAX_TARGET_THETA, unit=" deg", low_open=True)
+    if max_trials is not None and max_trials > MAX_TRIALS:
+        raise InputError(f"--max-trials {max_trials:,} is above the bound of {MAX_TRIALS:,} trials per run")
     from flexflip_cli.adaptive.planner import AdaptiveSettings
 
     defaults = AdaptiveSettings()
@@ -524,35 +537,36 @@ def _register() -> None:
 _register()
 
 
-def _terminate(signum: int, frame: Any) -> None:
-    raise Interrupted("terminated (SIGTERM)")
-
-
 def main(argv: list[str] | None = None) -> None:
     """Entry point: usage errors become one line and exit 2, like every other bad input.
 
     SIGTERM unwinds like Ctrl-C (exit 130): clean-up runs, so no child process (the UR
     connection check) or temporary file outlives the command. A sweep installs its own policy.
+    The console script (entry.py) installs the handlers before this module is imported.
     """
-    import signal
+    from flexflip_cli.stop_control import ProcessSignals, run_command
 
+    signals = ProcessSignals.installed()
+    sys.exit(run_command(lambda: run_cli(sys.argv[1:] if argv is None else list(argv)), signals))
+
+
+def run_cli(args: list[str]) -> int:
+    """Run one command line; its exit code (a stop signal's Interrupted is the caller's)."""
     command = typer.main.get_command(app)
-    signal.signal(signal.SIGTERM, _terminate)
-    args = sys.argv[1:] if argv is None else list(argv)
     try:
         # Bare `flexflip` shows the help, as asked for, not an (empty) usage error.
         rv = command.main(args=args or ["--help"], prog_name="flexflip", standalone_mode=False)
     except typer.Exit as exc:
-        sys.exit(exc.exit_code)
+        return exc.exit_code
     except typer.Abort:
-        sys.exit(EXIT_INTERRUPTED)
+        return EXIT_INTERRUPTED
     except typer.TyperException as exc:  # usage errors: unknown option, bad value, missing argument
         typer.echo(f"flexflip: error: {exc.format_message()}", err=True)
-        sys.exit(EXIT_INPUT if exc.exit_code in (1, 2) else exc.exit_code)
-    except (FlexflipError, Interrupted) as exc:
+        return EXIT_INPUT if exc.exit_code in (1, 2) else exc.exit_code
+    except FlexflipError as exc:
         typer.echo(f"flexflip: error: {exc}", err=True)
-        sys.exit(exc.exit_code)
-    sys.exit(rv if isinstance(rv, int) else EXIT_OK)
+        return exc.exit_code
+    return rv if isinstance(rv, int) else EXIT_OK
 
 
 __all__ = ["app", "main", "SafetyError"]

@@ -21,7 +21,7 @@ from flexflip_cli.grid import PlannedTrial
 from flexflip_cli.profile import PlanCheck, Profile
 # The rig and the stop policy have modules of their own; their names are the runner's too.
 from flexflip_cli.rig import Rig, build_mock_rig, outcome_model  # noqa: F401
-from flexflip_cli.stop_control import StopControl, signals_held  # noqa: F401
+from flexflip_cli.stop_control import DecisionStopped, StopControl, signals_held, stop_in  # noqa: F401
 
 if TYPE_CHECKING:  # the journal is imported where a sweep runs, not where a plan is checked
     from flexflip_cli.store import RunStore
@@ -179,6 +179,7 @@ class Sweep:
         # The sentinel's monitor (sentinel.py): told each judged sentinel trial, it may alarm.
         self.monitor = monitor
         self._progress: tuple[int, int] = (0, 0)
+        self._ended = ""  # the final status once recorded: no `abort` may follow its event
         self.arm_cfg = profile.section("arm")
         self.timing = profile.section("timing")
         self.runner_cfg = profile.section("runner")
@@ -312,6 +313,11 @@ class Sweep:
         try:
             return self._run()
         except BaseException as exc:
+            if self._ended:
+                # The run ended and says so; a stop signal during its notification stops only that.
+                if isinstance(exc, (Interrupted, KeyboardInterrupt)):
+                    raise Interrupted(f"interrupted after the run was recorded as {self._ended}") from exc
+                raise
             self._record_end(exc)
             raise
 
@@ -354,9 +360,17 @@ class Sweep:
         total = [len(plan) if self.planner is None else max(self.planner.budget, len(plan))]
 
         def pending() -> Iterable[PlannedTrial]:
+            nonlocal status, message
             yield from remaining
             while self.planner is not None and not control.stop_requested:
-                batch = self.planner.next_batch(store)
+                try:
+                    with control.deciding():
+                        batch = self.planner.next_batch(store)
+                except BaseException as exc:
+                    if stop_in(exc, DecisionStopped) is None:
+                        raise
+                    status, message = "stopped", "stopped while the next batch was chosen; resume with --resume"
+                    return
                 if batch is not None:
                     with control.critical():
                         store.append_batch(batch.number, batch.trials, batch.decision)
@@ -476,6 +490,7 @@ class Sweep:
             finished = n_done == len(plan) and planned_out[0]
             final = "finished" if finished else {"alarm": "stopped"}.get(status, status)
             store.set_status(final, current_trial="", rig_time_s=f"{rig_now():.3f}", reason=message)
+            self._ended = final
         if not finished and status == "finished":
             status, message = "stopped", "stopped before the design was done; resume with --resume"
         self._emit("finish" if final == "finished" else "stop", message, counts=counts, rig_time_s=round(rig_now(), 3))
