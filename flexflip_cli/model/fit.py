@@ -81,12 +81,13 @@ def context_of(source: object, *, x_rule: str | None = None, x_tolerance: float 
     axes = repeats = None
     grid = manifest.get("grid") if isinstance(manifest, dict) else None
     if isinstance(grid, dict):
+        from flexflip_cli.errors import FlexflipError
         from flexflip_cli.grid import GridSpec
 
         try:
             spec = GridSpec.from_mapping(grid)
             axes, repeats = (spec.x.values(), spec.z.values(), spec.theta.values()), int(spec.repeats)
-        except Exception:  # an unreadable grid: count over the tested cells instead
+        except (FlexflipError, KeyError, TypeError, ValueError):  # unreadable: count over the tested cells
             axes = repeats = None
     adaptive = manifest.get("adaptive") if isinstance(manifest, dict) else None
     kw: dict[str, object] = {"seed": seed}
