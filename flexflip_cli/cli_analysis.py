@@ -209,7 +209,7 @@ def status(
     run: Annotated[Optional[Path], typer.Argument(help="Run directory, possibly being written.")] = None,
     watch: Annotated[bool, typer.Option(help="Refresh until the run reaches a final state.")] = False,
     interval_s: Annotated[float, typer.Option(help="Refresh period with --watch (s).")] = 2.0,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the status as one JSON object (a run directory).")]
+    as_json: Annotated[bool, typer.Option("--json", help="Print the status as one JSON object.")]
     = False,
     max_updates: Annotated[int, typer.Option(hidden=True)] = 0,
     store: StoreOpt = None,
@@ -225,12 +225,12 @@ def status(
     except FlexflipError as exc:
         raise _fail(exc) from None
     if not isinstance(source, Path):
-        _shared_status(source, watch, interval_s, max_updates)
+        _shared_status(source, watch, interval_s, max_updates, as_json)
         return
     directory_status(source, watch=watch, interval_s=interval_s, as_json=as_json, max_updates=max_updates)
 
 
-def _shared_status(ref, watch: bool, interval_s: float, max_updates: int) -> None:
+def _shared_status(ref, watch: bool, interval_s: float, max_updates: int, as_json: bool = False) -> None:
     from flexflip_cli.shared_store import format_shared_status, read_shared_status
 
     updates = 0
@@ -239,9 +239,10 @@ def _shared_status(ref, watch: bool, interval_s: float, max_updates: int) -> Non
             st = read_shared_status(ref)
         except FlexflipError as exc:
             raise _fail(exc) from None
-        typer.echo(format_shared_status(st))
+        typer.echo(json.dumps(st) if as_json else format_shared_status(st))
         updates += 1
         if not watch or st["state"] != "running" or (max_updates and updates >= max_updates):
             return
-        typer.echo("")
+        if not as_json:
+            typer.echo("")
         time.sleep(interval_s)

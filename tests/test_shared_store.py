@@ -612,6 +612,11 @@ def test_sweep_store_then_analysis_pull_and_push_round_trip(pg_server, tmp_path)
 
     st = flexflip("status", "--store", url, "--run", name)
     assert st.returncode == 0 and "status: finished" in st.stdout and "168/168" in st.stdout and "rigA@" in st.stdout
+    st = flexflip("status", "--store", url, "--run", name, "--json")
+    assert st.returncode == 0, st.stderr
+    doc = json.loads(st.stdout)  # one JSON object, as for a run directory
+    assert (doc["state"], doc["done"], doc["planned"]) == ("finished", 168, 168)
+    assert [r["rig_profile"] for r in doc["rigs"]] == ["rigA"]
     fit = flexflip("fit", "--store", url, "--run", name, "--json")
     assert fit.returncode == 0, fit.stderr
 
