@@ -113,8 +113,9 @@ def rates(
         typer.echo(json.dumps({"source": source, "configurations": json.loads(
             table.to_json(orient="records"))}, indent=2))
     elif as_csv:
-        typer.echo(f"# source: {source}")
-        typer.echo(table.to_csv(index=False, float_format="%.6g"), nl=False)
+        # Provenance as a column, as `export` writes it: a comment line would make pandas.read_csv
+        # read the whole table as one column.
+        typer.echo(table.assign(outcome_source=source).to_csv(index=False, float_format="%.6g"), nl=False)
     else:
         typer.echo(f"source   {source}")
         typer.echo(table.to_string(index=False, float_format=lambda v: f"{v:.3g}"))

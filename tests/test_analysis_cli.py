@@ -1,6 +1,8 @@
+import io
 import json
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import typer
 from typer.testing import CliRunner
@@ -126,6 +128,11 @@ def test_rates_json_and_csv_match_the_trials(run_dir: Path, tmp_path: Path) -> N
     assert some["wilson_low"] <= some["rate"] <= some["wilson_high"]
     res = runner.invoke(app, ["rates", str(run_dir), "--csv"])
     lines = res.stdout.splitlines()
-    assert lines[0] == "# source: mock surrogate"
-    assert lines[1] == "x_mm,z_mm,theta_deg,n,successes,rate,wilson_low,wilson_high"
-    assert len(lines) == 2 + len(rows)
+    assert lines[0] == "x_mm,z_mm,theta_deg,n,successes,rate,wilson_low,wilson_high,outcome_source"
+    assert len(lines) == 1 + len(rows)
+    # What `rates RUN --csv > r.csv` gives pandas: the table, each row saying where it came from.
+    read = pd.read_csv(io.StringIO(res.stdout))
+    assert list(read.columns[:5]) == ["x_mm", "z_mm", "theta_deg", "n", "successes"]
+    assert len(read) == len(rows) and set(read["outcome_source"]) == {"mock surrogate"}
+    again = read[(read.x_mm == 60) & (read.z_mm == 127) & (read.theta_deg == 6)].iloc[0]
+    assert (again["n"], again["successes"]) == (some["n"], some["successes"])
