@@ -50,6 +50,8 @@ TRIAL_FIELDS: tuple[tuple[str, str, str | None, str], ...] = (
     ("rig_profile", "string", None, "name of the hardware profile the trial ran with"),
     ("rig_profile_hash", "string", None, "digest of that profile as loaded"),
     ("rig_host", "string", None, "host that drove the rig"),
+    ("outcome_source", "string", None, "where the outcome came from: rig (a real success judge decided), "
+                                       "mock surrogate or mechanics dry run (simulated, not measured)"),
 )
 ATTEMPT_FIELDS: tuple[tuple[str, str, str | None, str], ...] = (
     ("id", "integer", None, "attempt row number"),
@@ -110,7 +112,7 @@ def _slug(text: str) -> str:
 def write_package(run_dir: Path, out_dir: Path) -> list[Path]:
     """Write the run at run_dir as a data package in out_dir (which must not exist); the files written."""
     from flexflip_cli.backends.judges import FAILURE_MODES
-    from flexflip_cli.store import read_attempts, read_manifest, read_trials
+    from flexflip_cli.store import read_attempts, read_manifest, read_trials_with_source
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     if out_dir.exists() or out_dir.is_symlink():
@@ -121,7 +123,7 @@ def write_package(run_dir: Path, out_dir: Path) -> list[Path]:
     if not os.access(parent, os.W_OK):
         raise StoreError(f"{out_dir}: {parent} is not writable")
     manifest = read_manifest(run_dir)
-    trials, attempts = read_trials(run_dir), read_attempts(run_dir)
+    trials, attempts = read_trials_with_source(run_dir), read_attempts(run_dir)
     try:
         import pyarrow  # noqa: F401
     except ImportError:
@@ -176,7 +178,8 @@ def _build(tmp: Path, run_dir: Path, manifest: dict[str, Any], trials, attempts,
     descriptor = {
         "name": _slug(run_dir.name), "title": title,
         "description": "Flex-and-flip grasping trials of a paper strip (Jiang, Nazir, Abbasnejad, Seo), "
-                       "recorded by flexflip: one row per trial with the hand configuration and outcome.",
+                       "recorded by flexflip: one row per trial with the hand configuration and outcome. "
+                       f"Outcomes: {_outcomes_text(manifest)}.",
         "created": manifest.get("started_at") or manifest.get("created_at") or "",
         "keywords": ["robotics", "manipulation", "deformable linear objects", "flex-and-flip"],
         "resources": resources,
@@ -204,6 +207,27 @@ def _figures(tmp: Path, trials) -> tuple[list[Path], str]:
         return [], f"No figures: the threshold fit is not defined for this run ({err})."
 
 
+def _outcomes_text(manifest: dict[str, Any]) -> str:
+    """Where the outcomes came from, in words that keep a simulated data set from reading as measured."""
+    from flexflip_cli.analysis.provenance import source_of_manifest
+
+    source = source_of_manifest(manifest)
+    if source == "rig":
+        return "rig, measured (a real success judge decided each trial)"
+    if source in ("mock surrogate", "mechanics dry run"):
+        return f"{source}, simulated by flexflip's mock rig: not a measurement"
+    return source
+
+
+def _devices_text(manifest: dict[str, Any]) -> str:
+    """Each device kind and its backend as the run used it (every one a mock with --dry-run)."""
+    profile = manifest.get("profile") if isinstance(manifest.get("profile"), dict) else {}
+    devices = profile.get("devices") if isinstance(profile.get("devices"), dict) else {}
+    dry = bool(manifest.get("dry_run"))
+    text = ", ".join(f"{kind} {'mock' if dry else backend}" for kind, backend in devices.items()) or "not recorded"
+    return text + ("; --dry-run (every device a mock)" if dry else "")
+
+
 def _readme(title: str, run_dir: Path, manifest: dict[str, Any], trials, attempts, tables, note: str) -> str:
     counts = trials["outcome"].value_counts().to_dict()
     lines = [f"# {title}", "",
@@ -212,7 +236,8 @@ def _readme(title: str, run_dir: Path, manifest: dict[str, Any], trials, attempt
              "strip's tip on the table, X into the strip, Z up; θ rotates the wrist, positive raising finger #2.", "",
              "## Run", "",
              f"- source run directory: `{run_dir.name}`",
-             f"- dry run (mock devices): {manifest.get('dry_run')}",
+             f"- outcomes: {_outcomes_text(manifest)} (column `outcome_source`)",
+             f"- devices: {_devices_text(manifest)}",
              f"- seed: {manifest.get('seed')}; order: {manifest.get('order')}",
              f"- trials: {len(trials)} ({', '.join(f'{k} {v}' for k, v in sorted(counts.items()))}); "
              f"other attempts: {len(attempts)}", "",

@@ -762,6 +762,16 @@ def read_trials(path: Path) -> pd.DataFrame:
     return _read_table(path, "SELECT * FROM trials ORDER BY trial_index")
 
 
+def read_trials_with_source(path: Path) -> pd.DataFrame:
+    """The trial rows with the run's `outcome_source` on every row, so an exported table cannot
+    lose where its outcomes came from (a synthetic table read as a measurement)."""
+    from flexflip_cli.analysis.provenance import source_of_manifest
+
+    df = read_trials(path)
+    df.insert(len(df.columns), "outcome_source", source_of_manifest(read_manifest(path)))
+    return df
+
+
 def read_attempts(path: Path) -> pd.DataFrame:
     """Every attempt that did not give a trial's final row (faults, aborted), in order."""
     return _read_table(path, "SELECT * FROM attempts ORDER BY id")
@@ -804,11 +814,7 @@ def export_run(path: Path, csv: Path | None = None, parquet: Path | None = None)
             import pyarrow  # noqa: F401
         except ImportError:
             raise StoreError("Parquet export needs pyarrow (pip install pyarrow)") from None
-    from flexflip_cli.analysis.provenance import source_of_manifest
-
-    df = read_trials(path)
-    # Every exported row says where its outcome came from, so a CSV cannot lose it.
-    df.insert(len(df.columns), "outcome_source", source_of_manifest(read_manifest(path)))
+    df = read_trials_with_source(path)
     written = []
     jobs = [(Path(t), w) for t, w in ((csv, lambda p: df.to_csv(p, index=False)),
                                       (parquet, lambda p: df.to_parquet(p, index=False))) if t is not None]

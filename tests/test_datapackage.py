@@ -54,13 +54,34 @@ def test_package_validates_and_holds_the_journal(run_dir: Path, tmp_path: Path) 
     # The tables are the journal's rows, in CSV and in Parquet.
     want = _journal(run_dir, "trials").sort_values("trial_index").reset_index(drop=True)
     for got in (pd.read_csv(pkg / "data" / "trials.csv"), pd.read_parquet(pkg / "data" / "trials.parquet")):
-        assert list(got.columns) == list(want.columns) and len(got) == len(want)
+        assert list(got.columns) == [*want.columns, "outcome_source"] and len(got) == len(want)
+        assert set(got["outcome_source"]) == {"mock surrogate"}  # every row: a synthetic package says so
         assert (got["trial_index"].to_numpy() == want["trial_index"].to_numpy()).all()
         assert (got["outcome"].astype(str).to_numpy() == want["outcome"].to_numpy()).all()
         assert got["x_mm"].to_numpy() == pytest.approx(want["x_mm"].to_numpy())
     assert json.loads((pkg / "manifest.json").read_text()) == json.loads((run_dir / "manifest.json").read_text())
     readme = (pkg / "README.md").read_text()
     assert "trial_index" in readme and "datapackage.json" in readme
+    assert "`outcome_source`" in readme and fields["outcome_source"]["type"] == "string"
+    # The mock rig's outcomes are simulated: neither the README nor the descriptor reads as measured.
+    assert "- outcomes: mock surrogate, simulated by flexflip's mock rig: not a measurement" in readme
+    assert "dry run (mock devices): False" not in readme
+    assert "- devices: arm mock, regulators mock, camera mock, localizer mock, judge mock" in readme
+    assert "not a measurement" in desc["description"]
+
+
+def test_package_of_a_dry_run_says_every_device_was_a_mock(tmp_path: Path) -> None:
+    from helpers import PAPER_PROFILE
+
+    run, pkg = tmp_path / "r", tmp_path / "pkg"
+    r = invoke("trials", "--at", "60,127,6.2", "--repeats", "4", "--label", "dry", "--profile", PAPER_PROFILE,
+               "--dry-run", "--outcome-model", "mechanics", "--out", run)
+    assert r.exit_code == 0, r.output
+    assert invoke("export", run, "--package", pkg).exit_code == 0
+    readme = (pkg / "README.md").read_text()
+    assert "- outcomes: mechanics dry run, simulated by flexflip's mock rig: not a measurement" in readme
+    assert "--dry-run (every device a mock)" in readme and "arm mock" in readme
+    assert set(pd.read_csv(pkg / "data" / "trials.csv")["outcome_source"]) == {"mechanics dry run"}
 
 
 def test_the_schema_catches_a_row_outside_its_enumerations(run_dir: Path, tmp_path: Path) -> None:
