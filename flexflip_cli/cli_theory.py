@@ -177,7 +177,7 @@ def load_mechanics_config(profile: Path):  # -> MechanicsConfig
 def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV with p_mpa, curvature_per_mm"),
                      images: Optional[Path] = typer.Option(None, "--images", help="directory of finger images"),
                      pressures: Optional[str] = typer.Option(None, "--pressures", help="comma-separated MPa, one per image (sorted by name)"),
-                     mm_per_px: float = typer.Option(1.0, "--mm-per-px", help="image scale"),
+                     mm_per_px: Optional[float] = typer.Option(None, "--mm-per-px", help="image scale in mm per pixel; needed with --images (measure a ruler in the frame)"),
                      out: Optional[Path] = typer.Option(None, "--out", help="write k_per_mpa and r2 as JSON"),
                      plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 4: writes PLOT's .png and .svg"),
                      width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
@@ -190,7 +190,10 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
     try:
         if (csv is None) == (images is None):
             raise InputError("give exactly one of --csv or --images")
-        if not (math.isfinite(mm_per_px) and mm_per_px > 0):
+        if images is not None and mm_per_px is None:
+            # A guessed scale would scale k by the same unknown factor, silently.
+            raise InputError("--images needs --mm-per-px, the images' scale in mm per pixel (measure a ruler in the frame)")
+        if mm_per_px is not None and not (math.isfinite(mm_per_px) and mm_per_px > 0):
             raise InputError("--mm-per-px: must be a positive number")
         if width not in WIDTHS_IN:
             raise InputError("--width: single or double")

@@ -226,6 +226,20 @@ def test_calibrate_finger_plot_writes_fig4_at_print_width(tmp_path: Path, width:
     assert any("R²" in t for t in svg_texts(svg))
 
 
+def test_calibrate_finger_images_without_a_scale_is_refused(tmp_path: Path) -> None:
+    """Good images, no --mm-per-px: refused, not fitted at an assumed 1 mm per pixel."""
+    cv2 = pytest.importorskip("cv2")
+    images = tmp_path / "fingers"
+    images.mkdir()
+    for i, p in enumerate(FINGER_PRESSURES):
+        cv2.imwrite(str(images / f"p{i}.png"), _render_finger(cv2, 1.0 / (FINGER_K_PER_MPA * p), 100.0, 10.0, 0.25, False, seed=i))
+    out = tmp_path / "k.json"
+    r = CliRunner().invoke(_app(), ["calibrate-finger", "--images", str(images),
+                                    "--pressures", ",".join(map(str, FINGER_PRESSURES)), "--out", str(out)])
+    assert r.exit_code == 2 and not out.exists()
+    assert r.stderr.count("\n") == 1 and "--images needs --mm-per-px" in r.stderr
+
+
 @pytest.mark.parametrize("args", [
     ["--csv", "missing.csv"],
     ["--images", "nodir", "--pressures", "0.1"],
@@ -234,6 +248,7 @@ def test_calibrate_finger_plot_writes_fig4_at_print_width(tmp_path: Path, width:
     ["--csv", "c.csv", "--plot", "no/such/dir/f.png"],
     ["--images", "imgs", "--pressures", "0.1,0.2"],
     ["--images", "imgs", "--pressures", "0.1"],
+    ["--images", "imgs", "--pressures", "0.1", "--mm-per-px", "-1"],
 ])
 def test_calibrate_finger_bad_input_is_one_line_and_writes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, args: list[str]) -> None:
     monkeypatch.chdir(tmp_path)
