@@ -67,6 +67,25 @@ def test_report_content(report: Path) -> None:
     assert "localize" in page and "judge" in page
 
 
+def test_report_timing_gives_the_profiles_time_of_each_phase(tmp_path: Path) -> None:
+    from tests.helpers import invoke
+
+    run = tmp_path / "run"
+    r = invoke("sweep", "--x", "60:60:10", "--z", "126:128:1", "--theta", "5:6:1", "--repeats", "1", "--out", run)
+    assert r.exit_code == 0, r.output
+    page = write_report(run, tmp_path / "out", n_boot=0).read_text(encoding="utf-8")
+    timing = page[page.index("Timing per phase"):]
+    timing = timing[:timing.index("</table>")]
+    profile_s = {}
+    for row in re.findall(r"<tr>(.*?)</tr>", timing)[1:]:
+        cells = re.findall(r"<td[^>]*>(.*?)</td>", row)
+        profile_s[cells[0]] = cells[-1]
+    timing_table = json.loads((run / "manifest.json").read_text())["profile"]["timing"]
+    for phase in ("localize", "fix", "flex", "judge", "reset"):
+        assert float(profile_s[phase]) == timing_table[f"{phase}_s"]
+    assert profile_s["move"] == "–"  # a move's time depends on the configuration: no single profile value
+
+
 def test_report_has_no_external_resources(report: Path) -> None:
     page = report.read_text(encoding="utf-8")
     refs = re.findall(r'(?:src|href)\s*=\s*"([^"]*)"', page) + re.findall(r"url\(([^)]*)\)", page)

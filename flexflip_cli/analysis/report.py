@@ -202,6 +202,8 @@ def _timing_section(df: pd.DataFrame, manifest: dict[str, object]) -> str:
             for name, seconds in (phases.items() if isinstance(phases, dict) else ()):
                 if isinstance(seconds, (int, float)) and math.isfinite(seconds):
                     measured.setdefault(name, []).append(float(seconds))
+    # The profile names a phase's time `<phase>_s` (timing.localize_s); the journal names it `<phase>`.
+    planned = {k.removesuffix("_s"): v for k, v in planned.items() if k.endswith("_s") and k.removesuffix("_s") in PHASES}
     names = [p for p in PHASES if p in measured or p in planned]
     names += sorted(set(measured) - set(names))
     rows = []
