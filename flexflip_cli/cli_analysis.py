@@ -155,12 +155,15 @@ def table(
     as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
     store: StoreOpt = None,
     run_names: Annotated[Optional[list[str]], typer.Option("--run", help="Shared run name(s) in --store.")] = None,
-    paper: Annotated[bool, typer.Option("--paper", help="Beside each run, the paper's Table II row for the same paper (by strip.gsm).")] = False,
+    paper: Annotated[bool, typer.Option("--paper", help="Beside each run, the paper's Table II row for the same paper "
+                                        "(by the grammage its label names and its profile's strip.gsm).")] = False,
+    pool: Annotated[bool, typer.Option("--pool", help="Allow a run of several configurations: one row pooling them all.")]
+    = False,
 ) -> None:
     """Print the paper's Table II (successes/trials, rate, Wilson 95 % CI) for the runs given."""
     from flexflip_cli.analysis.load import load_trials, read_manifest
     from flexflip_cli.analysis.provenance import source_of_trials
-    from flexflip_cli.analysis.table import format_table, table_records, table_rows
+    from flexflip_cli.analysis.table import format_table, n_configurations, table_records, table_rows
     from flexflip_cli.cli_shared import shared_ref
 
     try:
@@ -171,8 +174,18 @@ def table(
             raise InputError("give validation runs (directories or CSVs), or --store URL --run NAME")
         labelled = []
         grammages: list[float | None] = []
+        pooled: list[str] = []
         for run in sources:
             df = load_trials(run)
+            n_configs = n_configurations(df)
+            name = run if isinstance(run, Path) else run.name
+            if n_configs > 1 and not pool:
+                # Table II rows are validation runs at one configuration; pooling a grid's rates is
+                # a different number, given only when asked for.
+                raise InputError(f"{name} holds {n_configs} configurations, Table II one per run "
+                                 f"(flexflip trials); `flexflip rates` gives each, --pool one row of them all")
+            if n_configs > 1:
+                pooled.append(f"{name}: one row pooling {n_configs} configurations")
             manifest = read_manifest(run) if not isinstance(run, Path) or run.is_dir() else {}
             if not isinstance(run, Path):
                 label = manifest.get("label") or run.name
@@ -184,18 +197,20 @@ def table(
         rows = table_rows(labelled)
     except FlexflipError as exc:
         raise _fail(exc) from None
+    for note in pooled:
+        typer.echo(f"flexflip: note: {note}", err=True)
     if not paper:
         typer.echo(json.dumps(table_records(rows), indent=2) if as_json else format_table(rows))
         return
-    from flexflip_cli.analysis.table import format_table_with_paper, paper_row
+    from flexflip_cli.analysis.table import format_table_with_paper, match_paper
 
-    papers = [paper_row(g) for g in grammages]
+    matches = [match_paper(row.label, g) for row, g in zip(rows, grammages)]
     if as_json:
-        records = [{**r, "gsm": g, "paper": None if p is None else p.to_json()}
-                   for r, g, p in zip(table_records(rows), grammages, papers)]
+        records = [{**r, "gsm": m.gsm, "paper": None if m.row is None else m.row.to_json(), "paper_match": m.to_json()}
+                   for r, m in zip(table_records(rows), matches)]
         typer.echo(json.dumps(records, indent=2))
     else:
-        typer.echo(format_table_with_paper(rows, papers))
+        typer.echo(format_table_with_paper(rows, matches))
 
 
 def _run_gsm(manifest: dict) -> float | None:

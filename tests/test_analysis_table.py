@@ -1,3 +1,5 @@
+import json
+
 import pytest
 import numpy as np
 import pandas as pd
@@ -80,3 +82,58 @@ def test_table_paper_puts_the_papers_row_beside_each_run(tmp_path, gsm, paper) -
         assert rec["paper"]["rate_ci95"] == pytest.approx(list(_wilson(k, n)), abs=1e-12)
     text = invoke("table", run, "--paper").stdout
     assert "Paper's Table II" in text and ((f"{paper[0]}/{paper[1]}" in text) if paper else "–" in text)
+
+
+def test_table_paper_sets_each_run_beside_its_own_papers_row_and_says_which(tmp_path) -> None:
+    """The tour's lines: the default (mock) profile's strip.gsm is 80, whatever the label says."""
+    import json as _json
+
+    from helpers import PAPER_PROFILE, invoke
+
+    runs = {}
+    for name, label, extra in (
+        ("v70", "Writing paper (70 gsm)", ["--seed", "70"]),
+        ("v80", "Printing paper (80 gsm)", []),
+        ("m70", "Writing paper (70 gsm)", ["--gsm", "70", "--profile", PAPER_PROFILE, "--dry-run",
+                                           "--outcome-model", "mechanics"]),
+        ("plain", "Validation", []),
+    ):
+        runs[name] = tmp_path / name
+        r = invoke("trials", "--at", "60,127,6.2", "--repeats", "6", "--label", label, *extra, "--out", runs[name])
+        assert r.exit_code == 0, r.output
+    r = invoke("table", *runs.values(), "--paper", "--json")
+    assert r.exit_code == 0, r.output
+    rec = dict(zip(runs, _json.loads(r.stdout)))
+    # Label and profile disagree: which paper was tested is not known, so no row is set beside it.
+    assert rec["v70"]["paper"] is None and rec["v70"]["gsm"] is None
+    assert "label 70 gsm ≠ profile's strip.gsm 80" in rec["v70"]["paper_match"]["note"]
+    assert (rec["v80"]["paper"]["label"], rec["v80"]["paper"]["successes"]) == ("Printing paper (80 gsm)", 56)
+    assert rec["v80"]["paper_match"]["by"] == "label and strip.gsm"
+    assert (rec["m70"]["paper"]["label"], rec["m70"]["paper"]["successes"]) == ("Writing Paper (70 gsm)", 51)
+    assert (rec["plain"]["paper"]["successes"], rec["plain"]["paper_match"]["by"]) == (56, "strip.gsm")
+    text = invoke("table", *runs.values(), "--paper").stdout.splitlines()
+    v70, v80, m70, plain = text[2:6]
+    assert v70.split()[-2:] == ["–", "–"] and "56/65 = 86.2 %" in v80 and "56/65 = 86.2 %" in plain
+    assert "51/65 = 78.5 %" in m70
+    assert "outcomes of Writing paper (70 gsm): mock surrogate" in text
+    assert "outcomes of Writing paper (70 gsm): mechanics dry run" in text
+    assert "paper's rows: Jiang et al., Table II (measured), by grammage:" in text
+    assert "  Writing paper (70 gsm): none (label 70 gsm ≠ profile's strip.gsm 80)" in text
+    assert "  Printing paper (80 gsm): Printing paper (80 gsm), by label and strip.gsm" in text
+    assert "  Writing paper (70 gsm): Writing Paper (70 gsm), by label and strip.gsm" in text
+    assert "  Validation: Printing paper (80 gsm), by strip.gsm" in text
+
+
+def test_table_of_a_grid_run_is_refused_unless_pooled(tmp_path) -> None:
+    from helpers import invoke
+
+    run = tmp_path / "grid"
+    r = invoke("sweep", "--x", "50:60:10", "--z", "126:127:1", "--theta", "5:6:1", "--repeats", "2", "--out", run)
+    assert r.exit_code == 0, r.output
+    r = invoke("table", run)
+    assert r.exit_code == 2 and r.stdout == ""
+    assert r.stderr.count("\n") == 1 and "holds 8 configurations" in r.stderr and "--pool" in r.stderr
+    r = invoke("table", run, "--pool", "--json")
+    assert r.exit_code == 0, r.output
+    (rec,) = json.loads(r.stdout)
+    assert rec["trials"] == 16 and "one row pooling 8 configurations" in r.stderr

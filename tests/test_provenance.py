@@ -21,7 +21,7 @@ def test_a_mock_sweep_is_labelled_as_the_surrogate_everywhere(tmp_path) -> None:
     assert r.stdout.splitlines()[0] == "source   mock surrogate"
     assert json.loads(invoke("fit", run, "--json", "--n-boot", 0).stdout)["source"] == "mock surrogate"
     assert json.loads(invoke("rates", run, "--json").stdout)["source"] == "mock surrogate"
-    assert "outcomes from: mock surrogate" in invoke("table", run).stdout
+    assert "outcomes from: mock surrogate" in invoke("table", run, "--pool").stdout
     r = invoke("export", run, "--csv", tmp_path / "t.csv")
     assert r.exit_code == 0, r.output
     csv = pd.read_csv(tmp_path / "t.csv")

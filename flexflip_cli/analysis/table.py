@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -62,12 +63,20 @@ def format_table(rows: Sequence[TableRow]) -> str:
         out.append("  ".join([label, *rest]).rstrip())
         if i == 0:
             out.append("-" * len(out[0]))
+    return "\n".join(out + _source_lines(rows))
+
+
+def _source_lines(rows: Sequence[TableRow]) -> list[str]:
+    """Where each row's outcomes came from: one line when the runs share a source."""
     sources = sorted({row.source for row in rows if row.source})
     if len(sources) == 1:
-        out.append(f"outcomes from: {sources[0]}")
-    elif sources:
-        out += [f"outcomes of {row.label}: {row.source}" for row in rows if row.source]
-    return "\n".join(out)
+        return [f"outcomes from: {sources[0]}"]
+    return [f"outcomes of {row.label}: {row.source}" for row in rows if row.source]
+
+
+def n_configurations(df: pd.DataFrame) -> int:
+    """Distinct (x, z, θ) configurations among the counted trials (1 for a validation run)."""
+    return int(len(counted_trials(df)[["x_mm", "z_mm", "theta_deg"]].drop_duplicates()))
 
 
 def table_records(rows: Sequence[TableRow]) -> list[dict[str, object]]:
@@ -82,6 +91,50 @@ PAPER_TABLE_II: dict[int, tuple[str, int, int]] = {
     160: ("Kraft Paper (160 gsm)", 59, 65), 200: ("Color Cardboard (200 gsm)", 61, 65),
 }
 PAPER_HEADER = ("Paper's Table II", "Paper 95 % CI (Wilson)")
+PAPER_SOURCE = "Jiang et al., Table II"
+
+
+_GSM_IN_LABEL = re.compile(r"(\d+(?:\.\d+)?)\s*gsm\b", re.IGNORECASE)
+
+
+def label_gsm(label: str) -> float | None:
+    """The grammage a label names ("Writing paper (70 gsm)": 70); None if it names none or several."""
+    found = {float(m) for m in _GSM_IN_LABEL.findall(label)}
+    return found.pop() if len(found) == 1 else None
+
+
+@dataclass(frozen=True)
+class PaperMatch:
+    """Which row of the paper's Table II a run is set beside, the grammage that chose it and why."""
+
+    gsm: float | None
+    by: str | None  # "label", "strip.gsm" or "label and strip.gsm"; None when no grammage decided
+    row: TableRow | None
+    note: str
+
+    def to_json(self) -> dict[str, object]:
+        return {"gsm": self.gsm, "by": self.by, "row": None if self.row is None else self.row.label,
+                "note": self.note}
+
+
+def match_paper(label: str, profile_gsm: float | None) -> PaperMatch:
+    """The paper's row for a run: by the grammage its label names and its profile's strip.gsm.
+
+    When the two disagree no row is matched: which paper was on the rig is not known, so neither
+    is guessed (the profile's strip.gsm may be left at its default while the label names the paper).
+    """
+    named = label_gsm(label)
+    if named is not None and profile_gsm is not None and named != profile_gsm:
+        return PaperMatch(None, None, None, f"none (label {named:g} gsm ≠ profile's strip.gsm {profile_gsm:g})")
+    gsm = named if named is not None else profile_gsm
+    by = ("label and strip.gsm" if named is not None and profile_gsm is not None
+          else "label" if named is not None else "strip.gsm" if gsm is not None else None)
+    if gsm is None:
+        return PaperMatch(None, None, None, "none (no grammage in its label or profile)")
+    row = paper_row(gsm)
+    if row is None:
+        return PaperMatch(gsm, by, None, f"none (Table II has no {gsm:g} gsm paper; by {by})")
+    return PaperMatch(gsm, by, row, f"{row.label}, by {by}")
 
 
 def paper_row(gsm: float | None) -> TableRow | None:
@@ -90,14 +143,15 @@ def paper_row(gsm: float | None) -> TableRow | None:
         return None
     label, k, n = PAPER_TABLE_II[int(gsm)]
     return TableRow(label=label, successes=k, trials=n, rate=k / n, ci95=wilson_interval(k, n),
-                    source="Jiang et al., Table II")
+                    source=PAPER_SOURCE)
 
 
-def format_table_with_paper(rows: Sequence[TableRow], papers: Sequence[TableRow | None]) -> str:
-    """Table II of the runs with the paper's rate and Wilson interval for the same paper beside each row."""
+def format_table_with_paper(rows: Sequence[TableRow], matches: Sequence[PaperMatch]) -> str:
+    """Table II of the runs with the paper's rate and Wilson interval for the same paper beside each
+    row; below it, where the outcomes came from and which of the paper's rows each run was matched to."""
     head = HEADER + PAPER_HEADER
     lines = [head]
-    for row, paper in zip(rows, papers):
+    for row, paper in zip(rows, (m.row for m in matches)):
         extra = ("–", "–") if paper is None else (f"{paper.successes}/{paper.trials} = {paper.cells()[2]}", paper.cells()[3])
         lines.append(row.cells() + extra)
     widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
@@ -107,5 +161,8 @@ def format_table_with_paper(rows: Sequence[TableRow], papers: Sequence[TableRow 
         out.append("  ".join(cells).rstrip())
         if i == 0:
             out.append("-" * len(out[0]))
+    out += _source_lines(rows)
+    out.append(f"paper's rows: {PAPER_SOURCE} (measured), by grammage:")
+    out += [f"  {row.label}: {m.note}" for row, m in zip(rows, matches)]
     return "\n".join(out)
 
