@@ -37,7 +37,18 @@ class AxisRange:
             values = [values[0], values[0], 1.0]
         if len(values) != 3:
             raise GridError(f"--{name}: expected START:STOP:STEP, got {text!r}")
-        return cls.checked(*values, name=name)
+        return cls.checked(*values, name=name).reaching_stop(f"--{name} {text.strip()}")
+
+    def reaching_stop(self, where: str) -> AxisRange:
+        """This range, if STOP is one of its values; a range whose step passes STOP by is refused,
+        since an inclusive range that silently ends short is not what was asked for."""
+        last = float(self.values()[-1])
+        if not math.isclose(last, self.stop, rel_tol=0.0, abs_tol=1e-6 * max(1.0, abs(self.step))):
+            values = [f"{v:g}" for v in self.values()]
+            shown = ", ".join(values if len(values) <= 4 else [*values[:3], "…", values[-1]])
+            raise GridError(f"{where}: STOP {self.stop:g} is not reached by steps of {self.step:g} from {self.start:g} "
+                            f"(the values would be {shown}); give STOP {last:g} or {last + self.step:g}")
+        return self
 
     @classmethod
     def checked(cls, start: float, stop: float, step: float, name: str) -> AxisRange:
@@ -100,7 +111,11 @@ class GridSpec:
             raise GridError(f"cannot read grid file {path}: {exc}") from None
         except tomllib.TOMLDecodeError as exc:
             raise GridError(f"grid file {path}: malformed TOML: {exc}") from None
-        return cls.from_mapping(data, where=str(path))
+        spec = cls.from_mapping(data, where=str(path))
+        for name in ("x", "z", "theta"):
+            if name in data:
+                getattr(spec, name).reaching_stop(f"{path}: {name}")
+        return spec
 
     @classmethod
     def from_mapping(cls, data: dict, where: str = "grid") -> GridSpec:

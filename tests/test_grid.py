@@ -83,3 +83,31 @@ def test_grid_file(tmp_path):
     f.write_text("x = [50, 70\n")
     with pytest.raises(GridError, match="malformed"):
         GridSpec.from_toml(f)
+
+
+@pytest.mark.parametrize(("text", "values"), [("0:12:5", "0, 5, 10"), ("116:135:2", "116, 118, 120, …, 134")])
+def test_a_stop_the_step_does_not_reach_is_refused(text, values):
+    with pytest.raises(GridError, match=f"STOP .* is not reached .*{values}"):
+        AxisRange.parse(text, "theta")
+
+
+def test_ranges_that_reach_their_stop_are_kept_inclusive():
+    assert list(AxisRange.parse("0:10:5", "theta").values()) == [0, 5, 10]
+    assert list(AxisRange.parse("0.1:0.3:0.1", "z").values()) == pytest.approx([0.1, 0.2, 0.3])
+
+
+def test_a_grid_file_whose_stop_is_off_the_step_is_refused_but_a_stored_grid_still_loads(tmp_path):
+    grid = tmp_path / "g.toml"
+    grid.write_text("x = [50, 70, 10]\ntheta = [0, 12, 5]\n")
+    with pytest.raises(GridError, match="theta: STOP 12 is not reached"):
+        GridSpec.from_toml(grid)
+    # A run made before the check keeps resuming: its manifest's grid is read as it was.
+    assert list(GridSpec.from_mapping({"theta": [0, 12, 5]}).theta.values()) == [0, 5, 10]
+
+
+def test_plan_with_an_unreached_stop_exits_2_in_one_line():
+    from helpers import invoke
+
+    r = invoke("plan", "--theta", "0:12:5")
+    assert r.exit_code == 2 and r.stdout == "" and r.stderr.count("\n") == 1
+    assert "--theta 0:12:5: STOP 12 is not reached by steps of 5 from 0" in r.stderr and "give STOP 10 or 15" in r.stderr
