@@ -8,16 +8,9 @@ import sys
 
 import typer
 
+from flexflip_cli.durations import hms  # noqa: F401 - the one format of durations, for every command
+
 EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_STORAGE, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
-
-
-def hms(seconds: float) -> str:
-    """`[Dd ]H:MM:SS`, rounded to the second."""
-    seconds = max(0, int(round(seconds)))
-    d, rem = divmod(seconds, 86400)
-    h, rem = divmod(rem, 3600)
-    m, s = divmod(rem, 60)
-    return (f"{d}d " if d else "") + f"{h:d}:{m:02d}:{s:02d}"
 
 
 def ask_to_continue(reason: str) -> bool:

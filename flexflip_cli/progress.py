@@ -16,21 +16,11 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Iterator, TextIO
 
+from flexflip_cli.durations import hms
 from flexflip_cli.runner import SweepProgress
 
 MIN_BAR, MAX_BAR, BAR_FROM_COLUMNS = 10, 40, 40
 LINE_EVERY_FRACTION, LINE_EVERY_S = 0.01, 60.0
-
-
-def hms(seconds: float | None) -> str:
-    """Seconds as H:MM:SS (with days when over 24 h); '-' when unknown."""
-    if seconds is None or seconds != seconds or seconds == float("inf"):
-        return "-"
-    seconds = max(0, int(round(seconds)))
-    d, rem = divmod(seconds, 86400)
-    h, rem = divmod(rem, 3600)
-    m, s = divmod(rem, 60)
-    return (f"{d}d " if d else "") + f"{h:d}:{m:02d}:{s:02d}"
 
 
 @dataclass

@@ -66,7 +66,7 @@ def build_rig(prof: Profile, seed: int) -> Rig:
 def build_mock_rig(profile: Profile, seed: int, *, fault_rates: dict[str, float] | None = None) -> Rig:
     """The mock rig for a profile: its geometry, limits, timing and outcome model."""
     from flexflip_cli.backends.mock import (
-        FaultInjector, MockArm, MockCamera, MockJudge, MockLocalizer, MockRegulators, VirtualClock,
+        MOCK_FRAME_S, FaultInjector, MockArm, MockCamera, MockJudge, MockLocalizer, MockRegulators, VirtualClock,
     )  # fmt: skip
 
     timing = profile.section("timing")
@@ -78,8 +78,10 @@ def build_mock_rig(profile: Profile, seed: int, *, fault_rates: dict[str, float]
     return Rig(
         arm=MockArm(clock, profile.observe_pose(), overhead_s=timing["move_overhead_s"], faults=faults, seed=seed, record_calls=False),
         regulators=MockRegulators(profile.pressures.ceiling_mpa, faults=faults, seed=seed, record_calls=False),
-        camera=MockCamera(clock, faults=faults),
-        localizer=MockLocalizer(clock, profile.nominal_strip(), localize_s=timing["localize_s"], seed=seed, faults=faults),
+        # The profile's localize_s is the whole phase, the frame's grab included (as plan estimates it).
+        camera=MockCamera(clock, frame_s=min(MOCK_FRAME_S, timing["localize_s"]), faults=faults),
+        localizer=MockLocalizer(clock, profile.nominal_strip(), localize_s=max(0.0, timing["localize_s"] - MOCK_FRAME_S),
+                                seed=seed, faults=faults),
         judge=MockJudge(outcome_model(profile), clock, seed=seed, judge_s=timing["judge_s"]),
         clock=clock,
     )

@@ -116,17 +116,21 @@ def estimate_rig_time(profile: Profile, plan: list[PlannedTrial]) -> float:
     arm_cfg = profile.section("arm")
     observe = profile.observe_pose()
     strip = profile.nominal_strip()
-    fixed = timing["localize_s"] + timing["fix_s"] + timing["flex_s"] + timing["judge_s"] + timing["reset_s"]
+    fixed = timing["fix_s"] + timing["flex_s"] + timing["judge_s"] + timing["reset_s"]
+    # The strip is found again every `relocalize_every` trials (Sweep.run_trial), from the first.
+    localize_s = timing["localize_s"] * math.ceil(len(plan) / profile.section("runner")["relocalize_every"])
     clock = VirtualClock()
     arm = MockArm(clock, observe, overhead_s=timing["move_overhead_s"], record_calls=False)
-    moves_s = 0.0
+    # The safe start's move to the observe pose (Sweep._safe_start), before the first trial.
+    arm.move_to(observe, speed_mm_s=arm_cfg["speed_mm_s"], accel_mm_s2=arm_cfg["accel_mm_s2"])
+    moves_s = clock.now() if plan else 0.0
     for (x_mm, z_mm, theta_deg), n in Counter((t.x_mm, t.z_mm, t.theta_deg) for t in plan).items():
         start_s = clock.now()
         pre, target = profile.target_poses(strip, x_mm, z_mm, theta_deg)
         _approach(arm, pre, target, arm_cfg)
         _retreat(arm, pre, observe, arm_cfg)  # back at the observe pose for the next one
         moves_s += n * (clock.now() - start_s)
-    return moves_s + fixed * len(plan)
+    return moves_s + localize_s + fixed * len(plan)
 
 
 def _approach(arm: Arm, pre: Pose, target: Pose, arm_cfg: dict[str, Any]) -> None:

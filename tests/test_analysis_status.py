@@ -29,12 +29,36 @@ def test_status_of_a_half_done_run(tmp_path: Path) -> None:
     assert f"x {row['x_mm']:g} mm" in text
 
 
-def test_format_duration() -> None:
-    assert format_duration(12.4) == "12 s"
-    assert format_duration(250) == "4 min 10 s"
-    assert format_duration(7500) == "2 h 05 min"
-    assert format_duration(3 * 86400 + 4 * 3600) == "3 d 04 h"
-    assert format_duration(None) == "unknown"
+def test_format_duration_is_the_format_of_plan_and_sweep() -> None:
+    assert format_duration(12.4) == "0:00:12"
+    assert format_duration(250) == "0:04:10"
+    assert format_duration(7500) == "2:05:00"
+    assert format_duration(15 * 86400 + 10 * 3600 + 36 * 60 + 41) == "15d 10:36:41"
+    assert format_duration(None) == "unknown" and format_duration(float("nan")) == "unknown"
+
+
+def test_plan_sweep_status_and_report_give_one_rig_time(tmp_path: Path) -> None:
+    """plan's estimate is what the mock sweep takes, and every command writes it the same way."""
+    import json
+    import re
+
+    from tests.helpers import PAPER_PROFILE, invoke
+
+    grid = ["--x", "50:70:10", "--z", "120:130:2", "--theta", "0:12:3", "--repeats", "2"]
+    for profile in (["--profile", PAPER_PROFILE, "--dry-run"], []):
+        run = tmp_path / f"run{len(profile)}"
+        plan = invoke("plan", *grid, *profile[:2])
+        assert plan.exit_code == 0, plan.output
+        planned = re.search(r"^rig time   ≈ (\S+) ", plan.stdout, re.M).group(1)
+        estimate_s = json.loads(invoke("plan", *grid, *profile[:2], "--json").stdout)["estimated_rig_time_s"]
+        r = invoke("sweep", *grid, *profile, "--out", run, "--no-progress")
+        assert r.exit_code == 0, r.output
+        swept = re.search(r"rig time (\S+), wall", r.stderr).group(1)
+        state_s = float(dict(sqlite3.connect(run / "trials.sqlite").execute("SELECT key, value FROM state"))["rig_time_s"])
+        assert state_s == pytest.approx(estimate_s, abs=1.0)  # the localizer's jitter moves the arm a little
+        assert swept == planned
+        status = invoke("status", run).stdout
+        assert f"rig time  {swept}" in status and "ETA 0:00:00" in status
 
 
 def test_not_a_run(tmp_path: Path) -> None:

@@ -1,3 +1,4 @@
+import math
 import sqlite3
 
 import numpy as np
@@ -257,14 +258,34 @@ def test_the_rig_time_estimate_is_the_sum_of_its_trials_and_matches_a_mock_sweep
     prof = load_profile(PAPER_PROFILE)  # real geometry and timing: moves of unequal length
     grid = small_grid(repeats=3)
     plan = plan_order(grid, "random", 4)
+    assert prof.section("runner")["relocalize_every"] == 1
     estimate = estimate_rig_time(prof, plan)
-    one_by_one = [estimate_rig_time(prof, [t]) for t in plan]
-    assert estimate == pytest.approx(sum(one_by_one), rel=1e-12)
+    # One safe-start move to the observe pose per sweep, then each trial on its own.
+    safe_start_s = 2 * estimate_rig_time(prof, plan[:1]) - estimate_rig_time(prof, plan[:1] * 2)
+    assert safe_start_s == pytest.approx(prof.section("timing")["move_overhead_s"])
+    one_by_one = [estimate_rig_time(prof, [t]) - safe_start_s for t in plan]
+    assert estimate == pytest.approx(safe_start_s + sum(one_by_one), rel=1e-12)
     assert len({round(v, 6) for v in one_by_one}) > 1  # the moves do differ between configurations
     store, prof = new_run(tmp_path / "run", seed=4, grid=grid, profile=prof.as_dry_run())
     result = sweeps.run_stored(store, prof)
-    # The mock sweep also grabs a frame per trial and makes one safe-start move: within 2 %.
-    assert result.rig_time_s == pytest.approx(estimate, rel=0.02)
+    # What plan says is what the mock sweep takes (the localizer's jitter moves the arm a little).
+    assert result.rig_time_s == pytest.approx(estimate, abs=0.5)
+
+
+def test_the_rig_time_estimate_counts_one_localization_per_relocalize_every_trials(tmp_path):
+    from flexflip_cli.runner import estimate_rig_time
+
+    base = load_profile(PAPER_PROFILE)
+    text = PAPER_PROFILE.read_text()
+    assert text.count("relocalize_every = 1") == 1
+    every3 = tmp_path / "every3.toml"
+    every3.write_text(text.replace("relocalize_every = 1", "relocalize_every = 3"))
+    prof = load_profile(every3)
+    plan = plan_order(small_grid(repeats=3), "random", 4)
+    saved = (len(plan) - math.ceil(len(plan) / 3)) * base.section("timing")["localize_s"]
+    assert estimate_rig_time(prof, plan) == pytest.approx(estimate_rig_time(base, plan) - saved, rel=1e-12)
+    store, prof = new_run(tmp_path / "run", seed=4, grid=small_grid(repeats=3), profile=prof.as_dry_run())
+    assert sweeps.run_stored(store, prof).rig_time_s == pytest.approx(estimate_rig_time(prof, plan), abs=0.5)
 
 
 def test_a_signal_during_make_safe_waits_until_the_rig_is_safe():

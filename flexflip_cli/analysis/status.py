@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import math
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
 from flexflip_cli.analysis.journal import connect_readonly, read_manifest
+from flexflip_cli.durations import hms
 from flexflip_cli.errors import InputError
 
 
@@ -111,20 +111,8 @@ def read_status(run_dir: Path | str) -> RunStatus:
 
 
 def format_duration(seconds: float | None) -> str:
-    """Seconds as '3 d 04 h', '2 h 05 min', '4 min 10 s' or '12 s'."""
-    if seconds is None or not math.isfinite(seconds):
-        return "unknown"
-    s = int(round(seconds))
-    days, s = divmod(s, 86400)
-    hours, s = divmod(s, 3600)
-    minutes, s = divmod(s, 60)
-    if days:
-        return f"{days} d {hours:02d} h"
-    if hours:
-        return f"{hours} h {minutes:02d} min"
-    if minutes:
-        return f"{minutes} min {s:02d} s"
-    return f"{s} s"
+    """Seconds as every command prints a duration (`H:MM:SS`, days in front); 'unknown' if unknown."""
+    return hms(seconds, unknown="unknown")
 
 
 def format_status(st: RunStatus) -> str:

@@ -227,10 +227,13 @@ class MockRegulators:
         self.vent()
 
 
+MOCK_FRAME_S = 0.05  # a frame's grab on the mock camera (s)
+
+
 class MockCamera:
     """A camera whose frames are a tiny blank image; it only costs time and may drop frames."""
 
-    def __init__(self, clock: VirtualClock, *, frame_s: float = 0.05, faults: FaultInjector | None = None) -> None:
+    def __init__(self, clock: VirtualClock, *, frame_s: float = MOCK_FRAME_S, faults: FaultInjector | None = None) -> None:
         self.clock = clock
         self.frame_s = frame_s
         self.faults = faults or FaultInjector()
