@@ -2,6 +2,7 @@
 
 import json
 import re
+import shlex
 
 import pytest
 
@@ -137,3 +138,25 @@ def test_the_mechanics_dry_run_of_the_papers_grid_lands_near_the_papers_law(tmp_
     doc = json.loads(r.stdout)
     assert doc["law"]["slope_deg_per_mm"] == pytest.approx(-1.05, abs=0.005)
     assert any("do not match" in w for w in doc["checks"]["warnings"])
+
+
+def test_the_readmes_validation_rates_of_the_mechanics_dry_run_reproduce(tmp_path):
+    """README, Mechanics: its commands as written, for each grammage; the counts it quotes."""
+    from helpers import ROOT
+
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"Table II's 78\.5–95\.4 %:\n\n```sh\n(.*?)```", text, re.S).group(1).splitlines()
+    quoted = re.search(r"succeed (\d+)/65 \(([\d.]+) %\) at 70 gsm and (\d+)/65 \(([\d.]+) %\) at ([\d, and]+) gsm", text)
+    rest = [int(g) for g in re.findall(r"\d+", quoted.group(5))]
+    counts = {70: int(quoted.group(1)), **{g: int(quoted.group(3)) for g in rest}}
+    assert sorted(counts) == [70, 80, 100, 140, 160, 200]
+    trials_line, table_line = block
+    for gsm in counts:
+        args = shlex.split(trials_line.replace("G", str(gsm)).replace("runs/", f"{tmp_path}/"))[1:]
+        r = invoke(*args, "--no-progress")
+        assert r.exit_code == 0, r.output
+    r = invoke(*shlex.split(table_line.replace("runs/", f"{tmp_path}/"))[1:], "--json")
+    assert r.exit_code == 0, r.output
+    got = {rec["gsm"]: rec["successes"] for rec in json.loads(r.stdout)}
+    assert got == counts
+    assert f"{100 * counts[70] / 65:.1f}" == quoted.group(2) and f"{100 * counts[80] / 65:.1f}" == quoted.group(4)
