@@ -25,6 +25,8 @@ from flexflip_cli.errors import FlexflipError, InputError, Interrupted, SafetyEr
 # a user's own setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+from flexflip_cli.cli_common import CONTEXT_SETTINGS, FlexflipGroup  # noqa: E402
+
 app = typer.Typer(
     name="flexflip",
     help="Run, record and fit flex-and-flip grasping experiments.",
@@ -32,6 +34,8 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
     rich_markup_mode=None,  # help texts as written: "[hand]" is a profile table, not markup
+    cls=FlexflipGroup,
+    context_settings=CONTEXT_SETTINGS,
 )
 
 from flexflip_cli.cli_common import EXIT_HARDWARE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, EXIT_STORAGE  # noqa: F401

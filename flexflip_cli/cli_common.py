@@ -1,16 +1,71 @@
-"""What every command module shares: exit codes, durations as the CLI prints them, and the
-`pause` policy's question to the operator. It imports no command module, so `cli` and the
+"""What every command module shares: exit codes, durations as the CLI prints them, the help's
+conventions (`-h`, whole command summaries, no Python types) and the `pause` policy's question
+to the operator. It imports no command module, so `cli` and the
 modules it registers (`cli_shared`, `cli_analysis`, ...) can all use it without a circle."""
 
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import typer
+from typer.core import TyperGroup
 
 from flexflip_cli.durations import hms  # noqa: F401 - the one format of durations, for every command
 
 EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_STORAGE, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+
+
+# `-h` as well as `--help`, on every command (a group's setting is inherited by its commands).
+CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"]}
+
+
+def summary(command: Any) -> str:
+    """A command's line in its group's list: the first paragraph of its help, whole."""
+    text = command.short_help or (command.help or "").split("\n\n")[0]
+    return " ".join(text.split())
+
+
+# typer's type labels as help words, as click names them.
+_METAVARS = {"int": "INTEGER", "float": "NUMBER", "str": "TEXT", "path": "PATH", "Path": "PATH", "bool": "BOOLEAN"}
+
+
+def _metavar(label: str) -> str:
+    """`<list[Path]>` -> `PATH`, `<int>` -> `INTEGER`; a label of choices (`a|b`) stays as it is."""
+    inner = label.strip("<>").removeprefix("list[").removesuffix("]")
+    return _METAVARS.get(inner, inner.upper() if inner.isidentifier() else inner)
+
+
+def _plain_metavars(command: Any) -> None:
+    """Help in words, not Python types: `--profile PATH`, `RUNS...` rather than `<list[Path]>`."""
+    from typer.core import TyperArgument, TyperOption
+
+    for param in command.params:
+        if isinstance(param, TyperOption) and not (param.is_flag or param.count) and param.metavar is None:
+            param.metavar = _metavar(param.display_type(None))
+        elif isinstance(param, TyperArgument):
+            if param.metavar is None:
+                param.metavar = param.name.upper()
+            # The name says what to give; typer would add its annotation (`<list[Path]>`) after it.
+            param.display_type_rich = lambda ctx: None
+
+
+class FlexflipGroup(TyperGroup):
+    """The command groups of flexflip: each command listed with its whole summary (typer cuts them
+    at 45 characters or the first full stop, "Fig."), and every command's help without types."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        for command in self.commands.values():
+            if not isinstance(command, TyperGroup):
+                _plain_metavars(command)
+
+    def format_commands(self, ctx: Any, formatter: Any) -> None:
+        rows = [(name, summary(cmd)) for name in self.list_commands(ctx)
+                if (cmd := self.get_command(ctx, name)) is not None and not cmd.hidden]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
 
 
 def ask_to_continue(reason: str) -> bool:

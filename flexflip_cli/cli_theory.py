@@ -13,11 +13,13 @@ from typing import Optional
 
 import typer
 
+from flexflip_cli.cli_common import CONTEXT_SETTINGS, FlexflipGroup
 from flexflip_cli.errors import FlexflipError, InputError, ProfileError
 from flexflip_cli.files import atomic_outputs
 
 theory_app = typer.Typer(help="The paper's mechanics: elastica energy and friction maps, finger tip paths.",
-                         rich_markup_mode=None)  # help as written: "[hand]" names a profile table
+                         rich_markup_mode=None,  # help as written: "[hand]" names a profile table
+                         cls=FlexflipGroup, context_settings=CONTEXT_SETTINGS)
 
 
 def _fail(err: FlexflipError) -> None:

@@ -45,3 +45,46 @@ def test_plan_lists_every_violation(tmp_path):
     listed = [line for line in r.stderr.splitlines() if line.startswith("flexflip: violation: ")]
     total = int(re.search(r"flexflip: error: (\d+) pose/pressure limit violation", r.stderr).group(1))
     assert r.returncode == 2 and total > 20 and len(listed) == total
+
+
+def _commands(group, prefix=()):
+    """Every command of the CLI as (argv prefix, click command), groups included."""
+    yield prefix, group
+    for name, sub in getattr(group, "commands", {}).items():
+        yield from _commands(sub, (*prefix, name))
+
+
+def test_every_command_takes_h_and_shows_its_help_without_python_types():
+    import typer
+    from typer.testing import CliRunner
+
+    from flexflip_cli.cli import app
+
+    runner = CliRunner()
+    commands = list(_commands(typer.main.get_command(app)))
+    assert len(commands) > 20
+    for argv, _ in commands:
+        short, long = runner.invoke(app, [*argv, "-h"]), runner.invoke(app, [*argv, "--help"])
+        assert short.exit_code == 0 and short.stdout == long.stdout and "Usage: flexflip" in short.stdout, argv
+        types = re.findall(r"<(?:list\[)?(?:Path|path|str|int|float|bool)\]?>", short.stdout)
+        assert not types, (argv, types)
+    sweep = runner.invoke(app, ["sweep", "-h"]).stdout
+    assert re.search(r"-p, --profile PATH\s", sweep) and re.search(r"--repeats INTEGER\s", sweep)
+    assert re.search(r"^  RUNS\s+Validation runs", runner.invoke(app, ["table", "-h"]).stdout, re.M)
+
+
+def test_the_command_list_gives_each_summary_whole():
+    """Each command's line in `flexflip --help` is the first paragraph of its help, never cut."""
+    import typer
+    from typer.testing import CliRunner
+
+    from flexflip_cli.cli import app
+
+    for argv, group in _commands(typer.main.get_command(app)):
+        if not getattr(group, "commands", None):
+            continue
+        text = CliRunner().invoke(app, [*argv, "--help"], env={"COLUMNS": "200"}).stdout
+        listed = re.sub(r"\s+", " ", text.split("Commands:")[1])
+        for name, command in group.commands.items():
+            first = " ".join((command.short_help or command.help).split("\n\n")[0].split())
+            assert f"{name} {first}" in listed, (argv, name)
