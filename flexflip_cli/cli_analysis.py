@@ -123,7 +123,8 @@ def rates(
 
 def report(
     run: Annotated[Optional[Path], typer.Argument(help="Run directory.")] = None,
-    out: Annotated[Path, typer.Option("--out", help="Directory for report.html.")] = ...,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The page (a name ending .html) or a directory for "
+                                      "report.html and its figures.")] = ...,
     n_boot: Annotated[int, typer.Option(help="Bootstrap replicates.")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
     store: StoreOpt = None,
@@ -138,8 +139,10 @@ def report(
     try:
         validate_fit_options(DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, n_boot)
         check_fit_options(seed=seed)
-        if out.exists() and not out.is_dir():
-            raise InputError(f"--out {out} is an existing file; give a directory for report.html")
+        from flexflip_cli.analysis.report import is_page_path
+
+        if out.exists() and not out.is_dir() and not is_page_path(out):
+            raise InputError(f"--out {out} is an existing file; give a directory for report.html or a page NAME.html")
         source = source_of(run, store, run_name)
         if isinstance(source, Path) and not source.is_dir():
             raise InputError(f"{run} is not a run directory")

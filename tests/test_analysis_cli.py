@@ -64,6 +64,24 @@ def test_report_command(run_dir: Path, tmp_path: Path) -> None:
     assert (tmp_path / "rep" / "report.html").stat().st_size > 10000
 
 
+def test_report_out_a_page_name_writes_that_page(run_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "pages" / "report.html"
+    (tmp_path / "pages").mkdir()
+    res = runner.invoke(app, ["report", str(run_dir), "-o", str(out), "--n-boot", "0"])
+    assert res.exit_code == 0, res.output
+    assert out.is_file() and res.stdout.strip() == f"wrote {out}"
+    page = out.read_text(encoding="utf-8")
+    assert page.startswith("<!DOCTYPE html>") and page.count('src="data:image/png;base64,') >= 3
+    assert sorted(p.name for p in out.parent.iterdir()) == ["report.html"]  # the page alone, nothing left aside
+    # Run again: the page is replaced, as report.html in a directory is.
+    assert runner.invoke(app, ["report", str(run_dir), "--out", str(out), "--n-boot", "0"]).exit_code == 0
+    assert sorted(p.name for p in out.parent.iterdir()) == ["report.html"]
+    # A directory that happens to be named *.html keeps the old meaning.
+    (tmp_path / "old.html").mkdir()
+    assert runner.invoke(app, ["report", str(run_dir), "--out", str(tmp_path / "old.html"), "--n-boot", "0"]).exit_code == 0
+    assert (tmp_path / "old.html" / "report.html").is_file()
+
+
 def test_table_command_uses_labels(tmp_path: Path) -> None:
     runs = []
     for i, label in enumerate(("Writing Paper (70 gsm)", "Kraft Paper (160 gsm)")):

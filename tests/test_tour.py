@@ -31,7 +31,7 @@ def test_the_tour_block_is_found_and_runs_flexflip_only():
 
 
 # What the tour writes, checked after the lines that name it have run.
-TOUR_OUTPUTS = ("runs/a/manifest.json", "a.csv", "a.parquet", "figs", "report/report.html", "tag0.png",
+TOUR_OUTPUTS = ("runs/a/manifest.json", "a.csv", "a.parquet", "figs", "report.html", "tag0.png",
                 "map.csv", "fig3.png", "fig4.png", "fig6.png", "runs/m/trials.sqlite")
 
 

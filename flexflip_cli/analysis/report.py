@@ -6,6 +6,7 @@ import base64
 import html
 import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ from flexflip_cli.analysis.methods import FitReport, fit_report
 from flexflip_cli.analysis.provenance import source_of_manifest
 from flexflip_cli.analysis.status import format_duration, read_status
 from flexflip_cli.errors import InputError
+from flexflip_cli.files import atomic_outputs
 
 PHASES: tuple[str, ...] = ("move", "localize", "fix", "flex", "judge", "reset")
 
@@ -274,11 +276,29 @@ def _adaptive_section(run_dir: Path, df: pd.DataFrame, fig_dir: Path) -> str:
     return table + "".join(figs)
 
 
+def is_page_path(out: Path) -> bool:
+    """Whether `report --out` names the page (`report.html`) rather than a directory for it."""
+    return Path(out).suffix.lower() in (".html", ".htm") and not Path(out).is_dir()
+
+
 def write_report(run_dir: Path | str, out_dir: Path | str, *,
                  threshold: float = DEFAULT_THRESHOLD, x_fraction: float = DEFAULT_X_FRACTION,
                  n_boot: int = 1000, seed: int = 0) -> Path:
-    """Write out_dir/report.html (and the figures it embeds under out_dir/figures); its path."""
+    """Write out_dir/report.html (and the figures it embeds under out_dir/figures); its path.
+
+    An out_dir named `*.html` that is not a directory is the page itself: written there, its
+    figures embedded only (the page is self-contained), so one file is what appears.
+    """
     run_dir, out_dir = Path(run_dir), Path(out_dir)
+    if is_page_path(out_dir):
+        import tempfile
+
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix=".flexflip-report.", dir=out_dir.parent) as tmp:
+            made = write_report(run_dir, tmp, threshold=threshold, x_fraction=x_fraction, n_boot=n_boot, seed=seed)
+            with atomic_outputs(out_dir) as (partial,):
+                os.replace(made, partial)
+        return out_dir
     df = load_trials(run_dir)
     manifest = read_manifest(run_dir) if run_dir.is_dir() else {}
     status_html = ""
