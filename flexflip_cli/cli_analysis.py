@@ -38,7 +38,8 @@ def fit(
     n_boot: Annotated[int, typer.Option(
         help="Bootstrap replicates / parameter draws (0: no intervals).")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
-    plot: Annotated[Optional[Path], typer.Option(help="Write the figures (PNG, SVG) here.")]
+    plot: Annotated[Optional[Path], typer.Option(
+        help="Write the figures (PNG, SVG) into this directory, or Fig. 5 as NAME.png / NAME.svg and the rest beside it.")]
     = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the fit as JSON.")] = False,
     by: Annotated[Optional[str], typer.Option("--by", help="rig: per-rig success rates where the rigs share configurations.")]
@@ -71,14 +72,14 @@ def fit(
                             source=source_of_trials(source, df))
         paths = []
         if plot is not None:
-            from flexflip_cli.analysis.figures import write_figures
+            from flexflip_cli.analysis.figures import figure_target, write_figures
 
             paths = write_figures(df, result.law, plot)
             if not isinstance(source, Path) or source.is_dir():  # a run directory or a shared run
                 from flexflip_cli.adaptive.figures import write_adaptive_figures
                 from flexflip_cli.store import read_batches
 
-                paths += write_adaptive_figures(df, read_batches(source), plot)
+                paths += write_adaptive_figures(df, read_batches(source), figure_target(plot)[0])
     except FlexflipError as exc:
         raise _fail(exc) from None
     typer.echo(json.dumps(result.to_json(), indent=2) if as_json else format_report(result))

@@ -36,6 +36,22 @@ def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
     assert docs["band"]["law"]["slope_ci95"][0] < -0.9 < docs["band"]["law"]["slope_ci95"][1]
 
 
+def test_fit_plot_a_file_name_writes_fig5_there_and_the_rest_beside_it(run_dir: Path, tmp_path: Path) -> None:
+    from tests.figure_checks import png_size_px
+
+    res = runner.invoke(app, ["fit", str(run_dir), "--n-boot", "0", "--plot", str(tmp_path / "fig5.png")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "fig5.png").is_file() and (tmp_path / "fig5.svg").is_file()  # files, not a directory
+    assert min(png_size_px(tmp_path / "fig5.png")) > 100
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        f"{stem}.{fmt}" for stem in ("fig5", "rate_per_x", "feasible_per_x") for fmt in ("png", "svg"))
+    assert f"wrote {tmp_path / 'fig5.png'}" in res.stdout
+    # Run again: the figures are replaced, as `theory --plot` replaces its file.
+    assert runner.invoke(app, ["fit", str(run_dir), "--n-boot", "0", "--plot", str(tmp_path / "fig5.png")]).exit_code == 0
+    res = runner.invoke(app, ["fit", str(run_dir), "--n-boot", "0", "--plot", str(tmp_path / "no" / "fig5.png")])
+    assert res.exit_code == 2 and "directory" in res.stderr and not (tmp_path / "no").exists()
+
+
 @pytest.mark.parametrize("args", [
     ["fit", "/nonexistent/run"], ["fit", "{run}", "--method", "magic"],
     ["fit", "{run}", "--threshold", "2"], ["report", "/nonexistent", "--out", "{tmp}/o"],

@@ -15,6 +15,20 @@ from flexflip_cli.analysis.intervals import config_rates
 from flexflip_cli.analysis.law import LawFit
 
 FORMATS: tuple[str, ...] = ("png", "svg")
+FIG5_STEM = "fig5_feasible_3d"
+
+
+def figure_target(plot: Path) -> tuple[Path, str]:
+    """Where `--plot PLOT` puts the figures: (their directory, Fig. 5's file stem).
+
+    A directory (or a name without .png / .svg) holds every figure under its own name. A file
+    name, `fig5.png`, is Fig. 5 as `theory --plot` takes one: fig5.png and fig5.svg, the other
+    figures beside it under their own names.
+    """
+    plot = Path(plot)
+    if plot.suffix.lower() in tuple(f".{fmt}" for fmt in FORMATS) and not plot.is_dir():
+        return plot.parent, plot.stem
+    return plot, FIG5_STEM
 
 
 def _save(fig: Figure, paths: list[Path]) -> None:
@@ -141,20 +155,21 @@ def _edges(centres: np.ndarray) -> np.ndarray:
     return np.concatenate([[2 * centres[0] - mids[0]], mids, [2 * centres[-1] - mids[-1]]])
 
 
-def write_figures(df: pd.DataFrame, fit: LawFit, out_dir: Path) -> list[Path]:
-    """Write the three figures as PNG and SVG into out_dir (created); returns the paths.
+def write_figures(df: pd.DataFrame, fit: LawFit, out: Path) -> list[Path]:
+    """Write the three figures as PNG and SVG into the directory out (created), or Fig. 5 at the
+    file name out and the others beside it (figure_target); returns the paths.
 
     All six files appear together or none do (a full disk leaves no partial figure)."""
     from flexflip_cli.files import atomic_outputs, storage_error
 
-    out_dir = Path(out_dir)
+    out_dir, fig5_stem = figure_target(out)
     made = not out_dir.exists()
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise storage_error(exc, str(out_dir)) from None
     rates = config_rates(df)
-    figures = (("fig5_feasible_3d", lambda: figure_feasible_3d(rates, fit)),
+    figures = ((fig5_stem, lambda: figure_feasible_3d(rates, fit)),
                ("rate_per_x", lambda: figure_rate_per_x(rates, fit)),
                ("feasible_per_x", lambda: figure_feasible_per_x(fit)))
     paths = [out_dir / f"{stem}.{fmt}" for stem, _ in figures for fmt in FORMATS]

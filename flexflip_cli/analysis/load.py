@@ -110,8 +110,15 @@ def check_fit_options(seed: int | None = None, plot: Path | None = None) -> None
         from flexflip_cli.grid import check_seed
 
         check_seed(seed)
-    if plot is not None and Path(plot).exists() and not Path(plot).is_dir():
-        raise InputError(f"--plot {plot} is an existing file; give a directory for the figures")
+    if plot is None:
+        return
+    from flexflip_cli.analysis.figures import FIG5_STEM, figure_target
+
+    folder, fig5_stem = figure_target(Path(plot))
+    if fig5_stem != FIG5_STEM and not folder.resolve().is_dir():
+        raise InputError(f"--plot {plot}: directory {folder} does not exist")
+    if fig5_stem == FIG5_STEM and Path(plot).exists() and not Path(plot).is_dir():
+        raise InputError(f"--plot {plot} is an existing file; give a directory or a NAME.png for the figures")
 
 
 def _check_finite_coordinates(df: pd.DataFrame, path: Path) -> None:
