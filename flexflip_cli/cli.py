@@ -509,6 +509,7 @@ def _register() -> None:
     app.command("report")(cli_analysis.report)
     app.command("table")(cli_analysis.table)
     app.command("status")(cli_analysis.status)
+    app.command("runs")(cli_analysis.runs)
     app.command("worker")(cli_shared.worker)
     app.command("pull")(cli_shared.pull)
     app.command("push")(cli_shared.push)

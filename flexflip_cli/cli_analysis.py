@@ -266,3 +266,25 @@ def _shared_status(ref, watch: bool, interval_s: float, max_updates: int, as_jso
         if not as_json:
             typer.echo("")
         time.sleep(interval_s)
+
+
+def runs(
+    folder: Annotated[Path, typer.Argument(help="Folder of run directories (default: runs).")] = Path("runs"),
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON record per run.")] = False,
+) -> None:
+    """List the runs in a folder: state, trials done, kind, outcome source, last heartbeat."""
+    from flexflip_cli.cli_status import find_runs, format_runs, run_summary
+
+    try:
+        rows = [run_summary(run) for run in find_runs(folder)]
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+    elif rows:
+        typer.echo(format_runs(rows))
+    else:
+        typer.echo(f"flexflip: no runs in {folder}", err=True)
+    for row in rows:
+        if row["state"] == "unreadable":
+            typer.echo(f"flexflip: warning: {row['run']}: {row['state_text']}", err=True)

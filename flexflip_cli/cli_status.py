@@ -150,3 +150,54 @@ def directory_status(run: Path, *, watch: bool, interval_s: float, as_json: bool
         if not as_json:
             typer.echo("")
         time.sleep(interval_s)
+
+
+# --- flexflip runs: every run in a folder, with its state -------------------------------------
+
+
+def run_kind(manifest: dict[str, Any]) -> str:
+    """`adaptive`, `trials` (validation trials at one configuration) or `grid`."""
+    if manifest.get("adaptive"):
+        return "adaptive"
+    return "trials" if manifest.get("command") == "trials" else "grid"
+
+
+def run_summary(run: Path) -> dict[str, Any]:
+    """One run's line of `flexflip runs`: state, progress, kind, outcome source, heartbeat."""
+    from flexflip_cli.analysis.journal import read_manifest
+    from flexflip_cli.analysis.provenance import source_of_manifest
+
+    try:
+        manifest = read_manifest(run)
+        st, live, _ = snapshot(run)
+    except FlexflipError as exc:
+        # One unreadable run does not hide the others: it is listed, with why.
+        return {"run": str(run), "name": run.name, "label": "", "state": "unreadable", "state_text": str(exc),
+                "planned": None, "done": None, "successes": None, "failures": None, "faults": None,
+                "excluded": None, "kind": None, "source": None, "heartbeat_at": None}
+    return {"run": str(run), "name": run.name, "label": st.label if st.label != run.name else "",
+            "state": live.state, "state_text": live.describe(), "planned": st.planned, "done": st.done,
+            "successes": st.successes, "failures": st.failures, "faults": st.faults, "excluded": st.excluded,
+            "kind": run_kind(manifest), "source": source_of_manifest(manifest), "heartbeat_at": live.heartbeat_at or None}
+
+
+def find_runs(folder: Path) -> list[Path]:
+    """The run directories in folder (folder itself, if it is one), by name."""
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a directory")
+    if (folder / "trials.sqlite").is_file():
+        return [folder]
+    return sorted((p for p in folder.iterdir() if p.is_dir() and (p / "trials.sqlite").is_file()), key=lambda p: p.name)
+
+
+def format_runs(rows: list[dict[str, Any]]) -> str:
+    """The runs as an aligned table, one line each; the label last, as long as it is."""
+    head = ("run", "state", "trials", "kind", "source", "heartbeat (UTC)", "label")
+    lines = [head]
+    for r in rows:
+        trials = "–" if r["done"] is None else f"{r['done']}/{r['planned']}"
+        beat = (r["heartbeat_at"] or "–")[:19].replace("T", " ")
+        lines.append((r["name"], r["state"], trials, r["kind"] or "–", r["source"] or "–", beat, r["label"]))
+    widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+    return "\n".join("  ".join(c.rjust(w) if i == 2 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))).rstrip()
+                     for line in lines)

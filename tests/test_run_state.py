@@ -181,3 +181,48 @@ def test_watch_waits_through_created_then_ends_on_finished(tmp_path):
             assert watch.returncode == 0
         last = [ln for ln in rest.splitlines() if ln.startswith("run ")][-1]
         assert "status: finished" in last
+
+
+# --- flexflip runs: a folder's runs and their states ------------------------------------------
+
+
+def test_runs_lists_each_run_with_its_state_kind_and_source(tmp_path):
+    from helpers import PAPER_PROFILE, invoke
+
+    folder = tmp_path / "runs"
+    grid = ["--x", "60:60:10", "--z", "126:127:1", "--theta", "5:6:1", "--repeats", "1", "--no-progress"]
+    assert invoke("sweep", *grid, "--out", folder / "a").exit_code == 0
+    assert invoke("trials", "--at", "60,127,6.2", "--repeats", "3", "--label", "Printing paper (80 gsm)", "--profile",
+                  PAPER_PROFILE, "--dry-run", "--outcome-model", "mechanics", "--out", folder / "v80",
+                  "--no-progress").exit_code == 0
+    assert invoke("sweep", *grid, "--out", folder / "dead").exit_code == 0
+    # A sweep whose process died (kill -9): the journal still says running; its owner is gone.
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    gone = Owner(this_process().host, child.pid, time.time() - 5.0)
+    conn = sqlite3.connect(folder / "dead" / "trials.sqlite")
+    with conn:
+        for key, value in {"status": "running", "updated_at": "2026-01-01T00:00:00+00:00", **gone.state_values()}.items():
+            conn.execute("INSERT OR REPLACE INTO state (key, value) VALUES (?, ?)", (key, str(value)))
+    conn.close()
+    (folder / "broken").mkdir()
+    (folder / "broken" / "trials.sqlite").write_text("not a journal")
+    (folder / "notes").mkdir()  # not a run: not listed
+
+    r = invoke("runs", folder, "--json")
+    assert r.exit_code == 0, r.output
+    rows = {row["name"]: row for row in json.loads(r.stdout)}
+    assert list(rows) == ["a", "broken", "dead", "v80"]
+    assert (rows["a"]["state"], rows["a"]["done"], rows["a"]["planned"], rows["a"]["kind"]) == ("finished", 4, 4, "grid")
+    assert rows["a"]["source"] == "mock surrogate"
+    assert (rows["v80"]["kind"], rows["v80"]["source"], rows["v80"]["label"]) == ("trials", "mechanics dry run",
+                                                                                  "Printing paper (80 gsm)")
+    assert rows["dead"]["state"] == "stopped" and "process gone" in rows["dead"]["state_text"]
+    assert rows["broken"]["state"] == "unreadable" and "broken" in r.stderr
+    text = invoke("runs", folder)
+    lines = text.stdout.splitlines()
+    assert lines[0].split() == ["run", "state", "trials", "kind", "source", "heartbeat", "(UTC)", "label"]
+    a = next(line for line in lines if line.startswith("a "))
+    assert a.split()[:4] == ["a", "finished", "4/4", "grid"]
+    r = invoke("runs", tmp_path / "nowhere")
+    assert r.exit_code == 2 and r.stderr.count("\n") == 1 and "is not a directory" in r.stderr
