@@ -510,6 +510,7 @@ def _register() -> None:
     app.command("table")(cli_analysis.table)
     app.command("status")(cli_analysis.status)
     app.command("runs")(cli_analysis.runs)
+    app.command("exclude")(cli_analysis.exclude)
     app.command("worker")(cli_shared.worker)
     app.command("pull")(cli_shared.pull)
     app.command("push")(cli_shared.push)

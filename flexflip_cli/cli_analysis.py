@@ -58,6 +58,7 @@ def fit(
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
         source = source_of(run, store, run_name, "a run directory or CSV")
         df = load_trials(source)
+        _note_exclusions(df)
         from flexflip_cli.analysis.methods import fit_report, format_report  # the fit's modules, once the input reads
 
         if by == "rig":
@@ -72,7 +73,8 @@ def fit(
                             source=source_of_trials(source, df))
         paths = []
         if plot is not None:
-            from flexflip_cli.analysis.figures import figure_target, write_figures
+            from flexflip_cli.analysis.figures import write_figures
+            from flexflip_cli.analysis.plotpaths import figure_target
 
             paths = write_figures(df, result.law, plot)
             if not isinstance(source, Path) or source.is_dir():  # a run directory or a shared run
@@ -105,6 +107,7 @@ def rates(
             raise InputError("choose one of --json and --csv")
         run_source = source_of(run, store, run_name, "a run directory or CSV")
         df = load_trials(run_source)
+        _note_exclusions(df)
         table = config_rates(df)
         source = source_of_trials(run_source, df)
     except FlexflipError as exc:
@@ -181,6 +184,7 @@ def table(
         pooled: list[str] = []
         for run in sources:
             df = load_trials(run)
+            _note_exclusions(df)
             n_configs = n_configurations(df)
             name = run if isinstance(run, Path) else run.name
             if n_configs > 1 and not pool:
@@ -288,3 +292,30 @@ def runs(
     for row in rows:
         if row["state"] == "unreadable":
             typer.echo(f"flexflip: warning: {row['run']}: {row['state_text']}", err=True)
+
+
+def exclude(
+    run: Annotated[Path, typer.Argument(help="Run directory (it may be running).")],
+    trial: Annotated[list[int], typer.Option("--trial", help="Trial index to exclude (repeat for several).")],
+    reason: Annotated[str, typer.Option("--reason", help="Why (kept in the journal with who and when).")] = "",
+    undo: Annotated[bool, typer.Option("--undo", help="Count the trial(s) again.")] = False,
+) -> None:
+    """Exclude trials after the fact (a strip that slipped, a bumped camera): journaled, never deleted."""
+    from flexflip_cli.store import exclude_trials
+
+    try:
+        active = exclude_trials(run, list(trial), reason, undo=undo)
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    for t in trial:
+        typer.echo(f"{'included again' if undo else 'excluded'}: trial {t} of {run}" + (f" ({reason})" if reason else ""))
+    typer.echo(f"{len(active)} trial{'s' if len(active) != 1 else ''} of {run} excluded now", err=True)
+
+
+def _note_exclusions(df) -> None:
+    """Say on stderr how many trials `flexflip exclude` took out of what is printed."""
+    from flexflip_cli.exclusions import exclusion_note
+
+    note = exclusion_note(df)
+    if note:
+        typer.echo(f"flexflip: note: {note}", err=True)

@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from flexflip_cli import __version__
-from flexflip_cli.errors import FlexflipError, StorageError, StoreError
+from flexflip_cli.errors import FlexflipError, InputError, StorageError, StoreError
 from flexflip_cli.files import atomic_outputs, storage_error
 from flexflip_cli.grid import ORDERS, GridSpec, PlannedTrial
 from flexflip_cli.run_state import this_process
@@ -736,11 +736,13 @@ def check_journal(conn: sqlite3.Connection, db: Path) -> None:
         raise StoreError(f"{db} is damaged (no {', '.join(sorted(missing))} table)")
 
 
-def _read_table(path: Path, query: str) -> pd.DataFrame:
-    """One query of a run's journal, read-only, so a sweep writing it is never disturbed."""
+def _read_table(path: Path, query: str, *, exclusions: bool = False) -> pd.DataFrame:
+    """One query of a run's journal, read-only, so a sweep writing it is never disturbed; with
+    `exclusions`, the trials as `flexflip exclude` left them (exclusions.apply_exclusions)."""
     import pandas as pd
 
     from flexflip_cli.analysis.journal import connect_readonly
+    from flexflip_cli.exclusions import active_exclusions, apply_exclusions
 
     read_manifest(path)
     db = Path(path) / JOURNAL
@@ -750,16 +752,79 @@ def _read_table(path: Path, query: str) -> pd.DataFrame:
         raise journal_error(exc, db) from None
     try:
         check_journal(conn, db)
-        return pd.read_sql_query(query, conn)
+        if not exclusions:
+            return pd.read_sql_query(query, conn)
+        conn.execute("BEGIN")
+        return apply_exclusions(pd.read_sql_query(query, conn), active_exclusions(conn))
     except (sqlite3.Error, pd.errors.DatabaseError) as exc:
         raise StoreError(f"{db} is damaged or unreadable ({exc})") from None
     finally:
         conn.close()
 
 
+# How long an exclusion waits for a sweep's commit to end (s): a commit takes milliseconds.
+EXCLUDE_BUSY_TIMEOUT_S = 30.0
+
+
+def exclude_trials(run_dir: Path, trials: list[int], reason: str, *, undo: bool = False) -> dict[int, dict[str, str]]:
+    """Exclude (or, with undo, include again) these trials of a run directory in one commit;
+    returns the exclusions now in force. Bad input (no such trial, not run yet, excluded twice,
+    an undo of a trial not excluded) is an InputError and writes nothing."""
+    import getpass
+
+    from flexflip_cli.exclusions import CREATE_TABLE, active_exclusions
+
+    run_dir = Path(run_dir)
+    read_manifest(run_dir)
+    if not undo and not reason.strip():
+        raise InputError("--reason: say why the trial is excluded (it is kept in the journal)")
+    if len(set(trials)) != len(trials):
+        raise InputError("--trial: a trial is given twice")
+    try:
+        who = f"{getpass.getuser()}@{socket.gethostname()}"
+    except (KeyError, OSError):
+        who = f"uid {os.getuid()}@{socket.gethostname()}"
+    try:
+        conn = sqlite3.connect(run_dir / JOURNAL, timeout=EXCLUDE_BUSY_TIMEOUT_S, isolation_level=None)
+    except sqlite3.Error as exc:
+        raise StoreError(f"cannot open the journal of {run_dir}: {exc}") from None
+    try:
+        conn.execute("BEGIN IMMEDIATE")  # waits out a sweep's commit; nothing between check and write
+        try:
+            conn.execute(CREATE_TABLE)
+            active = active_exclusions(conn)
+            planned = conn.execute("SELECT COUNT(*) FROM plan").fetchone()[0]
+            done = {int(r[0]) for r in conn.execute(
+                f"SELECT trial_index FROM trials WHERE trial_index IN ({','.join('?' * len(trials))})", trials)}
+            for trial in trials:
+                if not 0 <= trial < planned:
+                    raise InputError(f"--trial {trial}: the run has trials 0 to {planned - 1}")
+                if trial not in done:
+                    raise InputError(f"--trial {trial}: not run yet (nothing to exclude)")
+                if undo and trial not in active:
+                    raise InputError(f"--trial {trial}: not excluded (nothing to undo)")
+                if not undo and trial in active:
+                    raise InputError(f"--trial {trial}: already excluded ({active[trial]['reason']}); "
+                                     "--undo first to change the reason")
+            at = utc_now()
+            conn.executemany("INSERT INTO exclusions (trial_index, action, reason, who, at) VALUES (?, ?, ?, ?, ?)",
+                             [(t, "include" if undo else "exclude", reason, who, at) for t in trials])
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        return active_exclusions(conn)
+    except sqlite3.Error as exc:
+        if isinstance(exc, sqlite3.OperationalError) and "locked" in str(exc):
+            raise StoreError(f"{run_dir}: the journal stayed locked for {EXCLUDE_BUSY_TIMEOUT_S:g} s; try again") from None
+        raise storage_error(OSError(str(exc)), f"the journal of {run_dir}") from None
+    finally:
+        conn.close()
+
+
 def read_trials(path: Path) -> pd.DataFrame:
-    """The final trial rows of a run, in run order."""
-    return _read_table(path, "SELECT * FROM trials ORDER BY trial_index")
+    """The final trial rows of a run, in run order, as `flexflip exclude` left them."""
+    return _read_table(path, "SELECT * FROM trials ORDER BY trial_index", exclusions=True)
 
 
 def read_trials_with_source(path: Path) -> pd.DataFrame:

@@ -13,24 +13,9 @@ from matplotlib.figure import Figure
 
 from flexflip_cli.analysis.intervals import config_rates
 from flexflip_cli.analysis.law import LawFit
+from flexflip_cli.analysis.plotpaths import figure_target
 
 FORMATS: tuple[str, ...] = ("png", "svg")
-FIG5_STEM = "fig5_feasible_3d"
-
-
-def figure_target(plot: Path) -> tuple[Path, str]:
-    """Where `--plot PLOT` puts the figures: (their directory, Fig. 5's file stem).
-
-    A directory (or a name without .png / .svg) holds every figure under its own name. A file
-    name, `fig5.png`, is Fig. 5 as `theory --plot` takes one: fig5.png and fig5.svg, the other
-    figures beside it under their own names.
-    """
-    plot = Path(plot)
-    if plot.suffix.lower() in tuple(f".{fmt}" for fmt in FORMATS) and not plot.is_dir():
-        return plot.parent, plot.stem
-    return plot, FIG5_STEM
-
-
 def _save(fig: Figure, paths: list[Path]) -> None:
     for path in paths:
         # No timestamp in the SVG so the same data gives the same file.

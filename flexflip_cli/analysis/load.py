@@ -11,6 +11,7 @@ import pandas as pd
 
 from flexflip_cli.analysis.journal import _is_shared, connect_readonly, read_manifest  # noqa: F401
 from flexflip_cli.errors import InputError
+from flexflip_cli.exclusions import active_exclusions, apply_exclusions
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("x_mm", "z_mm", "theta_deg", "success")
 COUNTED_OUTCOMES: frozenset[str] = frozenset({"success", "failure"})
@@ -26,7 +27,9 @@ def _read_journal(run_dir: Path) -> pd.DataFrame:
     try:
         conn = connect_readonly(db_path)
         try:
-            return pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", conn)
+            conn.execute("BEGIN")  # the trials and their exclusions from one committed state
+            df = pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", conn)
+            return apply_exclusions(df, active_exclusions(conn))
         finally:
             conn.close()
     except (sqlite3.Error, pd.errors.DatabaseError) as exc:
@@ -112,7 +115,7 @@ def check_fit_options(seed: int | None = None, plot: Path | None = None) -> None
         check_seed(seed)
     if plot is None:
         return
-    from flexflip_cli.analysis.figures import FIG5_STEM, figure_target
+    from flexflip_cli.analysis.plotpaths import FIG5_STEM, figure_target
 
     folder, fig5_stem = figure_target(Path(plot))
     if fig5_stem != FIG5_STEM and not folder.resolve().is_dir():

@@ -111,6 +111,13 @@ def _counts_section(df: pd.DataFrame) -> str:
         modes = failed["failure_mode"].replace("", np.nan).fillna("(unspecified)").value_counts()
         if len(modes):
             out += _table(("failure mode", "failures"), [(k, int(v)) for k, v in modes.items()])
+    if "recorded_outcome" in df.columns and df["recorded_outcome"].notna().any():
+        gone = df[df["recorded_outcome"].notna()]
+        out += (f"<p>{len(gone)} trial(s) excluded after the fact (<code>flexflip exclude</code>), left out of"
+                " every rate and fit:</p>"
+                + _table(("trial", "x (mm)", "z (mm)", "θ (deg)", "recorded outcome", "reason"),
+                         [(int(r.trial_index), r.x_mm, r.z_mm, r.theta_deg, r.recorded_outcome, r.exclusion_reason)
+                          for r in gone.itertuples()]))
     return out
 
 

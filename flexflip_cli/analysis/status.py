@@ -9,6 +9,7 @@ from pathlib import Path
 from flexflip_cli.analysis.journal import connect_readonly, read_manifest
 from flexflip_cli.durations import hms
 from flexflip_cli.errors import InputError
+from flexflip_cli.exclusions import active_exclusions
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,13 @@ def read_status(run_dir: Path | str) -> RunStatus:
             conn.execute("BEGIN")
             by_outcome = {row[0]: row[1] for row in conn.execute(
                 "SELECT outcome, COUNT(*) FROM trials GROUP BY outcome")}
+            excluded = active_exclusions(conn)
+            if excluded:  # trials excluded after the fact count as excluded, not as recorded
+                marks = ",".join("?" * len(excluded))
+                for outcome, n in conn.execute(f"SELECT outcome, COUNT(*) FROM trials WHERE trial_index IN ({marks})"
+                                               " GROUP BY outcome", list(excluded)):
+                    by_outcome[outcome] -= n
+                    by_outcome["excluded"] = by_outcome.get("excluded", 0) + n
             retried_faults = conn.execute(
                 "SELECT COUNT(*) FROM attempts WHERE outcome = 'fault'").fetchone()[0]
             planned = conn.execute("SELECT COUNT(*) FROM plan").fetchone()[0]
