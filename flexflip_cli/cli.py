@@ -466,6 +466,25 @@ def check(
         raise typer.Exit(EXIT_HARDWARE)
 
 
+def init_profile(
+    out: Path = typer.Argument(..., help="The new profile file (refused if it exists)."),
+    name: str = typer.Option("my_rig", "--name", help="The rig's name in the profile."),
+) -> None:
+    """Write a commented hardware profile to start a rig's own from; each value to replace is marked SET."""
+    from flexflip_cli.profile import write_profile_template
+
+    try:
+        path = write_profile_template(out, name)
+    except FlexflipError as exc:
+        fail(str(exc), exc.exit_code)
+    typer.echo(str(path))
+    typer.echo(f"flexflip: replace the values marked SET, then `flexflip check --profile {path}`", err=True)
+
+
+app.command("init-profile")(init_profile)
+app.command("profile-template", hidden=True)(init_profile)  # the same command under its other name
+
+
 # --- export, and the commands of the analysis, vision and hardware modules ---------------
 
 

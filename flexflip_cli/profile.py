@@ -395,6 +395,33 @@ def load_profile(path: str | Path | None = None) -> Profile:
     return parse_profile(raw, source)
 
 
+TEMPLATE = "profiles/template.toml"
+
+
+def write_profile_template(out: Path, name: str = "my_rig") -> Path:
+    """Write the commented profile template (a real rig's tables, each value to replace marked
+    SET) to out, which must not exist; it loads as any profile, so the file is checked first."""
+    import json
+    import re
+
+    from flexflip_cli.errors import InputError
+    from flexflip_cli.files import atomic_outputs
+
+    out = Path(out)
+    if out.exists() or out.is_symlink():
+        raise InputError(f"{out} already exists; not overwriting it")
+    if not out.resolve().parent.is_dir():
+        raise InputError(f"{out}: directory {out.parent} does not exist")
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", name):
+        raise InputError(f"--name {name!r}: letters, digits, '.', '_' and '-' only")
+    text = resources.files("flexflip_cli").joinpath(TEMPLATE).read_text()
+    text = re.sub(r'^name = "my_rig"', f"name = {json.dumps(name)}", text, count=1, flags=re.M)
+    parse_profile(tomllib.loads(text), str(out))  # what is written loads
+    with atomic_outputs(out) as (tmp,):
+        tmp.write_text(text)
+    return out
+
+
 def profile_from_manifest(data: dict[str, Any], source: str, dry_run: bool) -> Profile:
     """Rebuild the profile a run was started with (it is stored whole in the manifest)."""
     return replace(parse_profile(data, source), dry_run=dry_run)

@@ -128,3 +128,49 @@ def test_the_profile_and_the_real_arm_refuse_the_same_safety_limits(lo, hi, tabl
     d = raw()
     d["safety"] = {**d["safety"], **safety}
     assert _refusal(lambda: parse_profile(d)) == _refusal(lambda: SafetyConfig.from_mapping(safety))
+
+
+def test_init_profile_writes_a_commented_template_every_loader_accepts(tmp_path):
+    from helpers import invoke
+
+    from flexflip_cli.vision.config import load_vision_tables
+
+    out = tmp_path / "rig.toml"
+    r = invoke("init-profile", out, "--name", "lab-ur5")
+    assert r.exit_code == 0, r.output
+    assert r.stdout.strip() == str(out) and "SET" in r.stderr
+    text = out.read_text()
+    assert text.count("# SET") >= 10 and text.lstrip().startswith("#")
+    prof = load_profile(out)
+    assert prof.name == "lab-ur5" and not prof.is_mock  # a real rig's devices, to fill in
+    assert prof.devices == {"arm": "ur_rtde", "regulators": "serial", "camera": "opencv", "localizer": "apriltag",
+                            "judge": "vision"}
+    camera, tag = load_vision_tables(out)
+    assert (camera.width, tag.family) == (1280, "tag36h11")
+    # The loader reads every table of it: a typo in any is named.
+    for table in ("arm", "regulators.serial", "camera", "tag"):
+        bad = tmp_path / f"bad-{table}.toml"
+        bad.write_text(text.replace(f"\n[{table}]", f"\n[{table}]\ntypo_key = 1", 1))
+        with pytest.raises(ProfileError, match="typo_key"):
+            load_profile(bad)
+    # Its limits admit the default grid, and a dry run on it runs.
+    assert invoke("plan", "--profile", out).exit_code == 0
+    r = invoke("sweep", "--profile", out, "--dry-run", "--x", "60:60:10", "--z", "126:127:1", "--theta", "6:6:1",
+               "--repeats", "2", "--out", tmp_path / "run", "--no-progress")
+    assert r.exit_code == 0, r.output
+    # The other name of the command writes the same file.
+    assert invoke("profile-template", tmp_path / "same.toml", "--name", "lab-ur5").exit_code == 0
+    assert (tmp_path / "same.toml").read_text() == text
+
+
+@pytest.mark.parametrize("case", ["exists", "no-dir", "bad-name"])
+def test_init_profile_bad_input_exits_2_and_writes_nothing(tmp_path, case):
+    from helpers import invoke, tree
+
+    (tmp_path / "rig.toml").write_text("mine\n")
+    args = {"exists": [tmp_path / "rig.toml"], "no-dir": [tmp_path / "no" / "rig.toml"],
+            "bad-name": [tmp_path / "new.toml", "--name", "my rig"]}[case]
+    before = tree(tmp_path)
+    r = invoke("init-profile", *args)
+    assert r.exit_code == 2 and r.stdout == "" and r.stderr.count("\n") == 1 and r.stderr.startswith("flexflip: error: ")
+    assert tree(tmp_path) == before and (tmp_path / "rig.toml").read_text() == "mine\n"
