@@ -452,18 +452,24 @@ def trials(
 @app.command()
 @reports_errors
 def check(
-    profile: Path = typer.Option(..., "--profile", "-p", help="The hardware profile to check."),
+    profile: Optional[Path] = ProfileOpt,
     move: bool = typer.Option(False, "--move", help="Also move to the observe pose and back (nothing moves without it)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON record per device."),
 ) -> None:
-    """Connect each device in turn and report what it found; exit 3 if any failed."""
+    """Connect each device in turn (arm, regulators, camera, localizer) and say what decides success; exit 3 if any failed."""
     from flexflip_cli.backends.devices_check import check_profile
     from flexflip_cli.profile import load_profile
 
     reports = check_profile(load_profile(profile), move=move)
-    for r in reports:
-        typer.echo(r.render(), err=not r.ok)
-    if not all(r.ok for r in reports):
-        raise typer.Exit(EXIT_HARDWARE)
+    # The report, every device's lines, on stdout; what went wrong also as the last line on stderr.
+    if json_out:
+        typer.echo(json.dumps([{"device": r.device, "ok": r.ok, "lines": list(r.lines)} for r in reports], indent=2))
+    else:
+        for r in reports:
+            typer.echo(r.render())
+    failed = [r.device for r in reports if not r.ok]
+    if failed:
+        fail(f"check failed: {', '.join(failed)}", EXIT_HARDWARE)
 
 
 def init_profile(

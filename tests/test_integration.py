@@ -47,7 +47,8 @@ def test_check_reports_an_unreachable_arm_within_the_timeout(tmp_path, listener)
                 with timed(_check_start(profile)) as t:
                     r = flexflip("check", "--profile", profile)
     assert r.returncode == 3, r.stderr
-    assert "arm: FAILED" in r.stderr and host in r.stderr
+    assert "arm: FAILED" in r.stdout and host in r.stdout  # the report on stdout, every device's lines
+    assert r.stderr.splitlines()[-1] == "flexflip: error: check failed: arm"
     assert t.within(1.0 if listener == "silent" else 0.0, baselines=3), t
     assert "regulators: ok" in r.stdout and "itvbridge" in r.stdout
 
@@ -57,12 +58,28 @@ def test_check_reports_a_bad_regulator_bridge(tmp_path, mode, expect):
     with pty_bridge(PtyBridge(mode=mode)) as port, tcp_listener("silent") as host:
         r = flexflip("check", "--profile", rig_profile(tmp_path, host, port, timeout_s=0.5))
     assert r.returncode == 3
-    assert "regulators: FAILED" in r.stderr and expect in r.stderr
+    assert "regulators: FAILED" in r.stdout and expect in r.stdout
+    assert r.stderr.splitlines()[-1].startswith("flexflip: error: check failed: ") and "regulators" in r.stderr
 
 
 def test_check_on_the_mock_rig_moves_nothing_and_passes():
     r = invoke("check", "--profile", "hardware_profiles/mock.toml")
     assert r.exit_code == 0 and "arm: ok" in r.output
+
+
+def test_check_without_a_profile_checks_the_built_in_mock_rig_and_names_every_device():
+    r = invoke("check")
+    assert r.exit_code == 0 and r.stderr == ""
+    assert [line.split(":")[0] for line in r.stdout.splitlines()] == ["arm", "regulators", "camera", "localizer", "judge"]
+    assert "judge: ok: mock: the surrogate outcome model decides" in r.stdout
+    doc = json.loads(invoke("check", "--json", "-p", PAPER_PROFILE.parent / "mock.toml").stdout)
+    assert [d["device"] for d in doc] == ["arm", "regulators", "camera", "localizer", "judge"] and all(d["ok"] for d in doc)
+    from flexflip_cli.backends.devices_check import _judge_report
+    from flexflip_cli.profile import load_profile
+
+    judge = _judge_report(load_profile(PAPER_PROFILE))
+    assert judge.render() == ("judge: ok: vision: lifts the hand 5 mm and sees whether the tag rose with it "
+                              "(needs the camera and the tag)")
 
 
 def test_validation_trials_then_table(tmp_path):
