@@ -90,7 +90,7 @@ def point(x: float = typer.Option(..., "--x", help="X / L of finger #2"),
 @theory_app.command("map")
 def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [-1, 1]"),
                nz: int = typer.Option(101, "--nz", help="grid points in Z over [0, 1]"),
-               out: Path = typer.Option(..., "--out", help="CSV to write"),
+               out: Path = typer.Option(..., "--out", "-o", help="CSV to write"),
                plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 3a / 3b: writes PLOT's .png and .svg"),
                view: str = typer.Option("least", "--view", help="least (least-energy shape) or s-from-flat (the paper's Fig. 3a)"),
                width: str = typer.Option("double", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
@@ -122,7 +122,7 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
 
 
 @theory_app.command("paths")
-def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand], [mechanics], [strip], [regulators]"),
+def paths(profile: Path = typer.Option(..., "--profile", "-p", help="TOML with [hand], [mechanics], [strip], [regulators]"),
           plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 6"),
           x_mm: float = typer.Option(60.0, "--x-mm", help="hand x on the law (paper: 60)"),
           width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
@@ -180,7 +180,7 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
                      images: Optional[Path] = typer.Option(None, "--images", help="directory of finger images"),
                      pressures: Optional[str] = typer.Option(None, "--pressures", help="comma-separated MPa, one per image (sorted by name)"),
                      mm_per_px: Optional[float] = typer.Option(None, "--mm-per-px", help="image scale in mm per pixel; needed with --images (measure a ruler in the frame)"),
-                     out: Optional[Path] = typer.Option(None, "--out", help="write k_per_mpa and r2 as JSON"),
+                     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write k_per_mpa and r2 as JSON"),
                      plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 4: writes PLOT's .png and .svg"),
                      width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
     """Fit finger curvature against pressure (Fig. 4): prints k_per_mpa and R²."""
@@ -250,8 +250,8 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
 
 
 def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directory whose trials the model is fitted to"),
-                    profile: Path = typer.Option(..., "--profile", help="TOML profile with [hand] and [mechanics] (the start, and what is copied)"),
-                    out: Path = typer.Option(..., "--out", help="new profile TOML with the fitted values (refused if it exists, unless --force)"),
+                    profile: Path = typer.Option(..., "--profile", "-p", help="TOML profile with [hand] and [mechanics] (the start, and what is copied)"),
+                    out: Path = typer.Option(..., "--out", "-o", help="new profile TOML with the fitted values (refused if it exists, unless --force)"),
                     force: bool = typer.Option(False, "--force", help="replace --out if it exists"),
                     n_boot: int = typer.Option(2000, "--n-boot", help="parametric-bootstrap replicates of the goodness of fit"),
                     seed: int = typer.Option(0, "--seed", help="seed of the bootstrap"),

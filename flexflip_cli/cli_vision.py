@@ -22,7 +22,7 @@ def _fail(exc: FlexflipError, code: int | None = None) -> typer.Exit:
 def tag_command(
     tag_id: int = typer.Option(..., "--id", help="Tag id within the family."),
     size_mm: float = typer.Option(..., "--size-mm", help="Edge of the black square (mm)."),
-    out: Path = typer.Option(..., "--out", help="Output file: .png (DPI recorded) or .pdf."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output file: .png (DPI recorded) or .pdf."),
     dpi: float = typer.Option(300.0, "--dpi", help="Print resolution asked for (adjusted slightly for exact scale)."),
     family: str = typer.Option("tag36h11", "--family", help="tag36h11, tag25h9 or tag16h5."),
 ) -> None:
@@ -39,7 +39,7 @@ def tag_command(
 
 def locate_command(
     image: Path = typer.Option(..., "--image", help="One raw camera frame (undistorted with the profile's intrinsics)."),
-    profile: Path = typer.Option(..., "--profile", help="Hardware profile with [camera] and [tag] tables."),
+    profile: Path = typer.Option(..., "--profile", "-p", help="Hardware profile with [camera] and [tag] tables."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
 ) -> None:
     """Print the tag's pose in one image: tag_id, t_cam_tag_m, R_cam_tag, tip_cam_m."""

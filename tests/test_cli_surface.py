@@ -86,5 +86,24 @@ def test_the_command_list_gives_each_summary_whole():
         text = CliRunner().invoke(app, [*argv, "--help"], env={"COLUMNS": "200"}).stdout
         listed = re.sub(r"\s+", " ", text.split("Commands:")[1])
         for name, command in group.commands.items():
+            if command.hidden:
+                assert f" {name} " not in listed  # another name of a listed command
+                continue
             first = " ".join((command.short_help or command.help).split("\n\n")[0].split())
             assert f"{name} {first}" in listed, (argv, name)
+
+
+def test_profile_and_out_have_their_short_forms_on_every_command():
+    """-p is --profile and -o is --out wherever a command takes them."""
+    import typer
+
+    from flexflip_cli.cli import app
+
+    seen = {"--profile": 0, "--out": 0}
+    for argv, command in _commands(typer.main.get_command(app)):
+        for param in getattr(command, "params", []):
+            for long, short in (("--profile", "-p"), ("--out", "-o")):
+                if long in getattr(param, "opts", []):
+                    seen[long] += 1
+                    assert short in param.opts, (argv, long)
+    assert seen["--profile"] >= 8 and seen["--out"] >= 8
