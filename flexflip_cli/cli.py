@@ -536,6 +536,7 @@ def _register() -> None:
     app.command("status")(cli_analysis.status)
     app.command("runs")(cli_analysis.runs)
     app.command("exclude")(cli_analysis.exclude)
+    app.command("stop")(cli_analysis.stop)
     app.command("worker")(cli_shared.worker)
     app.command("pull")(cli_shared.pull)
     app.command("push")(cli_shared.push)

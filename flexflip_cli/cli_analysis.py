@@ -319,3 +319,21 @@ def _note_exclusions(df) -> None:
     note = exclusion_note(df)
     if note:
         typer.echo(f"flexflip: note: {note}", err=True)
+
+
+def stop(
+    run: Annotated[Path, typer.Argument(help="Run directory of a sweep running on this host.")],
+    wait: Annotated[bool, typer.Option("--wait/--no-wait", help="Wait until the sweep has stopped.")] = True,
+) -> None:
+    """Stop a running sweep as a first Ctrl-C would: it finishes its trial, makes the rig safe and stops (resumable)."""
+    from flexflip_cli.cli_status import request_stop, wait_stopped
+
+    try:
+        owner = request_stop(run)
+        typer.echo(f"flexflip: asked the sweep (pid {owner.pid}) to finish its trial and stop", err=True)
+        if not wait:
+            return
+        live = wait_stopped(run)
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    typer.echo(f"{run}: {live.describe()}")

@@ -201,3 +201,42 @@ def format_runs(rows: list[dict[str, Any]]) -> str:
     widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
     return "\n".join("  ".join(c.rjust(w) if i == 2 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))).rstrip()
                      for line in lines)
+
+
+# --- flexflip stop: ask a running sweep to finish its trial and stop ---------------------------
+
+
+def request_stop(run: Path) -> Any:
+    """Send the sweep that owns `run` what a first Ctrl-C sends it: finish the current trial, make
+    the rig safe, record, stop (resumable). Only its own host can; anything else is bad input."""
+    import os
+    import signal
+
+    from flexflip_cli.run_state import owner_alive, this_process
+
+    st, live, _ = snapshot(run)
+    if live.final or live.process_gone:
+        raise InputError(f"{run} is {live.describe()}: no sweep to stop")
+    owner = live.owner
+    if owner is None:
+        raise InputError(f"{run} is {live.state} but names no sweep process; nothing to stop")
+    if owner.host != this_process().host:
+        raise InputError(f"{run} is swept on {owner.host} (pid {owner.pid}); run `flexflip stop {run}` there")
+    if not owner_alive(owner):
+        raise InputError(f"{run}: its sweep process {owner.pid} is gone; nothing to stop (resume with --resume)")
+    try:
+        os.kill(owner.pid, signal.SIGINT)
+    except ProcessLookupError:
+        raise InputError(f"{run}: its sweep process {owner.pid} is gone; nothing to stop") from None
+    except PermissionError:
+        raise InputError(f"{run}: not allowed to signal its sweep (pid {owner.pid}, another user's)") from None
+    return owner
+
+
+def wait_stopped(run: Path, interval_s: float = 0.2) -> Any:
+    """The run's liveness once its sweep has stopped (a final state, or its process gone)."""
+    while True:
+        _, live, _ = snapshot(run)
+        if live.final or live.process_gone:
+            return live
+        time.sleep(interval_s)

@@ -226,3 +226,51 @@ def test_runs_lists_each_run_with_its_state_kind_and_source(tmp_path):
     assert a.split()[:4] == ["a", "finished", "4/4", "grid"]
     r = invoke("runs", tmp_path / "nowhere")
     assert r.exit_code == 2 and r.stderr.count("\n") == 1 and "is not a directory" in r.stderr
+
+
+# --- flexflip stop: a running sweep finishes its trial and stops --------------------------------
+
+
+def test_stop_makes_a_running_sweep_finish_its_trial_and_stop(tmp_path):
+    from helpers import invoke
+
+    run = tmp_path / "run"
+    grid = ["--x", "30:90:2", "--z", "116:135:1", "--theta", "0:12:1", "--repeats", "5", "--no-progress"]  # 40 300 trials
+    proc = subprocess.Popen([sys.executable, "-m", "flexflip_cli", "sweep", *grid, "--out", str(run)], env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: n_committed(run) >= 20, "the first trials", timeout_s=120)
+        r = invoke("stop", run)
+    finally:
+        _, err = proc.communicate(timeout=300)
+    assert r.exit_code == 0, r.output
+    assert proc.returncode == 130, err  # a first Ctrl-C's stop: resumable
+    assert "finishing the current trial, then stopping" in err
+    assert r.stdout.startswith(f"{run}: stopped")
+    doc = status_json(run)
+    assert doc["state"] == "stopped" and 20 <= doc["done"] < 40_300
+    assert n_committed(run) == doc["done"]
+    # Nothing left to stop: exit 2, one line.
+    again = invoke("stop", run)
+    assert again.exit_code == 2 and again.stderr.count("\n") == 1 and "no sweep to stop" in again.stderr
+
+
+def test_stop_refuses_a_finished_run_a_dead_sweep_and_a_missing_run(tmp_path):
+    from helpers import invoke
+
+    run = tmp_path / "done"
+    assert invoke("sweep", "--x", "60:60:10", "--z", "126:127:1", "--theta", "6:6:1", "--repeats", "1",
+                  "--out", run, "--no-progress").exit_code == 0
+    for target, message in ((run, "is finished: no sweep to stop"), (tmp_path / "none", "not a run directory")):
+        r = invoke("stop", target)
+        assert r.exit_code == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    gone = Owner(this_process().host, child.pid, time.time() - 5.0)
+    conn = sqlite3.connect(run / "trials.sqlite")
+    with conn:
+        for key, value in {"status": "running", **gone.state_values()}.items():
+            conn.execute("INSERT OR REPLACE INTO state (key, value) VALUES (?, ?)", (key, str(value)))
+    conn.close()
+    r = invoke("stop", run)
+    assert r.exit_code == 2 and "process gone" in r.stderr
