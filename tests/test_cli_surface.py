@@ -107,3 +107,18 @@ def test_profile_and_out_have_their_short_forms_on_every_command():
                     seen[long] += 1
                     assert short in param.opts, (argv, long)
     assert seen["--profile"] >= 8 and seen["--out"] >= 8
+
+
+def test_shell_completion_completes_commands_and_options():
+    import os
+    import subprocess
+    import sys
+
+    script = flexflip("--show-completion", "bash")
+    assert script.returncode == 0 and "complete -o default -F _flexflip_completion flexflip" in script.stdout
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "_FLEXFLIP_COMPLETE": "complete_bash"}
+    words = {"flexflip sw": ["sweep"], "flexflip sweep --pro": ["--profile", "--progress"], "flexflip exc": ["exclude"]}
+    for line, want in words.items():
+        got = subprocess.run([sys.executable, "-m", "flexflip_cli"], capture_output=True, text=True,
+                             env={**env, "COMP_WORDS": line, "COMP_CWORD": str(len(line.split()) - 1)})
+        assert got.returncode == 0 and got.stdout.split() == want, (line, got.stdout, got.stderr)
