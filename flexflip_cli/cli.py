@@ -155,6 +155,8 @@ SentinelWarmupOpt = typer.Option(
 )
 
 
+JsonSummaryOpt = typer.Option(False, "--json", help="Print how the run ended as one JSON object (in place of its path).")
+
 NotifyOpt = typer.Option(
     None, "--notify", help="Shell command run for pause, alarm, stop, abort and finish, the event as JSON on stdin "
     "(overrides the profile's runner.on_event).",
@@ -320,6 +322,7 @@ def sweep(
     sentinel_arl: Optional[float] = SentinelArlOpt,
     sentinel_warmup: Optional[int] = SentinelWarmupOpt,
     notify: Optional[str] = NotifyOpt,
+    json_out: bool = JsonSummaryOpt,
 ) -> None:
     """Run a sweep (or resume one), journalling every trial."""
     from flexflip_cli import sweeps
@@ -331,6 +334,8 @@ def sweep(
         from flexflip_cli.cli_shared import shared_ref, sweep_shared
 
         ref = shared_ref(store, run_name)
+        if json_out:
+            raise InputError("--json gives a run directory's summary; a shared run's is `flexflip status --store URL --run NAME --json`")
         if out is not None or resume is not None:
             raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
         if sentinel is not None or given_sentinel:
@@ -362,10 +367,10 @@ def sweep(
         else:
             store = sweeps.create_run(out, prof, spec, order or "random", seed, label=label, command="sweep", sentinel=watch)
         typer.echo(f"run        {store.path}", err=True)
-    _run(store, prof, progress, notify)
+    _run(store, prof, progress, notify, json_out)
 
 
-def _run(store, prof, show_progress: bool, notify: str | None = None) -> None:
+def _run(store, prof, show_progress: bool, notify: str | None = None, as_json: bool = False) -> None:
     from flexflip_cli import sweeps
     from flexflip_cli.progress import progress_display
 
@@ -376,17 +381,17 @@ def _run(store, prof, show_progress: bool, notify: str | None = None) -> None:
                 store, prof, on_progress=on_progress, on_pause=_ask_to_continue if sys.stdin.isatty() else None,
                 planner=planner, notify=notify,
             )
-        _report_result(store, result)
+        _report_result(store, result, as_json)
         return
     with progress_display(enabled=show_progress) as on_progress:
         result = sweeps.run_stored(
             store, prof, on_progress=on_progress, on_pause=_ask_to_continue if sys.stdin.isatty() else None,
             notify=notify,
         )
-    _report_result(store, result)
+    _report_result(store, result, as_json)
 
 
-def _report_result(store, result) -> None:
+def _report_result(store, result, as_json: bool = False) -> None:
     c = result.counts
     judged = c.get("success", 0) + c.get("failure", 0)
     rate = f"{100 * c.get('success', 0) / judged:.1f} %" if judged else "n/a"
@@ -395,7 +400,14 @@ def _report_result(store, result) -> None:
         f"faults {c.get('fault', 0)}, rig time {_hms(result.rig_time_s)}, wall {result.wall_s:.1f} s",
         err=True,
     )
-    typer.echo(str(store.path))
+    if as_json:
+        typer.echo(json.dumps({
+            "run": str(store.path), "status": result.status, "done": result.done, "total": result.total,
+            "counts": {**dict.fromkeys(("success", "failure", "fault", "excluded"), 0), **c}, "success_rate": c.get("success", 0) / judged if judged else None,
+            "rig_time_s": round(result.rig_time_s, 3), "wall_s": round(result.wall_s, 3), "message": result.message or None,
+        }, indent=2))
+    else:
+        typer.echo(str(store.path))
     if result.status == "alarm":
         typer.echo(f"flexflip: {result.message}", err=True)
         raise typer.Exit(EXIT_HARDWARE)
@@ -418,6 +430,7 @@ def trials(
     outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Mock rig only: surrogate | mechanics."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
     notify: Optional[str] = NotifyOpt,
+    json_out: bool = JsonSummaryOpt,
 ) -> None:
     """Validation trials: one configuration repeated, as a run of its own (the paper's Table II)."""
     from dataclasses import replace
@@ -446,7 +459,7 @@ def trials(
     out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-trials"
     store = sweeps.create_run(out, prof, spec, "blocked", seed, label=label, command="trials")
     typer.echo(f"run        {store.path}", err=True)
-    _run(store, prof, progress, notify)
+    _run(store, prof, progress, notify, json_out)
 
 
 @app.command()

@@ -115,3 +115,22 @@ def test_dry_run_keeps_the_real_profiles_limits(tmp_path):
     m = json.loads((tmp_path / "dry" / "manifest.json").read_text())
     assert m["dry_run"] is True and m["profile"]["devices"]["arm"] == "ur_rtde"
     assert m["profile"]["safety"]["min_tcp_height_mm"] == 105.0
+
+
+def test_sweep_and_trials_json_give_how_the_run_ended(tmp_path):
+    import sqlite3
+
+    r = invoke("sweep", "--out", tmp_path / "run", "--no-progress", "--json", *SMALL)
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert (doc["run"], doc["status"], doc["done"], doc["total"]) == (str(tmp_path / "run"), "finished", 96, 96)
+    outcomes = dict(sqlite3.connect(tmp_path / "run" / "trials.sqlite").execute(
+        "SELECT outcome, COUNT(*) FROM trials GROUP BY outcome").fetchall())
+    assert doc["counts"] == {"success": 0, "failure": 0, "fault": 0, "excluded": 0, **outcomes}
+    assert doc["success_rate"] == pytest.approx(outcomes.get("success", 0) / 96)
+    assert doc["rig_time_s"] > 0
+    r = invoke("trials", "--at", "60,127,6.2", "--repeats", "4", "--label", "v", "--out", tmp_path / "v",
+               "--no-progress", "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["total"] == 4
+    r = invoke("sweep", "--store", "postgresql://u@127.0.0.1:1/db", "--run", "x", "--json", *SMALL)
+    assert r.exit_code == 2 and "--json" in r.stderr and r.stderr.count("\n") == 1
