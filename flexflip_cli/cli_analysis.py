@@ -218,7 +218,9 @@ def table(
                    for r, m in zip(table_records(rows), matches)]
         typer.echo(json.dumps(records, indent=2))
     else:
-        typer.echo(format_table_with_paper(rows, matches))
+        import shutil
+
+        typer.echo(format_table_with_paper(rows, matches, width=shutil.get_terminal_size().columns))
 
 
 def _run_gsm(manifest: dict) -> float | None:

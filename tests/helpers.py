@@ -25,8 +25,8 @@ def small_grid(repeats: int = 3) -> GridSpec:
     return GridSpec(AxisRange(40, 80, 20), AxisRange(120, 132, 4), AxisRange(0, 12, 4), repeats)
 
 
-def invoke(*args: str):
-    return CliRunner().invoke(app, [str(a) for a in args])
+def invoke(*args: str, env: dict[str, str] | None = None):
+    return CliRunner().invoke(app, [str(a) for a in args], env=env)
 
 
 def flexflip(*args: str, **kw) -> subprocess.CompletedProcess:

@@ -80,7 +80,7 @@ def test_table_paper_puts_the_papers_row_beside_each_run(tmp_path, gsm, paper) -
         k, n = paper
         assert (rec["paper"]["successes"], rec["paper"]["trials"]) == (k, n)
         assert rec["paper"]["rate_ci95"] == pytest.approx(list(_wilson(k, n)), abs=1e-12)
-    text = invoke("table", run, "--paper").stdout
+    text = invoke("table", run, "--paper", env={"COLUMNS": "200"}).stdout
     assert "Paper's Table II" in text and ((f"{paper[0]}/{paper[1]}" in text) if paper else "–" in text)
 
 
@@ -111,10 +111,17 @@ def test_table_paper_sets_each_run_beside_its_own_papers_row_and_says_which(tmp_
     assert rec["v80"]["paper_match"]["by"] == "label and strip.gsm"
     assert (rec["m70"]["paper"]["label"], rec["m70"]["paper"]["successes"]) == ("Writing Paper (70 gsm)", 51)
     assert (rec["plain"]["paper"]["successes"], rec["plain"]["paper_match"]["by"]) == (56, "strip.gsm")
-    text = invoke("table", *runs.values(), "--paper").stdout.splitlines()
+    text = invoke("table", *runs.values(), "--paper", env={"COLUMNS": "200"}).stdout.splitlines()
     v70, v80, m70, plain = text[2:6]
     assert v70.split()[-2:] == ["–", "–"] and "56/65 = 86.2 %" in v80 and "56/65 = 86.2 %" in plain
     assert "51/65 = 78.5 %" in m70
+    # In 80 columns the paper's row stacks under each run's, in the same columns.
+    narrow = invoke("table", *runs.values(), "--paper", env={"COLUMNS": "80"}).stdout.splitlines()
+    assert max(len(line) for line in narrow[:10]) <= 80 and narrow[2].startswith("Writing paper (70 gsm)")
+    assert narrow[3].split() == ["Table", "II", "–"] and narrow[5].split()[2:] == ["56/65", "86.2", "%", "[75.7,", "92.5]"]
+    counts = narrow[4].split()[4]  # right-aligned: the counts end in the same column
+    assert narrow[5].index("56/65") + len("56/65") == narrow[4].index(f" {counts} ") + 1 + len(counts)
+    assert narrow[10:] == text[6:]  # the same lines below the table
     assert "outcomes of Writing paper (70 gsm): mock surrogate" in text
     assert "outcomes of Writing paper (70 gsm): mechanics dry run" in text
     assert "paper's rows: Jiang et al., Table II (measured), by grammage:" in text

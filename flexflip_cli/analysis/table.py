@@ -146,15 +146,23 @@ def paper_row(gsm: float | None) -> TableRow | None:
                     source=PAPER_SOURCE)
 
 
-def format_table_with_paper(rows: Sequence[TableRow], matches: Sequence[PaperMatch]) -> str:
+def format_table_with_paper(rows: Sequence[TableRow], matches: Sequence[PaperMatch], width: int | None = None) -> str:
     """Table II of the runs with the paper's rate and Wilson interval for the same paper beside each
-    row; below it, where the outcomes came from and which of the paper's rows each run was matched to."""
+    row; below it, where the outcomes came from and which of the paper's rows each run was matched to.
+
+    Wider than `width` columns, the paper's row is stacked under each run's instead, in the same
+    columns (`  Table II`)."""
     head = HEADER + PAPER_HEADER
     lines = [head]
     for row, paper in zip(rows, (m.row for m in matches)):
         extra = ("–", "–") if paper is None else (f"{paper.successes}/{paper.trials} = {paper.cells()[2]}", paper.cells()[3])
         lines.append(row.cells() + extra)
     widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+    if width is not None and sum(widths) + 2 * (len(widths) - 1) > width:
+        lines = [HEADER]
+        for row, paper in zip(rows, (m.row for m in matches)):
+            lines += [row.cells(), ("  Table II", "–", "", "") if paper is None else ("  Table II", *paper.cells()[1:])]
+        widths = [max(len(line[i]) for line in lines) for i in range(len(HEADER))]
     out = []
     for i, line in enumerate(lines):
         cells = [line[0].ljust(widths[0])] + [c.rjust(w) if i else c.ljust(w) for c, w in zip(line[1:], widths[1:])]
