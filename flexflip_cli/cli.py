@@ -266,9 +266,14 @@ def plan(
         typer.echo(f"poses      {check.n_poses} checked against the workspace and minimum TCP height")
         if "adaptive" in summary:
             a = summary["adaptive"]
-            typer.echo(f"adaptive   ≈ {a['n_trials']} trials, rig time ≈ {_hms(a['estimated_rig_time_s'])} "
-                       f"({100 * a['n_trials'] / max(1, len(trials)):.0f} % of the full grid's trials; "
-                       f"simulated on the {a['outcome_model']} model, seed {seed}: {a['reason']})")
+            import textwrap
+
+            # Wrapped to 80 columns under its own column: the design's reason can be long.
+            typer.echo(textwrap.fill(
+                f"≈ {a['n_trials']} trials, rig time ≈ {_hms(a['estimated_rig_time_s'])} "
+                f"({100 * a['n_trials'] / max(1, len(trials)):.0f} % of the full grid's trials; "
+                f"simulated on the {a['outcome_model']} model, seed {seed}: {a['reason']})",
+                width=80, initial_indent="adaptive   ", subsequent_indent=" " * 11, break_on_hyphens=False))
             law = a["law"]
             if law:
                 from flexflip_cli.adaptive.text import interval_text

@@ -122,3 +122,14 @@ def test_shell_completion_completes_commands_and_options():
         got = subprocess.run([sys.executable, "-m", "flexflip_cli"], capture_output=True, text=True,
                              env={**env, "COMP_WORDS": line, "COMP_CWORD": str(len(line.split()) - 1)})
         assert got.returncode == 0 and got.stdout.split() == want, (line, got.stdout, got.stderr)
+
+
+def test_plan_adaptive_fits_80_columns():
+    from helpers import invoke
+
+    r = invoke("plan", "--adaptive", "--x", "50:70:10", "--z", "120:130:2", "--theta", "0:12:2")
+    assert r.exit_code == 0, r.output
+    lines = r.stdout.splitlines()
+    adaptive = [i for i, line in enumerate(lines) if line.startswith("adaptive   ≈ ")]
+    assert adaptive and lines[adaptive[0] + 1].startswith(" " * 11)  # wrapped under its own column
+    assert max(len(line) for line in lines if not line.startswith("grid ")) <= 80
