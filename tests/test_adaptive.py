@@ -303,7 +303,8 @@ def test_the_cli_sweep_of_a_grid_that_misses_the_band_ends_early_and_fit_refuses
     # plan --adaptive foresees it: the same trials, simulated, and why.
     plan = flexflip("plan", "--adaptive", "--z", "116:117:1")
     assert plan.returncode == 0 and f"adaptive   ≈ {quoted} trials" in plan.stdout
-    assert "no configuration of the grid reaches the threshold" in plan.stdout and ", x none (P " in plan.stdout
+    words = " ".join(plan.stdout.split())  # the summary is wrapped to 80 columns
+    assert "no configuration of the grid reaches the threshold" in words and ", x none (P " in plan.stdout
     # status names the design's last decision, for a person and for a script.
     st = flexflip("status", str(tmp_path / "run"))
     assert st.returncode == 0 and "design    batch " in st.stdout
