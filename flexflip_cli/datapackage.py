@@ -52,6 +52,9 @@ TRIAL_FIELDS: tuple[tuple[str, str, str | None, str], ...] = (
     ("rig_host", "string", None, "host that drove the rig"),
     ("outcome_source", "string", None, "where the outcome came from: rig (a real success judge decided), "
                                        "mock surrogate or mechanics dry run (simulated, not measured)"),
+    ("recorded_outcome", "string", None, "a trial excluded after the fact (flexflip exclude): the outcome it "
+                                         "was recorded with; empty for the others"),
+    ("exclusion_reason", "string", None, "why the trial was excluded after the fact; empty for the others"),
 )
 ATTEMPT_FIELDS: tuple[tuple[str, str, str | None, str], ...] = (
     ("id", "integer", None, "attempt row number"),

@@ -123,3 +123,17 @@ def test_exclude_beside_a_running_sweep_in_another_process(tmp_path):
     assert len(_journal_rows(run, "trials")) == 40_300
     status = json.loads(invoke("status", run, "--json").stdout)
     assert (status["state"], status["done"], status["excluded"]) == ("finished", 40_300, 2)
+
+
+def test_a_package_of_a_run_with_exclusions_describes_them_and_validates(run, tmp_path):
+    from frictionless import validate
+
+    assert invoke("exclude", run, "--trial", "1", "--reason", "bumped camera").exit_code == 0
+    pkg = tmp_path / "pkg"
+    assert invoke("export", run, "--package", pkg).exit_code == 0
+    report = validate(str(pkg / "datapackage.json"))
+    assert report.valid, report.flatten(["type", "note"])
+    fields = {f["name"]: f for f in json.loads((pkg / "datapackage.json").read_text())["resources"][0]["schema"]["fields"]}
+    assert "recorded" in fields["recorded_outcome"]["description"] and "excluded" in fields["exclusion_reason"]["description"]
+    rows = pd.read_csv(pkg / "data" / "trials.csv").set_index("trial_index")
+    assert (rows.loc[1, "outcome"], rows.loc[1, "exclusion_reason"]) == ("excluded", "bumped camera")
