@@ -485,9 +485,11 @@ def check(
     else:
         for r in reports:
             typer.echo(r.render())
-    failed = [r.device for r in reports if not r.ok]
+    failed = [r for r in reports if not r.ok]
+    for r in failed:  # what went wrong, as diagnostics too
+        typer.echo(r.render(), err=True)
     if failed:
-        fail(f"check failed: {', '.join(failed)}", EXIT_HARDWARE)
+        fail(f"check failed: {', '.join(r.device for r in failed)}", EXIT_HARDWARE)
 
 
 def init_profile(

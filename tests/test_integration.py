@@ -48,7 +48,9 @@ def test_check_reports_an_unreachable_arm_within_the_timeout(tmp_path, listener)
                     r = flexflip("check", "--profile", profile)
     assert r.returncode == 3, r.stderr
     assert "arm: FAILED" in r.stdout and host in r.stdout  # the report on stdout, every device's lines
+    assert "regulators: ok" in r.stdout and "regulators" not in r.stderr
     assert r.stderr.splitlines()[-1] == "flexflip: error: check failed: arm"
+    assert [line for line in r.stdout.splitlines() if "FAILED" in line] == r.stderr.splitlines()[:-1]
     assert t.within(1.0 if listener == "silent" else 0.0, baselines=3), t
     assert "regulators: ok" in r.stdout and "itvbridge" in r.stdout
 
