@@ -125,7 +125,8 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
 def paths(profile: Path = typer.Option(..., "--profile", "-p", help="TOML with [hand], [mechanics], [strip], [regulators]"),
           plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 6"),
           x_mm: float = typer.Option(60.0, "--x-mm", help="hand x on the law (paper: 60)"),
-          width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
+          width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)"),
+          as_json: bool = typer.Option(False, "--json", help="one JSON record per configuration")) -> None:
     """Finger #2 tip paths for configurations on θ = −0.90 z + 120.5 (Fig. 6)."""
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
     from flexflip_cli.mechanics.maps import law_paths, plot_paths
@@ -142,12 +143,15 @@ def paths(profile: Path = typer.Option(..., "--profile", "-p", help="TOML with [
     except FlexflipError as err:
         _fail(err)
     result = law_paths(cfg, x_mm)
-    for cfg_row in result:
+    if as_json:
+        typer.echo(json.dumps([{"x_mm": r.x_mm, "z_mm": r.z_mm, "theta_deg": r.theta_deg, "table_contact_mm": r.table_mm,
+                                "min_z_nominal_mm": r.min_z_nominal_mm} for r in result], indent=2))
+    for cfg_row in result if not as_json else ():
         typer.echo(f"x={cfg_row.x_mm:.0f} z={cfg_row.z_mm:.0f} θ={cfg_row.theta_deg:.1f}  "
                    f"table contact {cfg_row.table_mm:.1f} mm  min z {cfg_row.min_z_nominal_mm:.1f} mm")
     if plot is not None:
         png, svg = plot_paths(cfg, result, plot, width)
-        typer.echo(f"wrote {png} and {svg}")
+        typer.echo(f"wrote {png} and {svg}", err=as_json)
 
 
 def load_mechanics_config(profile: Path):  # -> MechanicsConfig

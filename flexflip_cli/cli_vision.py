@@ -25,6 +25,7 @@ def tag_command(
     out: Path = typer.Option(..., "--out", "-o", help="Output file: .png (DPI recorded) or .pdf."),
     dpi: float = typer.Option(300.0, "--dpi", help="Print resolution asked for (adjusted slightly for exact scale)."),
     family: str = typer.Option("tag36h11", "--family", help="tag36h11, tag25h9 or tag16h5."),
+    as_json: bool = typer.Option(False, "--json", help="Print what was written as one JSON object."),
 ) -> None:
     """Write a printable AprilTag at exact scale, canonical orientation, with a caption."""
     from flexflip_cli.vision.tagprint import make_tag_sheet, write_tag_sheet
@@ -34,6 +35,10 @@ def tag_command(
         write_tag_sheet(sheet, out)
     except FlexflipError as exc:
         raise _fail(exc) from None
+    if as_json:
+        typer.echo(json.dumps({"out": str(out), "family": family, "id": tag_id, "size_mm": size_mm, "dpi": sheet.dpi,
+                               "mm_per_px": sheet.mm_per_px}))
+        return
     typer.echo(f"wrote {out}: {family} id {tag_id}, black square {size_mm:g} mm at {sheet.dpi:.2f} dpi")
 
 

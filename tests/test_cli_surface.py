@@ -133,3 +133,21 @@ def test_plan_adaptive_fits_80_columns():
     adaptive = [i for i, line in enumerate(lines) if line.startswith("adaptive   ≈ ")]
     assert adaptive and lines[adaptive[0] + 1].startswith(" " * 11)  # wrapped under its own column
     assert max(len(line) for line in lines if not line.startswith("grid ")) <= 80
+
+
+def test_tag_and_theory_paths_print_json(tmp_path):
+    import json
+
+    from helpers import PAPER_PROFILE, invoke
+
+    r = invoke("tag", "--id", "3", "--size-mm", "32", "-o", tmp_path / "t.png", "--json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert (doc["out"], doc["id"], doc["family"], doc["size_mm"]) == (str(tmp_path / "t.png"), 3, "tag36h11", 32.0)
+    assert doc["mm_per_px"] == pytest.approx(25.4 / doc["dpi"]) and (tmp_path / "t.png").is_file()
+    text = invoke("theory", "paths", "-p", PAPER_PROFILE).stdout.splitlines()
+    rows = json.loads(invoke("theory", "paths", "-p", PAPER_PROFILE, "--json").stdout)
+    assert len(rows) == len(text) > 1
+    for row, line in zip(rows, text):
+        assert line.startswith(f"x={row['x_mm']:.0f} z={row['z_mm']:.0f} θ={row['theta_deg']:.1f}  ")
+        assert f"table contact {row['table_contact_mm']:.1f} mm" in line
