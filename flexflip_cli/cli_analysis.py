@@ -275,14 +275,25 @@ def _shared_status(ref, watch: bool, interval_s: float, max_updates: int, as_jso
 
 
 def runs(
-    folder: Annotated[Path, typer.Argument(help="Folder of run directories (default: runs).")] = Path("runs"),
+    folder: Annotated[Optional[Path], typer.Argument(help="Folder of run directories (default: runs).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON record per run.")] = False,
+    store: StoreOpt = None,
 ) -> None:
-    """List the runs in a folder: state, trials done, kind, outcome source, last heartbeat."""
-    from flexflip_cli.cli_status import find_runs, format_runs, run_summary
+    """List the runs in a folder (or a shared store): state, trials done, kind, outcome source, last heartbeat."""
+    from flexflip_cli.cli_status import find_runs, format_runs, run_summary, shared_run_summary
 
     try:
-        rows = [run_summary(run) for run in find_runs(folder)]
+        if store is not None:
+            from flexflip_cli.shared_store import SharedRun, check_url, list_shared_runs, redact
+
+            if folder is not None:
+                raise InputError("give a folder of runs or --store URL, not both")
+            url = check_url(store)
+            rows = [shared_run_summary(SharedRun(url, name)) for name in list_shared_runs(url)]
+            folder = redact(url)
+        else:
+            folder = folder if folder is not None else Path("runs")
+            rows = [run_summary(run) for run in find_runs(folder)]
     except FlexflipError as exc:
         raise _fail(exc) from None
     if as_json:

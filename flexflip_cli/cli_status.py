@@ -181,6 +181,20 @@ def run_summary(run: Path) -> dict[str, Any]:
             "kind": run_kind(manifest), "source": source_of_manifest(manifest), "heartbeat_at": live.heartbeat_at or None}
 
 
+def shared_run_summary(ref: Any) -> dict[str, Any]:
+    """One shared run's line of `flexflip runs --store`: as a run directory's, the rigs for the heartbeat."""
+    from flexflip_cli.analysis.provenance import source_of_manifest
+    from flexflip_cli.shared_store import read_shared_manifest, read_shared_status
+
+    st, manifest = read_shared_status(ref), read_shared_manifest(ref)
+    seen = [r["last_seen_s"] for r in st["rigs"] if r["last_seen_s"] is not None]
+    return {"run": ref.name, "name": ref.name, "label": st["label"], "state": st["state"], "state_text": st["state"],
+            "planned": st["planned"], "done": st["done"], "successes": st["successes"], "failures": st["failures"],
+            "faults": st["faults"], "excluded": st["excluded"], "kind": run_kind(manifest),
+            "source": source_of_manifest(manifest), "heartbeat_at": None,
+            "last_seen_s": min(seen) if seen else None, "rigs": len(st["rigs"])}
+
+
 def find_runs(folder: Path) -> list[Path]:
     """The run directories in folder (folder itself, if it is one), by name."""
     if not folder.is_dir():
@@ -197,6 +211,8 @@ def format_runs(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         trials = "–" if r["done"] is None else f"{r['done']}/{r['planned']}"
         beat = (r["heartbeat_at"] or "–")[:19].replace("T", " ")
+        if r.get("last_seen_s") is not None:  # a shared run: its rigs' last word, as an age
+            beat = f"{r['last_seen_s']:.0f} s ago ({r['rigs']} rig{'s' if r['rigs'] != 1 else ''})"
         lines.append((r["name"], r["state"], trials, r["kind"] or "–", r["source"] or "–", beat, r["label"]))
     widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
     return "\n".join("  ".join(c.rjust(w) if i == 2 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))).rstrip()

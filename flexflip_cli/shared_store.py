@@ -300,6 +300,19 @@ def set_design_open(ref: SharedRun, is_open: bool, *, conn=None) -> None:
             conn.close()
 
 
+def list_shared_runs(url: str) -> list[str]:
+    """The names of the runs a store holds, in order (none for a store flexflip never wrote)."""
+    conn = connect(url)
+    try:
+        if not _has_schema(conn):
+            return []
+        return [r[0] for r in conn.execute("SELECT run FROM flexflip_runs ORDER BY run").fetchall()]
+    except _db_errors() as exc:
+        raise _lost(exc, url) from None
+    finally:
+        conn.close()
+
+
 def read_shared_manifest(ref: SharedRun) -> dict[str, Any]:
     conn = connect(ref.url)
     try:

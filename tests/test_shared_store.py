@@ -612,6 +612,13 @@ def test_sweep_store_then_analysis_pull_and_push_round_trip(pg_server, tmp_path)
 
     st = flexflip("status", "--store", url, "--run", name)
     assert st.returncode == 0 and "status: finished" in st.stdout and "168/168" in st.stdout and "rigA@" in st.stdout
+    listed = flexflip("runs", "--store", url, "--json")
+    assert listed.returncode == 0, listed.stderr
+    mine = next(r for r in json.loads(listed.stdout) if r["name"] == name)
+    assert (mine["state"], mine["done"], mine["planned"], mine["kind"], mine["rigs"]) == ("finished", 168, 168, "grid", 1)
+    assert mine["source"] == "mock surrogate"
+    line = next(x for x in flexflip("runs", "--store", url).stdout.splitlines() if x.startswith(f"{name} "))
+    assert line.split()[:4] == [name, "finished", "168/168", "grid"] and "s ago (1 rig)" in line
     st = flexflip("status", "--store", url, "--run", name, "--json")
     assert st.returncode == 0, st.stderr
     doc = json.loads(st.stdout)  # one JSON object, as for a run directory
