@@ -90,26 +90,45 @@ def fit(
 
 
 def rates(
-    run: Annotated[Optional[Path], typer.Argument(help="Run directory or CSV of trials.")] = None,
+    runs: Annotated[Optional[list[Path]], typer.Argument(
+        help="Run directory or CSV of trials; several run directories of one grid and profile are pooled.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
     as_csv: Annotated[bool, typer.Option("--csv", help="Print CSV.")] = False,
+    by: Annotated[Optional[str], typer.Option("--by", help="run: each run's rates, not the pooled ones.")] = None,
     store: StoreOpt = None,
     run_name: RunNameOpt = None,
 ) -> None:
     """Per-configuration success rates with Wilson 95 % intervals (success/failure trials)."""
     from flexflip_cli.analysis.intervals import config_rates
-    from flexflip_cli.analysis.load import load_trials
+    from flexflip_cli.analysis.load import load_pooled, load_trials
     from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.cli_shared import source_of
 
     try:
         if as_json and as_csv:
             raise InputError("choose one of --json and --csv")
-        run_source = source_of(run, store, run_name, "a run directory or CSV")
-        df = load_trials(run_source)
+        if by not in (None, "run"):
+            raise InputError(f"--by: only 'run' is known, got {by!r}")
+        runs = list(runs or [])
+        if len(runs) > 1:
+            if store is not None or run_name is not None:
+                raise InputError("give run directories or --store URL --run NAME, not both")
+            df = load_pooled(runs)
+            source = " + ".join(sorted({source_of_trials(r) for r in runs}))
+        else:
+            run_source = source_of(runs[0] if runs else None, store, run_name, "a run directory or CSV")
+            df = load_trials(run_source)
+            source = source_of_trials(run_source, df)
+        if by == "run" and "run" not in df.columns:
+            raise InputError("--by run needs several run directories")
         _note_exclusions(df)
-        table = config_rates(df)
-        source = source_of_trials(run_source, df)
+        if by == "run":
+            import pandas as pd
+
+            table = pd.concat([config_rates(part).assign(run=name)[["run", *config_rates(part).columns]]
+                               for name, part in df.groupby("run", sort=False)], ignore_index=True)
+        else:
+            table = config_rates(df)
     except FlexflipError as exc:
         raise _fail(exc) from None
     table = table.rename(columns={"trials": "n"})

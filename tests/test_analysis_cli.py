@@ -170,3 +170,30 @@ def test_rates_json_and_csv_match_the_trials(run_dir: Path, tmp_path: Path) -> N
     assert len(read) == len(rows) and set(read["outcome_source"]) == {"mock surrogate"}
     again = read[(read.x_mm == 60) & (read.z_mm == 127) & (read.theta_deg == 6)].iloc[0]
     assert (again["n"], again["successes"]) == (some["n"], some["successes"])
+
+
+def test_rates_pools_runs_of_one_grid_and_profile_and_refuses_others(tmp_path: Path) -> None:
+    from tests.helpers import PAPER_PROFILE, invoke
+
+    grid = ["--x", "50:60:10", "--z", "126:127:1", "--theta", "5:6:1", "--repeats", "2", "--no-progress"]
+    for name, extra in (("day1", ["--seed", "1"]), ("day2", ["--seed", "2"]), ("wider", ["--z", "126:128:1"]),
+                        ("dry", ["--profile", str(PAPER_PROFILE), "--dry-run"])):
+        assert invoke("sweep", *grid, *extra, "--out", tmp_path / name).exit_code == 0
+    one, two = (json.loads(invoke("rates", tmp_path / d, "--json").stdout)["configurations"] for d in ("day1", "day2"))
+    res = invoke("rates", tmp_path / "day1", tmp_path / "day2", "--json")
+    assert res.exit_code == 0, res.output
+    pooled = json.loads(res.stdout)["configurations"]
+    key = lambda r: (r["x_mm"], r["z_mm"], r["theta_deg"])  # noqa: E731
+    by_a, by_b = {key(r): r for r in one}, {key(r): r for r in two}
+    assert len(pooled) == len(one) == 8
+    for r in pooled:
+        assert r["n"] == by_a[key(r)]["n"] + by_b[key(r)]["n"]
+        assert r["successes"] == by_a[key(r)]["successes"] + by_b[key(r)]["successes"]
+    per_run = json.loads(invoke("rates", tmp_path / "day1", tmp_path / "day2", "--by", "run", "--json").stdout)
+    assert [r["run"] for r in per_run["configurations"]] == [str(tmp_path / "day1")] * 8 + [str(tmp_path / "day2")] * 8
+    assert [r["n"] for r in per_run["configurations"]][:8] == [by_a[key(r)]["n"] for r in one]
+    for other, why in (("wider", "another grid"), ("dry", "another profile"), ("day1", "given twice")):
+        res = invoke("rates", tmp_path / "day1", tmp_path / other)
+        assert res.exit_code == 2 and res.stderr.count("\n") == 1 and why in res.stderr, res.stderr
+    res = invoke("rates", tmp_path / "day1", "--by", "run")
+    assert res.exit_code == 2 and "several run directories" in res.stderr

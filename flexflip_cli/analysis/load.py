@@ -124,6 +124,36 @@ def check_fit_options(seed: int | None = None, plot: Path | None = None) -> None
         raise InputError(f"--plot {plot} is an existing file; give a directory or a NAME.png for the figures")
 
 
+def load_pooled(paths: list[Path]) -> pd.DataFrame:
+    """The trials of several run directories as one frame, with a `run` column saying whose, when
+    they were made on the same grid with the same profile and outcome source (two days, or two
+    sessions, of one study); otherwise an InputError naming the first run that differs."""
+    import json
+
+    if len(paths) == 1:
+        return load_trials(paths[0])
+    if len({Path(p).resolve() for p in paths}) != len(paths):
+        raise InputError("a run is given twice: its trials would count twice")
+    frames, first = [], None
+    for path in map(Path, paths):
+        if not path.is_dir():
+            raise InputError(f"{path}: only run directories are pooled (their manifests give the grid and profile)")
+        manifest = read_manifest(path)
+        identity = {"grid": manifest.get("grid"), "profile": json.dumps(manifest.get("profile"), sort_keys=True),
+                    "outcome source": manifest.get("outcome_source")}
+        if first is None:
+            first = (path, identity)
+        else:
+            differs = [what for what in identity if identity[what] != first[1][what]]
+            if differs:
+                raise InputError(f"{path} has another {differs[0]} than {first[0]}: runs are pooled only when grid, "
+                                 "profile and outcome source agree")
+        df = load_trials(path)
+        df["run"] = str(path)
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True)
+
+
 def _check_finite_coordinates(df: pd.DataFrame, path: Path) -> None:
     """Infinite coordinates are refused (blank ones are missing values and are left out)."""
     if not any(np.isinf(df[c].to_numpy(float, na_value=np.nan)).any()
