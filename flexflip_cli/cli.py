@@ -339,8 +339,6 @@ def sweep(
         from flexflip_cli.cli_shared import shared_ref, sweep_shared
 
         ref = shared_ref(store, run_name)
-        if json_out:
-            raise InputError("--json gives a run directory's summary; a shared run's is `flexflip status --store URL --run NAME --json`")
         if out is not None or resume is not None:
             raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
         if sentinel is not None or given_sentinel:
@@ -348,7 +346,7 @@ def sweep(
         settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule)
         spec = _grid(grid, x, z, theta, repeats)
         sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
-                     progress, adaptive=settings)
+                     progress, adaptive=settings, as_json=json_out)
         return
     if resume is not None:
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
@@ -406,11 +404,9 @@ def _report_result(store, result, as_json: bool = False) -> None:
         err=True,
     )
     if as_json:
-        typer.echo(json.dumps({
-            "run": str(store.path), "status": result.status, "done": result.done, "total": result.total,
-            "counts": {**dict.fromkeys(("success", "failure", "fault", "excluded"), 0), **c}, "success_rate": c.get("success", 0) / judged if judged else None,
-            "rig_time_s": round(result.rig_time_s, 3), "wall_s": round(result.wall_s, 3), "message": result.message or None,
-        }, indent=2))
+        from flexflip_cli.cli_common import result_json
+
+        typer.echo(json.dumps(result_json(str(store.path), result), indent=2))
     else:
         typer.echo(str(store.path))
     if result.status == "alarm":

@@ -68,6 +68,16 @@ class FlexflipGroup(TyperGroup):
                 formatter.write_dl(rows)
 
 
+def result_json(run: str, result: Any) -> dict[str, Any]:
+    """How a sweep (or a worker's share of a shared run) ended, as `--json` prints it."""
+    c = result.counts
+    judged = c.get("success", 0) + c.get("failure", 0)
+    return {"run": run, "status": result.status, "done": result.done, "total": result.total,
+            "counts": {**dict.fromkeys(("success", "failure", "fault", "excluded"), 0), **c},
+            "success_rate": c.get("success", 0) / judged if judged else None,
+            "rig_time_s": round(result.rig_time_s, 3), "wall_s": round(result.wall_s, 3), "message": result.message or None}
+
+
 def ask_to_continue(reason: str) -> bool:
     """The `pause` policy: ask the operator at a terminal; without one, stop."""
     if not sys.stdin.isatty():

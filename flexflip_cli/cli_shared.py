@@ -50,7 +50,7 @@ def pulled_copy(source) -> Iterator[Path]:
         yield pull_run(source, Path(tmp) / source.name.replace("/", "_"))
 
 
-def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> None:
+def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0, as_json: bool = False) -> None:
     """Join `ref` with `prof` and work it; prints like `sweep`, exit 130 if stopped."""
     from flexflip_cli import sweeps
     from flexflip_cli.rig import build_rig
@@ -82,7 +82,14 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0) -> 
         f"({rate}), faults {c.get('fault', 0)}, this rig's time {_hms(result.rig_time_s)}, wall {result.wall_s:.1f} s",
         err=True,
     )
-    typer.echo(str(ref))
+    if as_json:
+        import json
+
+        from flexflip_cli.cli_common import result_json
+
+        typer.echo(json.dumps(result_json(str(ref), result), indent=2))
+    else:
+        typer.echo(str(ref))
     if result.status != "finished":
         typer.echo(f"flexflip: {result.message}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED)
@@ -95,7 +102,8 @@ def _no_decisions(display):
         yield on_progress, None
 
 
-def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: bool, adaptive=None) -> None:
+def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: bool, adaptive=None,
+                 as_json: bool = False) -> None:
     """`sweep --store URL --run NAME [--adaptive]`: create the shared run (plan, or every candidate
     of an adaptive one, checked first), then work it."""
     from flexflip_cli import sweeps
@@ -110,7 +118,7 @@ def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: b
     create_shared_run(ref, manifest, trials)
     typer.echo(f"run        {ref} created ({what}); more rigs: flexflip worker --store URL --run {ref.name} --profile P",
                err=True)
-    work_shared(ref, prof, progress=progress)
+    work_shared(ref, prof, progress=progress, as_json=as_json)
 
 
 def worker(
@@ -121,6 +129,7 @@ def worker(
     real_time_factor: Annotated[float, typer.Option(
         "--real-time-factor", help="Mock rig only: phase waits also take this × their rig time in wall time.")] = 0.0,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the progress bar.")] = True,
+    as_json: Annotated[bool, typer.Option("--json", help="Print how this rig's share ended as one JSON object.")] = False,
 ) -> None:
     """Join a shared run from this rig and work it until no trial is left. Exit 3 if the store is unreachable."""
     from flexflip_cli import sweeps
@@ -132,7 +141,7 @@ def worker(
         prof = sweeps.prepare_profile(profile, dry_run)
         if real_time_factor and not prof.is_mock:
             raise InputError("--real-time-factor paces a mock rig; use it with --dry-run or a mock profile")
-        work_shared(ref, prof, progress=progress, real_time_factor=real_time_factor)
+        work_shared(ref, prof, progress=progress, real_time_factor=real_time_factor, as_json=as_json)
     except FlexflipError as exc:
         raise _fail(exc) from None
 

@@ -132,5 +132,3 @@ def test_sweep_and_trials_json_give_how_the_run_ended(tmp_path):
     r = invoke("trials", "--at", "60,127,6.2", "--repeats", "4", "--label", "v", "--out", tmp_path / "v",
                "--no-progress", "--json")
     assert r.exit_code == 0 and json.loads(r.stdout)["total"] == 4
-    r = invoke("sweep", "--store", "postgresql://u@127.0.0.1:1/db", "--run", "x", "--json", *SMALL)
-    assert r.exit_code == 2 and "--json" in r.stderr and r.stderr.count("\n") == 1

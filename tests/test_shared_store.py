@@ -605,10 +605,14 @@ def test_sweep_store_then_analysis_pull_and_push_round_trip(pg_server, tmp_path)
     # θ every 2°: each worker draws its own outcomes (its seed includes its id); with θ every 4°,
     # 4 mock seeds in 30 left too few feasible cells for a fit, with every 2° none in 90.
     grid = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:2", "--repeats", "2"]
-    r = flexflip("sweep", "--store", url, "--run", name, "--profile", rig_profile(tmp_path, "rigA"), *grid, "--no-progress")
+    r = flexflip("sweep", "--store", url, "--run", name, "--profile", rig_profile(tmp_path, "rigA"), *grid, "--no-progress",
+                 "--json")
     assert r.returncode == 0, r.stderr
+    ended = json.loads(r.stdout)  # as a run directory's sweep --json
+    assert (ended["run"], ended["status"], ended["done"], ended["total"]) == (str(SharedRun(url, name)), "finished", 168, 168)
     shared = load_trials(SharedRun(url, name))
     assert len(shared) == 168 and set(shared["rig_profile"]) == {"rigA"}
+    assert sum(ended["counts"].values()) == 168 and ended["counts"]["success"] == int((shared["outcome"] == "success").sum())
 
     st = flexflip("status", "--store", url, "--run", name)
     assert st.returncode == 0 and "status: finished" in st.stdout and "168/168" in st.stdout and "rigA@" in st.stdout
