@@ -25,13 +25,17 @@ from flexflip_cli.errors import FlexflipError, InputError, Interrupted, SafetyEr
 # a user's own setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+from flexflip_cli.cli_common import CONTEXT_SETTINGS, FlexflipGroup  # noqa: E402
+
 app = typer.Typer(
     name="flexflip",
     help="Run, record and fit flex-and-flip grasping experiments.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
     rich_markup_mode=None,  # help texts as written: "[hand]" is a profile table, not markup
+    cls=FlexflipGroup,
+    context_settings=CONTEXT_SETTINGS,
 )
 
 from flexflip_cli.cli_common import EXIT_HARDWARE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, EXIT_STORAGE  # noqa: F401
@@ -168,6 +172,8 @@ SentinelWarmupOpt = typer.Option(
 )
 
 
+JsonSummaryOpt = typer.Option(False, "--json", help="Print how the run ended as one JSON object (in place of its path).")
+
 NotifyOpt = typer.Option(
     None, "--notify", help="Shell command run for pause, alarm, stop, abort and finish, the event as JSON on stdin "
     "(overrides the profile's runner.on_event).",
@@ -278,9 +284,14 @@ def plan(
         typer.echo(f"poses      {check.n_poses} checked against the workspace and minimum TCP height")
         if "adaptive" in summary:
             a = summary["adaptive"]
-            typer.echo(f"adaptive   ≈ {a['n_trials']} trials, rig time ≈ {_hms(a['estimated_rig_time_s'])} "
-                       f"({100 * a['n_trials'] / max(1, len(trials)):.0f} % of the full grid's trials; "
-                       f"simulated on the {a['outcome_model']} model, seed {seed}: {a['reason']})")
+            import textwrap
+
+            # Wrapped to 80 columns under its own column: the design's reason can be long.
+            typer.echo(textwrap.fill(
+                f"≈ {a['n_trials']} trials, rig time ≈ {_hms(a['estimated_rig_time_s'])} "
+                f"({100 * a['n_trials'] / max(1, len(trials)):.0f} % of the full grid's trials; "
+                f"simulated on the {a['outcome_model']} model, seed {seed}: {a['reason']})",
+                width=80, initial_indent="adaptive   ", subsequent_indent=" " * 11, break_on_hyphens=False))
             law = a["law"]
             if law:
                 from flexflip_cli.adaptive.text import verdicts_text
@@ -335,6 +346,7 @@ def sweep(
     sentinel_arl: Optional[float] = SentinelArlOpt,
     sentinel_warmup: Optional[int] = SentinelWarmupOpt,
     notify: Optional[str] = NotifyOpt,
+    json_out: bool = JsonSummaryOpt,
 ) -> None:
     """Run a sweep (or resume one), journalling every trial."""
     from flexflip_cli import sweeps
@@ -353,7 +365,7 @@ def sweep(
         settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
         spec = _grid(grid, x, z, theta, repeats)
         sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
-                     progress, adaptive=settings)
+                     progress, adaptive=settings, as_json=json_out)
         return
     if resume is not None:
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
@@ -377,10 +389,10 @@ def sweep(
         else:
             store = sweeps.create_run(out, prof, spec, order or "random", seed, label=label, command="sweep", sentinel=watch)
         typer.echo(f"run        {store.path}", err=True)
-    _run(store, prof, progress, notify)
+    _run(store, prof, progress, notify, json_out)
 
 
-def _run(store, prof, show_progress: bool, notify: str | None = None) -> None:
+def _run(store, prof, show_progress: bool, notify: str | None = None, as_json: bool = False) -> None:
     from flexflip_cli import sweeps
     from flexflip_cli.progress import progress_display
 
@@ -391,17 +403,17 @@ def _run(store, prof, show_progress: bool, notify: str | None = None) -> None:
                 store, prof, on_progress=on_progress, on_pause=_ask_to_continue if sys.stdin.isatty() else None,
                 planner=planner, notify=notify,
             )
-        _report_result(store, result)
+        _report_result(store, result, as_json)
         return
     with progress_display(enabled=show_progress) as on_progress:
         result = sweeps.run_stored(
             store, prof, on_progress=on_progress, on_pause=_ask_to_continue if sys.stdin.isatty() else None,
             notify=notify,
         )
-    _report_result(store, result)
+    _report_result(store, result, as_json)
 
 
-def _report_result(store, result) -> None:
+def _report_result(store, result, as_json: bool = False) -> None:
     c = result.counts
     judged = c.get("success", 0) + c.get("failure", 0)
     rate = f"{100 * c.get('success', 0) / judged:.1f} %" if judged else "n/a"
@@ -410,7 +422,12 @@ def _report_result(store, result) -> None:
         f"faults {c.get('fault', 0)}, rig time {_hms(result.rig_time_s)}, wall {result.wall_s:.1f} s",
         err=True,
     )
-    typer.echo(str(store.path))
+    if as_json:
+        from flexflip_cli.cli_common import result_json
+
+        typer.echo(json.dumps(result_json(str(store.path), result), indent=2))
+    else:
+        typer.echo(str(store.path))
     if result.status == "alarm":
         typer.echo(f"flexflip: {result.message}", err=True)
         raise typer.Exit(EXIT_HARDWARE)
@@ -433,6 +450,7 @@ def trials(
     outcome_model: Optional[str] = typer.Option(None, "--outcome-model", help="Mock rig only: surrogate | mechanics."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
     notify: Optional[str] = NotifyOpt,
+    json_out: bool = JsonSummaryOpt,
 ) -> None:
     """Validation trials: one configuration repeated, as a run of its own (the paper's Table II)."""
     from dataclasses import replace
@@ -461,24 +479,51 @@ def trials(
     out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-trials"
     store = sweeps.create_run(out, prof, spec, "blocked", seed, label=label, command="trials")
     typer.echo(f"run        {store.path}", err=True)
-    _run(store, prof, progress, notify)
+    _run(store, prof, progress, notify, json_out)
 
 
 @app.command()
 @reports_errors
 def check(
-    profile: Path = typer.Option(..., "--profile", "-p", help="The hardware profile to check."),
+    profile: Optional[Path] = ProfileOpt,
     move: bool = typer.Option(False, "--move", help="Also move to the observe pose and back (nothing moves without it)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON record per device."),
 ) -> None:
-    """Connect each device in turn and report what it found; exit 3 if any failed."""
+    """Connect each device in turn (arm, regulators, camera, localizer) and say what decides success; exit 3 if any failed."""
     from flexflip_cli.backends.devices_check import check_profile
     from flexflip_cli.profile import load_profile
 
     reports = check_profile(load_profile(profile), move=move)
-    for r in reports:
-        typer.echo(r.render(), err=not r.ok)
-    if not all(r.ok for r in reports):
-        raise typer.Exit(EXIT_HARDWARE)
+    # The report, every device's lines, on stdout; what went wrong also as the last line on stderr.
+    if json_out:
+        typer.echo(json.dumps([{"device": r.device, "ok": r.ok, "lines": list(r.lines)} for r in reports], indent=2))
+    else:
+        for r in reports:
+            typer.echo(r.render())
+    failed = [r for r in reports if not r.ok]
+    for r in failed:  # what went wrong, as diagnostics too
+        typer.echo(r.render(), err=True)
+    if failed:
+        fail(f"check failed: {', '.join(r.device for r in failed)}", EXIT_HARDWARE)
+
+
+def init_profile(
+    out: Path = typer.Argument(..., help="The new profile file (refused if it exists)."),
+    name: str = typer.Option("my_rig", "--name", help="The rig's name in the profile."),
+) -> None:
+    """Write a commented hardware profile to start a rig's own from; each value to replace is marked SET."""
+    from flexflip_cli.profile import write_profile_template
+
+    try:
+        path = write_profile_template(out, name)
+    except FlexflipError as exc:
+        fail(str(exc), exc.exit_code)
+    typer.echo(str(path))
+    typer.echo(f"flexflip: replace the values marked SET, then `flexflip check --profile {path}`", err=True)
+
+
+app.command("init-profile")(init_profile)
+app.command("profile-template", hidden=True)(init_profile)  # the same command under its other name
 
 
 # --- export, and the commands of the analysis, vision and hardware modules ---------------
@@ -524,6 +569,9 @@ def _register() -> None:
     app.command("report")(cli_analysis.report)
     app.command("table")(cli_analysis.table)
     app.command("status")(cli_analysis.status)
+    app.command("runs")(cli_analysis.runs)
+    app.command("exclude")(cli_analysis.exclude)
+    app.command("stop")(cli_analysis.stop)
     app.command("worker")(cli_shared.worker)
     app.command("pull")(cli_shared.pull)
     app.command("push")(cli_shared.push)

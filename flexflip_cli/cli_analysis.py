@@ -54,7 +54,8 @@ def fit(
     n_boot: Annotated[int, typer.Option(
         help="Bootstrap replicates / parameter draws (0: no intervals).")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
-    plot: Annotated[Optional[Path], typer.Option(help="Write the figures (PNG, SVG) here.")]
+    plot: Annotated[Optional[Path], typer.Option(
+        help="Write the figures (PNG, SVG) into this directory, or Fig. 5 as NAME.png / NAME.svg and the rest beside it.")]
     = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the fit as JSON.")] = False,
     by: Annotated[Optional[str], typer.Option("--by", help="rig: per-rig success rates where the rigs share configurations.")]
@@ -85,6 +86,7 @@ def fit(
             raise InputError(f"--by: only 'rig' is known, got {by!r}")
         source = source_of(run, store, run_name, "a run directory or CSV")
         df = load_trials(source)
+        _note_exclusions(df)
         from flexflip_cli.analysis.methods import fit_report, format_report  # the fit's modules, once the input reads
 
         if by == "rig":
@@ -102,13 +104,14 @@ def fit(
         paths = []
         if plot is not None:
             from flexflip_cli.analysis.figures import write_figures
+            from flexflip_cli.analysis.plotpaths import figure_target
 
             paths = write_figures(df, result.law, plot)
             if not isinstance(source, Path) or source.is_dir():  # a run directory or a shared run
                 from flexflip_cli.adaptive.figures import write_adaptive_figures
                 from flexflip_cli.store import read_batches
 
-                paths += write_adaptive_figures(df, read_batches(source), plot)
+                paths += write_adaptive_figures(df, read_batches(source), figure_target(plot)[0])
     except FlexflipError as exc:
         raise _fail(exc) from None
     typer.echo(json.dumps(result.to_json(), indent=2) if as_json else format_report(result))
@@ -117,25 +120,45 @@ def fit(
 
 
 def rates(
-    run: Annotated[Optional[Path], typer.Argument(help="Run directory or CSV of trials.")] = None,
+    runs: Annotated[Optional[list[Path]], typer.Argument(
+        help="Run directory or CSV of trials; several run directories of one grid and profile are pooled.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
     as_csv: Annotated[bool, typer.Option("--csv", help="Print CSV.")] = False,
+    by: Annotated[Optional[str], typer.Option("--by", help="run: each run's rates, not the pooled ones.")] = None,
     store: StoreOpt = None,
     run_name: RunNameOpt = None,
 ) -> None:
     """Per-configuration success rates with Wilson 95 % intervals (success/failure trials)."""
     from flexflip_cli.analysis.intervals import config_rates
-    from flexflip_cli.analysis.load import load_trials
+    from flexflip_cli.analysis.load import load_pooled, load_trials
     from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.cli_shared import source_of
 
     try:
         if as_json and as_csv:
             raise InputError("choose one of --json and --csv")
-        run_source = source_of(run, store, run_name, "a run directory or CSV")
-        df = load_trials(run_source)
-        table = config_rates(df)
-        source = source_of_trials(run_source, df)
+        if by not in (None, "run"):
+            raise InputError(f"--by: only 'run' is known, got {by!r}")
+        runs = list(runs or [])
+        if len(runs) > 1:
+            if store is not None or run_name is not None:
+                raise InputError("give run directories or --store URL --run NAME, not both")
+            df = load_pooled(runs)
+            source = " + ".join(sorted({source_of_trials(r) for r in runs}))
+        else:
+            run_source = source_of(runs[0] if runs else None, store, run_name, "a run directory or CSV")
+            df = load_trials(run_source)
+            source = source_of_trials(run_source, df)
+        if by == "run" and "run" not in df.columns:
+            raise InputError("--by run needs several run directories")
+        _note_exclusions(df)
+        if by == "run":
+            import pandas as pd
+
+            table = pd.concat([config_rates(part).assign(run=name)[["run", *config_rates(part).columns]]
+                               for name, part in df.groupby("run", sort=False)], ignore_index=True)
+        else:
+            table = config_rates(df)
     except FlexflipError as exc:
         raise _fail(exc) from None
     table = table.rename(columns={"trials": "n"})
@@ -143,8 +166,9 @@ def rates(
         typer.echo(json.dumps({"source": source, "configurations": json.loads(
             table.to_json(orient="records"))}, indent=2))
     elif as_csv:
-        typer.echo(f"# source: {source}")
-        typer.echo(table.to_csv(index=False, float_format="%.6g"), nl=False)
+        # Provenance as a column, as `export` writes it: a comment line would make pandas.read_csv
+        # read the whole table as one column.
+        typer.echo(table.assign(outcome_source=source).to_csv(index=False, float_format="%.6g"), nl=False)
     else:
         typer.echo(f"source   {source}")
         typer.echo(table.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
@@ -152,7 +176,8 @@ def rates(
 
 def report(
     run: Annotated[Optional[Path], typer.Argument(help="Run directory.")] = None,
-    out: Annotated[Path, typer.Option("--out", help="Directory for report.html.")] = ...,
+    out: Annotated[Path, typer.Option("--out", "-o", help="The page (a name ending .html) or a directory for "
+                                      "report.html and its figures.")] = ...,
     n_boot: Annotated[int, typer.Option(help="Bootstrap replicates.")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
     store: StoreOpt = None,
@@ -167,8 +192,10 @@ def report(
     try:
         validate_fit_options(DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, n_boot)
         check_fit_options(seed=seed)
-        if out.exists() and not out.is_dir():
-            raise InputError(f"--out {out} is an existing file; give a directory for report.html")
+        from flexflip_cli.analysis.report import is_page_path
+
+        if out.exists() and not out.is_dir() and not is_page_path(out):
+            raise InputError(f"--out {out} is an existing file; give a directory for report.html or a page NAME.html")
         source = source_of(run, store, run_name)
         if isinstance(source, Path) and not source.is_dir():
             raise InputError(f"{run} is not a run directory")
@@ -184,12 +211,15 @@ def table(
     as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
     store: StoreOpt = None,
     run_names: Annotated[Optional[list[str]], typer.Option("--run", help="Shared run name(s) in --store.")] = None,
-    paper: Annotated[bool, typer.Option("--paper", help="Beside each run, the paper's Table II row for the same paper (by strip.gsm).")] = False,
+    paper: Annotated[bool, typer.Option("--paper", help="Beside each run, the paper's Table II row for the same paper "
+                                        "(by the grammage its label names and its profile's strip.gsm).")] = False,
+    pool: Annotated[bool, typer.Option("--pool", help="Allow a run of several configurations: one row pooling them all.")]
+    = False,
 ) -> None:
     """Print the paper's Table II (successes/trials, rate, Wilson 95 % CI) for the runs given."""
     from flexflip_cli.analysis.load import load_trials, read_manifest
     from flexflip_cli.analysis.provenance import source_of_trials
-    from flexflip_cli.analysis.table import format_table, table_records, table_rows
+    from flexflip_cli.analysis.table import format_table, n_configurations, table_records, table_rows
     from flexflip_cli.cli_shared import shared_ref
 
     try:
@@ -200,8 +230,19 @@ def table(
             raise InputError("give validation runs (directories or CSVs), or --store URL --run NAME")
         labelled = []
         grammages: list[float | None] = []
+        pooled: list[str] = []
         for run in sources:
             df = load_trials(run)
+            _note_exclusions(df)
+            n_configs = n_configurations(df)
+            name = run if isinstance(run, Path) else run.name
+            if n_configs > 1 and not pool:
+                # Table II rows are validation runs at one configuration; pooling a grid's rates is
+                # a different number, given only when asked for.
+                raise InputError(f"{name} holds {n_configs} configurations, Table II one per run "
+                                 f"(flexflip trials); `flexflip rates` gives each, --pool one row of them all")
+            if n_configs > 1:
+                pooled.append(f"{name}: one row pooling {n_configs} configurations")
             manifest = read_manifest(run) if not isinstance(run, Path) or run.is_dir() else {}
             if not isinstance(run, Path):
                 label = manifest.get("label") or run.name
@@ -213,18 +254,22 @@ def table(
         rows = table_rows(labelled)
     except FlexflipError as exc:
         raise _fail(exc) from None
+    for note in pooled:
+        typer.echo(f"flexflip: note: {note}", err=True)
     if not paper:
         typer.echo(json.dumps(table_records(rows), indent=2) if as_json else format_table(rows))
         return
-    from flexflip_cli.analysis.table import format_table_with_paper, paper_row
+    from flexflip_cli.analysis.table import format_table_with_paper, match_paper
 
-    papers = [paper_row(g) for g in grammages]
+    matches = [match_paper(row.label, g) for row, g in zip(rows, grammages)]
     if as_json:
-        records = [{**r, "gsm": g, "paper": None if p is None else p.to_json()}
-                   for r, g, p in zip(table_records(rows), grammages, papers)]
+        records = [{**r, "gsm": m.gsm, "paper": None if m.row is None else m.row.to_json(), "paper_match": m.to_json()}
+                   for r, m in zip(table_records(rows), matches)]
         typer.echo(json.dumps(records, indent=2))
     else:
-        typer.echo(format_table_with_paper(rows, papers))
+        import shutil
+
+        typer.echo(format_table_with_paper(rows, matches, width=shutil.get_terminal_size().columns))
 
 
 def _run_gsm(manifest: dict) -> float | None:
@@ -239,7 +284,7 @@ def status(
     run: Annotated[Optional[Path], typer.Argument(help="Run directory, possibly being written.")] = None,
     watch: Annotated[bool, typer.Option(help="Refresh until the run reaches a final state.")] = False,
     interval_s: Annotated[float, typer.Option(help="Refresh period with --watch (s, at most 3600).")] = 2.0,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the status as one JSON object (a run directory).")]
+    as_json: Annotated[bool, typer.Option("--json", help="Print the status as one JSON object.")]
     = False,
     max_updates: Annotated[int, typer.Option(hidden=True)] = 0,
     store: StoreOpt = None,
@@ -256,12 +301,12 @@ def status(
     except FlexflipError as exc:
         raise _fail(exc) from None
     if not isinstance(source, Path):
-        _shared_status(source, watch, interval_s, max_updates)
+        _shared_status(source, watch, interval_s, max_updates, as_json)
         return
     directory_status(source, watch=watch, interval_s=interval_s, as_json=as_json, max_updates=max_updates)
 
 
-def _shared_status(ref, watch: bool, interval_s: float, max_updates: int) -> None:
+def _shared_status(ref, watch: bool, interval_s: float, max_updates: int, as_json: bool = False) -> None:
     from flexflip_cli.shared_store import format_shared_status, read_shared_status
 
     updates = 0
@@ -270,9 +315,88 @@ def _shared_status(ref, watch: bool, interval_s: float, max_updates: int) -> Non
             st = read_shared_status(ref)
         except FlexflipError as exc:
             raise _fail(exc) from None
-        typer.echo(format_shared_status(st))
+        typer.echo(json.dumps(st) if as_json else format_shared_status(st))
         updates += 1
         if not watch or st["state"] != "running" or (max_updates and updates >= max_updates):
             return
-        typer.echo("")
+        if not as_json:
+            typer.echo("")
         time.sleep(interval_s)
+
+
+def runs(
+    folder: Annotated[Optional[Path], typer.Argument(help="Folder of run directories (default: runs).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON record per run.")] = False,
+    store: StoreOpt = None,
+) -> None:
+    """List the runs in a folder (or a shared store): state, trials done, kind, outcome source, last heartbeat."""
+    from flexflip_cli.cli_status import find_runs, format_runs, run_summary, shared_run_summary
+
+    try:
+        if store is not None:
+            from flexflip_cli.shared_store import SharedRun, check_url, list_shared_runs, redact
+
+            if folder is not None:
+                raise InputError("give a folder of runs or --store URL, not both")
+            url = check_url(store)
+            rows = [shared_run_summary(SharedRun(url, name)) for name in list_shared_runs(url)]
+            folder = redact(url)
+        else:
+            folder = folder if folder is not None else Path("runs")
+            rows = [run_summary(run) for run in find_runs(folder)]
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+    elif rows:
+        typer.echo(format_runs(rows))
+    else:
+        typer.echo(f"flexflip: no runs in {folder}", err=True)
+    for row in rows:
+        if row["state"] == "unreadable":
+            typer.echo(f"flexflip: warning: {row['run']}: {row['state_text']}", err=True)
+
+
+def exclude(
+    run: Annotated[Path, typer.Argument(help="Run directory (it may be running).")],
+    trial: Annotated[list[int], typer.Option("--trial", help="Trial index to exclude (repeat for several).")],
+    reason: Annotated[str, typer.Option("--reason", help="Why (kept in the journal with who and when).")] = "",
+    undo: Annotated[bool, typer.Option("--undo", help="Count the trial(s) again.")] = False,
+) -> None:
+    """Exclude trials after the fact (a strip that slipped, a bumped camera): journaled, never deleted."""
+    from flexflip_cli.store import exclude_trials
+
+    try:
+        active = exclude_trials(run, list(trial), reason, undo=undo)
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    for t in trial:
+        typer.echo(f"{'included again' if undo else 'excluded'}: trial {t} of {run}" + (f" ({reason})" if reason else ""))
+    typer.echo(f"{len(active)} trial{'s' if len(active) != 1 else ''} of {run} excluded now", err=True)
+
+
+def _note_exclusions(df) -> None:
+    """Say on stderr how many trials `flexflip exclude` took out of what is printed."""
+    from flexflip_cli.exclusions import exclusion_note
+
+    note = exclusion_note(df)
+    if note:
+        typer.echo(f"flexflip: note: {note}", err=True)
+
+
+def stop(
+    run: Annotated[Path, typer.Argument(help="Run directory of a sweep running on this host.")],
+    wait: Annotated[bool, typer.Option("--wait/--no-wait", help="Wait until the sweep has stopped.")] = True,
+) -> None:
+    """Stop a running sweep as a first Ctrl-C would: it finishes its trial, makes the rig safe and stops (resumable)."""
+    from flexflip_cli.cli_status import request_stop, wait_stopped
+
+    try:
+        owner = request_stop(run)
+        typer.echo(f"flexflip: asked the sweep (pid {owner.pid}) to finish its trial and stop", err=True)
+        if not wait:
+            return
+        live = wait_stopped(run)
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    typer.echo(f"{run}: {live.describe()}")

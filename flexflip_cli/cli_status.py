@@ -148,3 +148,109 @@ def directory_status(run: Path, *, watch: bool, interval_s: float, as_json: bool
         if not as_json:
             typer.echo("")
         time.sleep(interval_s)
+
+
+# --- flexflip runs: every run in a folder, with its state -------------------------------------
+
+
+def run_kind(manifest: dict[str, Any]) -> str:
+    """`adaptive`, `trials` (validation trials at one configuration) or `grid`."""
+    if manifest.get("adaptive"):
+        return "adaptive"
+    return "trials" if manifest.get("command") == "trials" else "grid"
+
+
+def run_summary(run: Path) -> dict[str, Any]:
+    """One run's line of `flexflip runs`: state, progress, kind, outcome source, heartbeat."""
+    from flexflip_cli.analysis.journal import read_manifest
+    from flexflip_cli.analysis.provenance import source_of_manifest
+
+    try:
+        manifest = read_manifest(run)
+        st, live, _ = snapshot(run)
+    except FlexflipError as exc:
+        # One unreadable run does not hide the others: it is listed, with why.
+        return {"run": str(run), "name": run.name, "label": "", "state": "unreadable", "state_text": str(exc),
+                "planned": None, "done": None, "successes": None, "failures": None, "faults": None,
+                "excluded": None, "kind": None, "source": None, "heartbeat_at": None}
+    return {"run": str(run), "name": run.name, "label": st.label if st.label != run.name else "",
+            "state": live.state, "state_text": live.describe(), "planned": st.planned, "done": st.done,
+            "successes": st.successes, "failures": st.failures, "faults": st.faults, "excluded": st.excluded,
+            "kind": run_kind(manifest), "source": source_of_manifest(manifest), "heartbeat_at": live.heartbeat_at or None}
+
+
+def shared_run_summary(ref: Any) -> dict[str, Any]:
+    """One shared run's line of `flexflip runs --store`: as a run directory's, the rigs for the heartbeat."""
+    from flexflip_cli.analysis.provenance import source_of_manifest
+    from flexflip_cli.shared_store import read_shared_manifest, read_shared_status
+
+    st, manifest = read_shared_status(ref), read_shared_manifest(ref)
+    seen = [r["last_seen_s"] for r in st["rigs"] if r["last_seen_s"] is not None]
+    return {"run": ref.name, "name": ref.name, "label": st["label"], "state": st["state"], "state_text": st["state"],
+            "planned": st["planned"], "done": st["done"], "successes": st["successes"], "failures": st["failures"],
+            "faults": st["faults"], "excluded": st["excluded"], "kind": run_kind(manifest),
+            "source": source_of_manifest(manifest), "heartbeat_at": None,
+            "last_seen_s": min(seen) if seen else None, "rigs": len(st["rigs"])}
+
+
+def find_runs(folder: Path) -> list[Path]:
+    """The run directories in folder (folder itself, if it is one), by name."""
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a directory")
+    if (folder / "trials.sqlite").is_file():
+        return [folder]
+    return sorted((p for p in folder.iterdir() if p.is_dir() and (p / "trials.sqlite").is_file()), key=lambda p: p.name)
+
+
+def format_runs(rows: list[dict[str, Any]]) -> str:
+    """The runs as an aligned table, one line each; the label last, as long as it is."""
+    head = ("run", "state", "trials", "kind", "source", "heartbeat (UTC)", "label")
+    lines = [head]
+    for r in rows:
+        trials = "–" if r["done"] is None else f"{r['done']}/{r['planned']}"
+        beat = (r["heartbeat_at"] or "–")[:19].replace("T", " ")
+        if r.get("last_seen_s") is not None:  # a shared run: its rigs' last word, as an age
+            beat = f"{r['last_seen_s']:.0f} s ago ({r['rigs']} rig{'s' if r['rigs'] != 1 else ''})"
+        lines.append((r["name"], r["state"], trials, r["kind"] or "–", r["source"] or "–", beat, r["label"]))
+    widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+    return "\n".join("  ".join(c.rjust(w) if i == 2 else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths))).rstrip()
+                     for line in lines)
+
+
+# --- flexflip stop: ask a running sweep to finish its trial and stop ---------------------------
+
+
+def request_stop(run: Path) -> Any:
+    """Send the sweep that owns `run` what a first Ctrl-C sends it: finish the current trial, make
+    the rig safe, record, stop (resumable). Only its own host can; anything else is bad input."""
+    import os
+    import signal
+
+    from flexflip_cli.run_state import owner_alive, this_process
+
+    st, live, _ = snapshot(run)
+    if live.final or live.process_gone:
+        raise InputError(f"{run} is {live.describe()}: no sweep to stop")
+    owner = live.owner
+    if owner is None:
+        raise InputError(f"{run} is {live.state} but names no sweep process; nothing to stop")
+    if owner.host != this_process().host:
+        raise InputError(f"{run} is swept on {owner.host} (pid {owner.pid}); run `flexflip stop {run}` there")
+    if not owner_alive(owner):
+        raise InputError(f"{run}: its sweep process {owner.pid} is gone; nothing to stop (resume with --resume)")
+    try:
+        os.kill(owner.pid, signal.SIGINT)
+    except ProcessLookupError:
+        raise InputError(f"{run}: its sweep process {owner.pid} is gone; nothing to stop") from None
+    except PermissionError:
+        raise InputError(f"{run}: not allowed to signal its sweep (pid {owner.pid}, another user's)") from None
+    return owner
+
+
+def wait_stopped(run: Path, interval_s: float = 0.2) -> Any:
+    """The run's liveness once its sweep has stopped (a final state, or its process gone)."""
+    while True:
+        _, live, _ = snapshot(run)
+        if live.final or live.process_gone:
+            return live
+        time.sleep(interval_s)

@@ -13,11 +13,13 @@ from typing import Optional
 
 import typer
 
+from flexflip_cli.cli_common import CONTEXT_SETTINGS, FlexflipGroup
 from flexflip_cli.errors import FlexflipError, InputError, ProfileError
 from flexflip_cli.files import atomic_outputs
 
 theory_app = typer.Typer(help="The paper's mechanics: elastica energy and friction maps, finger tip paths.",
-                         rich_markup_mode=None)  # help as written: "[hand]" names a profile table
+                         rich_markup_mode=None,  # help as written: "[hand]" names a profile table
+                         cls=FlexflipGroup, context_settings=CONTEXT_SETTINGS)
 
 
 def _fail(err: FlexflipError) -> None:
@@ -88,7 +90,7 @@ def point(x: float = typer.Option(..., "--x", help="X / L of finger #2"),
 @theory_app.command("map")
 def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [-1, 1]"),
                nz: int = typer.Option(101, "--nz", help="grid points in Z over [0, 1]"),
-               out: Path = typer.Option(..., "--out", help="CSV to write"),
+               out: Path = typer.Option(..., "--out", "-o", help="CSV to write"),
                plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 3a / 3b: writes PLOT's .png and .svg"),
                view: str = typer.Option("least", "--view", help="least (least-energy shape) or s-from-flat (the paper's Fig. 3a)"),
                width: str = typer.Option("double", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
@@ -120,10 +122,11 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
 
 
 @theory_app.command("paths")
-def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand], [mechanics], [strip], [regulators]"),
+def paths(profile: Path = typer.Option(..., "--profile", "-p", help="TOML with [hand], [mechanics], [strip], [regulators]"),
           plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 6"),
           x_mm: float = typer.Option(60.0, "--x-mm", help="hand x on the law (paper: 60)"),
-          width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
+          width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)"),
+          as_json: bool = typer.Option(False, "--json", help="one JSON record per configuration")) -> None:
     """Finger #2 tip paths for configurations on θ = −0.90 z + 120.5 (Fig. 6)."""
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
     from flexflip_cli.mechanics.maps import law_paths, plot_paths
@@ -140,12 +143,15 @@ def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand],
     except FlexflipError as err:
         _fail(err)
     result = law_paths(cfg, x_mm)
-    for cfg_row in result:
+    if as_json:
+        typer.echo(json.dumps([{"x_mm": r.x_mm, "z_mm": r.z_mm, "theta_deg": r.theta_deg, "table_contact_mm": r.table_mm,
+                                "min_z_nominal_mm": r.min_z_nominal_mm} for r in result], indent=2))
+    for cfg_row in result if not as_json else ():
         typer.echo(f"x={cfg_row.x_mm:.0f} z={cfg_row.z_mm:.0f} θ={cfg_row.theta_deg:.1f}  "
                    f"table contact {cfg_row.table_mm:.1f} mm  min z {cfg_row.min_z_nominal_mm:.1f} mm")
     if plot is not None:
         png, svg = plot_paths(cfg, result, plot, width)
-        typer.echo(f"wrote {png} and {svg}")
+        typer.echo(f"wrote {png} and {svg}", err=as_json)
 
 
 def load_mechanics_config(profile: Path):  # -> MechanicsConfig
@@ -177,8 +183,8 @@ def load_mechanics_config(profile: Path):  # -> MechanicsConfig
 def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV with p_mpa, curvature_per_mm"),
                      images: Optional[Path] = typer.Option(None, "--images", help="directory of finger images"),
                      pressures: Optional[str] = typer.Option(None, "--pressures", help="comma-separated MPa, one per image (sorted by name)"),
-                     mm_per_px: float = typer.Option(1.0, "--mm-per-px", help="image scale"),
-                     out: Optional[Path] = typer.Option(None, "--out", help="write k_per_mpa and r2 as JSON"),
+                     mm_per_px: Optional[float] = typer.Option(None, "--mm-per-px", help="image scale in mm per pixel; needed with --images (measure a ruler in the frame)"),
+                     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write k_per_mpa and r2 as JSON"),
                      plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 4: writes PLOT's .png and .svg"),
                      width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
     """Fit finger curvature against pressure (Fig. 4): prints k_per_mpa and R²."""
@@ -190,7 +196,10 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
     try:
         if (csv is None) == (images is None):
             raise InputError("give exactly one of --csv or --images")
-        if not (math.isfinite(mm_per_px) and mm_per_px > 0):
+        if images is not None and mm_per_px is None:
+            # A guessed scale would scale k by the same unknown factor, silently.
+            raise InputError("--images needs --mm-per-px, the images' scale in mm per pixel (measure a ruler in the frame)")
+        if mm_per_px is not None and not (math.isfinite(mm_per_px) and mm_per_px > 0):
             raise InputError("--mm-per-px: must be a positive number")
         if width not in WIDTHS_IN:
             raise InputError("--width: single or double")
@@ -245,8 +254,8 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
 
 
 def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directory whose trials the model is fitted to"),
-                    profile: Path = typer.Option(..., "--profile", help="TOML profile with [hand] and [mechanics] (the start, and what is copied)"),
-                    out: Path = typer.Option(..., "--out", help="new profile TOML with the fitted values (refused if it exists, unless --force)"),
+                    profile: Path = typer.Option(..., "--profile", "-p", help="TOML profile with [hand] and [mechanics] (the start, and what is copied)"),
+                    out: Path = typer.Option(..., "--out", "-o", help="new profile TOML with the fitted values (refused if it exists, unless --force)"),
                     force: bool = typer.Option(False, "--force", help="replace --out if it exists"),
                     n_boot: int = typer.Option(2000, "--n-boot", help="parametric-bootstrap replicates of the goodness of fit"),
                     seed: int = typer.Option(0, "--seed", help="seed of the bootstrap"),

@@ -1,6 +1,8 @@
+import io
 import json
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import typer
 from typer.testing import CliRunner
@@ -34,6 +36,22 @@ def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
     assert docs["band"]["law"]["slope_ci95"][0] < -0.9 < docs["band"]["law"]["slope_ci95"][1]
 
 
+def test_fit_plot_a_file_name_writes_fig5_there_and_the_rest_beside_it(run_dir: Path, tmp_path: Path) -> None:
+    from tests.figure_checks import png_size_px
+
+    res = runner.invoke(app, ["fit", str(run_dir), "--n-boot", "0", "--plot", str(tmp_path / "fig5.png")])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "fig5.png").is_file() and (tmp_path / "fig5.svg").is_file()  # files, not a directory
+    assert min(png_size_px(tmp_path / "fig5.png")) > 100
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        f"{stem}.{fmt}" for stem in ("fig5", "rate_per_x", "feasible_per_x") for fmt in ("png", "svg"))
+    assert f"wrote {tmp_path / 'fig5.png'}" in res.stdout
+    # Run again: the figures are replaced, as `theory --plot` replaces its file.
+    assert runner.invoke(app, ["fit", str(run_dir), "--n-boot", "0", "--plot", str(tmp_path / "fig5.png")]).exit_code == 0
+    res = runner.invoke(app, ["fit", str(run_dir), "--n-boot", "0", "--plot", str(tmp_path / "no" / "fig5.png")])
+    assert res.exit_code == 2 and "directory" in res.stderr and not (tmp_path / "no").exists()
+
+
 @pytest.mark.parametrize("args", [
     ["fit", "/nonexistent/run"], ["fit", "{run}", "--method", "magic"],
     ["fit", "{run}", "--threshold", "2"], ["report", "/nonexistent", "--out", "{tmp}/o"],
@@ -60,6 +78,24 @@ def test_report_command(run_dir: Path, tmp_path: Path) -> None:
                               "--n-boot", "50"])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "rep" / "report.html").stat().st_size > 10000
+
+
+def test_report_out_a_page_name_writes_that_page(run_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "pages" / "report.html"
+    (tmp_path / "pages").mkdir()
+    res = runner.invoke(app, ["report", str(run_dir), "-o", str(out), "--n-boot", "0"])
+    assert res.exit_code == 0, res.output
+    assert out.is_file() and res.stdout.strip() == f"wrote {out}"
+    page = out.read_text(encoding="utf-8")
+    assert page.startswith("<!DOCTYPE html>") and page.count('src="data:image/png;base64,') >= 3
+    assert sorted(p.name for p in out.parent.iterdir()) == ["report.html"]  # the page alone, nothing left aside
+    # Run again: the page is replaced, as report.html in a directory is.
+    assert runner.invoke(app, ["report", str(run_dir), "--out", str(out), "--n-boot", "0"]).exit_code == 0
+    assert sorted(p.name for p in out.parent.iterdir()) == ["report.html"]
+    # A directory that happens to be named *.html keeps the old meaning.
+    (tmp_path / "old.html").mkdir()
+    assert runner.invoke(app, ["report", str(run_dir), "--out", str(tmp_path / "old.html"), "--n-boot", "0"]).exit_code == 0
+    assert (tmp_path / "old.html" / "report.html").is_file()
 
 
 def test_table_command_uses_labels(tmp_path: Path) -> None:
@@ -126,6 +162,38 @@ def test_rates_json_and_csv_match_the_trials(run_dir: Path, tmp_path: Path) -> N
     assert some["wilson_low"] <= some["rate"] <= some["wilson_high"]
     res = runner.invoke(app, ["rates", str(run_dir), "--csv"])
     lines = res.stdout.splitlines()
-    assert lines[0] == "# source: mock surrogate"
-    assert lines[1] == "x_mm,z_mm,theta_deg,n,successes,rate,wilson_low,wilson_high"
-    assert len(lines) == 2 + len(rows)
+    assert lines[0] == "x_mm,z_mm,theta_deg,n,successes,rate,wilson_low,wilson_high,outcome_source"
+    assert len(lines) == 1 + len(rows)
+    # What `rates RUN --csv > r.csv` gives pandas: the table, each row saying where it came from.
+    read = pd.read_csv(io.StringIO(res.stdout))
+    assert list(read.columns[:5]) == ["x_mm", "z_mm", "theta_deg", "n", "successes"]
+    assert len(read) == len(rows) and set(read["outcome_source"]) == {"mock surrogate"}
+    again = read[(read.x_mm == 60) & (read.z_mm == 127) & (read.theta_deg == 6)].iloc[0]
+    assert (again["n"], again["successes"]) == (some["n"], some["successes"])
+
+
+def test_rates_pools_runs_of_one_grid_and_profile_and_refuses_others(tmp_path: Path) -> None:
+    from tests.helpers import PAPER_PROFILE, invoke
+
+    grid = ["--x", "50:60:10", "--z", "126:127:1", "--theta", "5:6:1", "--repeats", "2", "--no-progress"]
+    for name, extra in (("day1", ["--seed", "1"]), ("day2", ["--seed", "2"]), ("wider", ["--z", "126:128:1"]),
+                        ("dry", ["--profile", str(PAPER_PROFILE), "--dry-run"])):
+        assert invoke("sweep", *grid, *extra, "--out", tmp_path / name).exit_code == 0
+    one, two = (json.loads(invoke("rates", tmp_path / d, "--json").stdout)["configurations"] for d in ("day1", "day2"))
+    res = invoke("rates", tmp_path / "day1", tmp_path / "day2", "--json")
+    assert res.exit_code == 0, res.output
+    pooled = json.loads(res.stdout)["configurations"]
+    key = lambda r: (r["x_mm"], r["z_mm"], r["theta_deg"])  # noqa: E731
+    by_a, by_b = {key(r): r for r in one}, {key(r): r for r in two}
+    assert len(pooled) == len(one) == 8
+    for r in pooled:
+        assert r["n"] == by_a[key(r)]["n"] + by_b[key(r)]["n"]
+        assert r["successes"] == by_a[key(r)]["successes"] + by_b[key(r)]["successes"]
+    per_run = json.loads(invoke("rates", tmp_path / "day1", tmp_path / "day2", "--by", "run", "--json").stdout)
+    assert [r["run"] for r in per_run["configurations"]] == [str(tmp_path / "day1")] * 8 + [str(tmp_path / "day2")] * 8
+    assert [r["n"] for r in per_run["configurations"]][:8] == [by_a[key(r)]["n"] for r in one]
+    for other, why in (("wider", "another grid"), ("dry", "another profile"), ("day1", "given twice")):
+        res = invoke("rates", tmp_path / "day1", tmp_path / other)
+        assert res.exit_code == 2 and res.stderr.count("\n") == 1 and why in res.stderr, res.stderr
+    res = invoke("rates", tmp_path / "day1", "--by", "run")
+    assert res.exit_code == 2 and "several run directories" in res.stderr

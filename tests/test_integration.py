@@ -2,6 +2,7 @@
 
 import json
 import re
+import shlex
 
 import pytest
 
@@ -46,7 +47,10 @@ def test_check_reports_an_unreachable_arm_within_the_timeout(tmp_path, listener)
                 with timed(_check_start(profile)) as t:
                     r = flexflip("check", "--profile", profile)
     assert r.returncode == 3, r.stderr
-    assert "arm: FAILED" in r.stderr and host in r.stderr
+    assert "arm: FAILED" in r.stdout and host in r.stdout  # the report on stdout, every device's lines
+    assert "regulators: ok" in r.stdout and "regulators" not in r.stderr
+    assert r.stderr.splitlines()[-1] == "flexflip: error: check failed: arm"
+    assert [line for line in r.stdout.splitlines() if "FAILED" in line] == r.stderr.splitlines()[:-1]
     assert t.within(1.0 if listener == "silent" else 0.0, baselines=3), t
     assert "regulators: ok" in r.stdout and "itvbridge" in r.stdout
 
@@ -56,12 +60,28 @@ def test_check_reports_a_bad_regulator_bridge(tmp_path, mode, expect):
     with pty_bridge(PtyBridge(mode=mode)) as port, tcp_listener("silent") as host:
         r = flexflip("check", "--profile", rig_profile(tmp_path, host, port, timeout_s=0.5))
     assert r.returncode == 3
-    assert "regulators: FAILED" in r.stderr and expect in r.stderr
+    assert "regulators: FAILED" in r.stdout and expect in r.stdout
+    assert r.stderr.splitlines()[-1].startswith("flexflip: error: check failed: ") and "regulators" in r.stderr
 
 
 def test_check_on_the_mock_rig_moves_nothing_and_passes():
     r = invoke("check", "--profile", "hardware_profiles/mock.toml")
     assert r.exit_code == 0 and "arm: ok" in r.output
+
+
+def test_check_without_a_profile_checks_the_built_in_mock_rig_and_names_every_device():
+    r = invoke("check")
+    assert r.exit_code == 0 and r.stderr == ""
+    assert [line.split(":")[0] for line in r.stdout.splitlines()] == ["arm", "regulators", "camera", "localizer", "judge"]
+    assert "judge: ok: mock: the surrogate outcome model decides" in r.stdout
+    doc = json.loads(invoke("check", "--json", "-p", PAPER_PROFILE.parent / "mock.toml").stdout)
+    assert [d["device"] for d in doc] == ["arm", "regulators", "camera", "localizer", "judge"] and all(d["ok"] for d in doc)
+    from flexflip_cli.backends.devices_check import _judge_report
+    from flexflip_cli.profile import load_profile
+
+    judge = _judge_report(load_profile(PAPER_PROFILE))
+    assert judge.render() == ("judge: ok: vision: lifts the hand 5 mm and sees whether the tag rose with it "
+                              "(needs the camera and the tag)")
 
 
 def test_validation_trials_then_table(tmp_path):
@@ -137,3 +157,25 @@ def test_the_mechanics_dry_run_of_the_papers_grid_lands_near_the_papers_law(tmp_
     doc = json.loads(r.stdout)
     assert doc["law"]["slope_deg_per_mm"] == pytest.approx(-1.05, abs=0.005)
     assert any("do not match" in w for w in doc["checks"]["warnings"])
+
+
+def test_the_readmes_validation_rates_of_the_mechanics_dry_run_reproduce(tmp_path):
+    """README, Mechanics: its commands as written, for each grammage; the counts it quotes."""
+    from helpers import ROOT
+
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"Table II's 78\.5–95\.4 %:\n\n```sh\n(.*?)```", text, re.S).group(1).splitlines()
+    quoted = re.search(r"succeed (\d+)/65 \(([\d.]+) %\) at 70 gsm and (\d+)/65 \(([\d.]+) %\) at ([\d, and]+) gsm", text)
+    rest = [int(g) for g in re.findall(r"\d+", quoted.group(5))]
+    counts = {70: int(quoted.group(1)), **{g: int(quoted.group(3)) for g in rest}}
+    assert sorted(counts) == [70, 80, 100, 140, 160, 200]
+    trials_line, table_line = block
+    for gsm in counts:
+        args = shlex.split(trials_line.replace("G", str(gsm)).replace("runs/", f"{tmp_path}/"))[1:]
+        r = invoke(*args, "--no-progress")
+        assert r.exit_code == 0, r.output
+    r = invoke(*shlex.split(table_line.replace("runs/", f"{tmp_path}/"))[1:], "--json")
+    assert r.exit_code == 0, r.output
+    got = {rec["gsm"]: rec["successes"] for rec in json.loads(r.stdout)}
+    assert got == counts
+    assert f"{100 * counts[70] / 65:.1f}" == quoted.group(2) and f"{100 * counts[80] / 65:.1f}" == quoted.group(4)

@@ -605,13 +605,29 @@ def test_sweep_store_then_analysis_pull_and_push_round_trip(pg_server, tmp_path)
     # θ every 2°: each worker draws its own outcomes (its seed includes its id); with θ every 4°,
     # 4 mock seeds in 30 left too few feasible cells for a fit, with every 2° none in 90.
     grid = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:2", "--repeats", "2"]
-    r = flexflip("sweep", "--store", url, "--run", name, "--profile", rig_profile(tmp_path, "rigA"), *grid, "--no-progress")
+    r = flexflip("sweep", "--store", url, "--run", name, "--profile", rig_profile(tmp_path, "rigA"), *grid, "--no-progress",
+                 "--json")
     assert r.returncode == 0, r.stderr
+    ended = json.loads(r.stdout)  # as a run directory's sweep --json
+    assert (ended["run"], ended["status"], ended["done"], ended["total"]) == (str(SharedRun(url, name)), "finished", 168, 168)
     shared = load_trials(SharedRun(url, name))
     assert len(shared) == 168 and set(shared["rig_profile"]) == {"rigA"}
+    assert sum(ended["counts"].values()) == 168 and ended["counts"]["success"] == int((shared["outcome"] == "success").sum())
 
     st = flexflip("status", "--store", url, "--run", name)
     assert st.returncode == 0 and "status: finished" in st.stdout and "168/168" in st.stdout and "rigA@" in st.stdout
+    listed = flexflip("runs", "--store", url, "--json")
+    assert listed.returncode == 0, listed.stderr
+    mine = next(r for r in json.loads(listed.stdout) if r["name"] == name)
+    assert (mine["state"], mine["done"], mine["planned"], mine["kind"], mine["rigs"]) == ("finished", 168, 168, "grid", 1)
+    assert mine["source"] == "mock surrogate"
+    line = next(x for x in flexflip("runs", "--store", url).stdout.splitlines() if x.startswith(f"{name} "))
+    assert line.split()[:4] == [name, "finished", "168/168", "grid"] and "s ago (1 rig)" in line
+    st = flexflip("status", "--store", url, "--run", name, "--json")
+    assert st.returncode == 0, st.stderr
+    doc = json.loads(st.stdout)  # one JSON object, as for a run directory
+    assert (doc["state"], doc["done"], doc["planned"]) == ("finished", 168, 168)
+    assert [r["rig_profile"] for r in doc["rigs"]] == ["rigA"]
     fit = flexflip("fit", "--store", url, "--run", name, "--json")
     assert fit.returncode == 0, fit.stderr
 

@@ -11,6 +11,7 @@ import pandas as pd
 
 from flexflip_cli.analysis.journal import _is_shared, connect_readonly, read_manifest  # noqa: F401
 from flexflip_cli.errors import InputError
+from flexflip_cli.exclusions import active_exclusions, apply_exclusions
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("x_mm", "z_mm", "theta_deg", "success")
 COUNTED_OUTCOMES: frozenset[str] = frozenset({"success", "failure"})
@@ -26,7 +27,9 @@ def _read_journal(run_dir: Path) -> pd.DataFrame:
     try:
         conn = connect_readonly(db_path)
         try:
-            return pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", conn)
+            conn.execute("BEGIN")  # the trials and their exclusions from one committed state
+            df = pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", conn)
+            return apply_exclusions(df, active_exclusions(conn))
         finally:
             conn.close()
     except (sqlite3.Error, pd.errors.DatabaseError) as exc:
@@ -110,8 +113,45 @@ def check_fit_options(seed: int | None = None, plot: Path | None = None) -> None
         from flexflip_cli.grid import check_seed
 
         check_seed(seed)
-    if plot is not None and Path(plot).exists() and not Path(plot).is_dir():
-        raise InputError(f"--plot {plot} is an existing file; give a directory for the figures")
+    if plot is None:
+        return
+    from flexflip_cli.analysis.plotpaths import FIG5_STEM, figure_target
+
+    folder, fig5_stem = figure_target(Path(plot))
+    if fig5_stem != FIG5_STEM and not folder.resolve().is_dir():
+        raise InputError(f"--plot {plot}: directory {folder} does not exist")
+    if fig5_stem == FIG5_STEM and Path(plot).exists() and not Path(plot).is_dir():
+        raise InputError(f"--plot {plot} is an existing file; give a directory or a NAME.png for the figures")
+
+
+def load_pooled(paths: list[Path]) -> pd.DataFrame:
+    """The trials of several run directories as one frame, with a `run` column saying whose, when
+    they were made on the same grid with the same profile and outcome source (two days, or two
+    sessions, of one study); otherwise an InputError naming the first run that differs."""
+    import json
+
+    if len(paths) == 1:
+        return load_trials(paths[0])
+    if len({Path(p).resolve() for p in paths}) != len(paths):
+        raise InputError("a run is given twice: its trials would count twice")
+    frames, first = [], None
+    for path in map(Path, paths):
+        if not path.is_dir():
+            raise InputError(f"{path}: only run directories are pooled (their manifests give the grid and profile)")
+        manifest = read_manifest(path)
+        identity = {"grid": manifest.get("grid"), "profile": json.dumps(manifest.get("profile"), sort_keys=True),
+                    "outcome source": manifest.get("outcome_source")}
+        if first is None:
+            first = (path, identity)
+        else:
+            differs = [what for what in identity if identity[what] != first[1][what]]
+            if differs:
+                raise InputError(f"{path} has another {differs[0]} than {first[0]}: runs are pooled only when grid, "
+                                 "profile and outcome source agree")
+        df = load_trials(path)
+        df["run"] = str(path)
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True)
 
 
 def _check_finite_coordinates(df: pd.DataFrame, path: Path) -> None:

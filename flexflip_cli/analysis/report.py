@@ -6,6 +6,7 @@ import base64
 import html
 import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +22,7 @@ from flexflip_cli.analysis.methods import FitReport, fit_report
 from flexflip_cli.analysis.provenance import source_of_manifest
 from flexflip_cli.analysis.status import format_duration, read_status
 from flexflip_cli.errors import InputError
-from flexflip_cli.files import atomic_directory
+from flexflip_cli.files import atomic_directory, atomic_outputs
 
 PHASES: tuple[str, ...] = ("move", "localize", "fix", "flex", "judge", "reset")
 
@@ -110,6 +111,13 @@ def _counts_section(df: pd.DataFrame) -> str:
         modes = failed["failure_mode"].replace("", np.nan).fillna("(unspecified)").value_counts()
         if len(modes):
             out += _table(("failure mode", "failures"), [(k, int(v)) for k, v in modes.items()])
+    if "recorded_outcome" in df.columns and df["recorded_outcome"].notna().any():
+        gone = df[df["recorded_outcome"].notna()]
+        out += (f"<p>{len(gone)} trial(s) excluded after the fact (<code>flexflip exclude</code>), left out of"
+                " every rate and fit:</p>"
+                + _table(("trial", "x (mm)", "z (mm)", "θ (deg)", "recorded outcome", "reason"),
+                         [(int(r.trial_index), r.x_mm, r.z_mm, r.theta_deg, r.recorded_outcome, r.exclusion_reason)
+                          for r in gone.itertuples()]))
     return out
 
 
@@ -215,6 +223,8 @@ def _timing_section(df: pd.DataFrame, manifest: dict[str, object]) -> str:
             for name, seconds in (phases.items() if isinstance(phases, dict) else ()):
                 if isinstance(seconds, (int, float)) and math.isfinite(seconds):
                     measured.setdefault(name, []).append(float(seconds))
+    # The profile names a phase's time `<phase>_s` (timing.localize_s); the journal names it `<phase>`.
+    planned = {k.removesuffix("_s"): v for k, v in planned.items() if k.endswith("_s") and k.removesuffix("_s") in PHASES}
     names = [p for p in PHASES if p in measured or p in planned]
     names += sorted(set(measured) - set(names))
     rows = []
@@ -295,11 +305,29 @@ def _adaptive_section(run_dir: Path, df: pd.DataFrame, fig_dir: Path) -> str:
     return table + "".join(figs)
 
 
+def is_page_path(out: Path) -> bool:
+    """Whether `report --out` names the page (`report.html`) rather than a directory for it."""
+    return Path(out).suffix.lower() in (".html", ".htm") and not Path(out).is_dir()
+
+
 def write_report(run_dir: Path | str, out_dir: Path | str, *,
                  threshold: float = DEFAULT_THRESHOLD, x_fraction: float = DEFAULT_X_FRACTION,
                  n_boot: int = 1000, seed: int = 0) -> Path:
-    """Write out_dir/report.html (and the figures it embeds under out_dir/figures); its path."""
+    """Write out_dir/report.html (and the figures it embeds under out_dir/figures); its path.
+
+    An out_dir named `*.html` that is not a directory is the page itself: written there, its
+    figures embedded only (the page is self-contained), so one file is what appears.
+    """
     run_dir, out_dir = Path(run_dir), Path(out_dir)
+    if is_page_path(out_dir):
+        import tempfile
+
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix=".flexflip-report.", dir=out_dir.parent) as tmp:
+            made = write_report(run_dir, tmp, threshold=threshold, x_fraction=x_fraction, n_boot=n_boot, seed=seed)
+            with atomic_outputs(out_dir) as (partial,):
+                os.replace(made, partial)
+        return out_dir
     df = load_trials(run_dir)
     manifest = read_manifest(run_dir) if run_dir.is_dir() else {}
     status_html = ""
