@@ -47,6 +47,20 @@ def test_point_json_of_the_s_band_and_of_a_taut_strip() -> None:
     assert d["energy"] == pytest.approx(solve_point(-0.99, 0.13).energy, rel=1e-12)
 
 
+def test_point_next_to_flat_where_the_strip_is_pulled_gets_its_c() -> None:
+    """Z / √(1 − X) = 1.29: once "no equilibrium" (exit 2); the chain of rigid segments agrees."""
+    from tests.discrete_elastica import local_minima
+
+    r = CliRunner().invoke(_app(), ["theory", "point", "--x", "0.9999", "--z", "0.012915", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    best = local_minima(0.9999, 0.012915)[0]
+    assert d["branch"] == best.branch == "c_free" and d["above_table"] is True
+    assert d["energy"] == pytest.approx(best.energy, abs=10.0 * best.error + 1e-10)
+    # Pulled: the force on the strip points away from finger #1.
+    assert d["fx"] > 0.0
+
+
 @pytest.mark.parametrize("args", [["--x", "0.9", "--z", "0.6"], ["--x", "0.5", "--z", "-0.1"], ["--x", "nan", "--z", "0"]])
 def test_point_outside_is_exit_2(args: list[str]) -> None:
     r = CliRunner().invoke(_app(), ["theory", "point", *args])

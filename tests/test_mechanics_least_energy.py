@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.integrate import quad
 from scipy.optimize import brentq
 
-from flexflip_cli.mechanics.elastica import solve_point
+from flexflip_cli.mechanics.elastica import solve_grid, solve_point
 from tests.discrete_elastica import local_minima
 
 # Clamped–pinned Euler load from tan β = β, solved here rather than taken from the module.
@@ -68,3 +69,53 @@ def test_the_issue_points_next_to_flat_give_the_s(eps: float) -> None:
     assert sol.branch == "s_curve"
     assert sol.energy / eps == pytest.approx(P_EULER, rel=1e-3)
     assert sol.force == pytest.approx(P_EULER, rel=1e-3)
+
+
+# Next to flat with Z / √(1 − X) between √15 / 3 ≈ 1.291 and √2 the only admissible equilibrium
+# is a free C under tension (the strip pulled); the solver once found none there.
+@pytest.mark.parametrize(("x", "z"), [(0.9999, 0.012915), (1.0 - 1e-4, 0.0140), (1.0 - 1e-3, 1.35 * np.sqrt(1e-3)),
+                                      (1.0 - 3e-5, 1.2925 * np.sqrt(3e-5)), (1.0 - 2e-4, 1.41 * np.sqrt(2e-4))],
+                         ids=lambda v: f"{v:.6g}")
+def test_the_pulled_c_next_to_flat_matches_a_discretised_minimisation(x: float, z: float) -> None:
+    sol = solve_point(x, z)
+    best = local_minima(x, z)[0]
+    assert sol.branch == best.branch == "c_free"
+    assert sol.energy == pytest.approx(best.energy, abs=10.0 * best.error + 1e-6 * best.energy + 1e-10)
+
+
+def _small_deflection_energy(r: float) -> float:
+    """U / (1 − X) of the clamped, moment-free C with Z / √(1 − X) = r, to leading order in 1 − X.
+
+    w'''' + P w'' = 0, w(0) = w'(0) = w''(1) = 0, w(1) = Z, 1 − X = ½ ∫ w'², U = ½ ∫ w''²;
+    P = k² (compression, 0 < k < π) or −k² (tension). The integrals by quadrature, k by brentq.
+    """
+    def slope(s: float, k: float) -> float:
+        # cos k(1 − s) − cos k and cosh k − cosh k(1 − s) as products (no cancellation at small k).
+        a = abs(k)
+        if k > 0:
+            return 2.0 * a * np.sin(a * (2.0 - s) / 2.0) * np.sin(a * s / 2.0)
+        return 2.0 * a * np.sinh(a * (2.0 - s) / 2.0) * np.sinh(a * s / 2.0)
+
+    def curvature(s: float, k: float) -> float:
+        return k * k * np.sin(k * (1 - s)) if k > 0 else k * k * np.sinh(-k * (1 - s))
+
+    def ratio(k: float) -> float:
+        tip = quad(slope, 0.0, 1.0, args=(k,), epsabs=0, epsrel=1e-10)[0]
+        return tip / np.sqrt(0.5 * quad(lambda s: slope(s, k) ** 2, 0.0, 1.0, epsabs=0, epsrel=1e-10)[0])
+
+    k = brentq(lambda k: ratio(k) - r, -60.0, -1e-3) if r > ratio(-1e-3) else brentq(lambda k: ratio(k) - r, 1e-3, np.pi - 1e-6)
+    bend = quad(lambda s: curvature(s, k) ** 2, 0.0, 1.0, epsabs=0, epsrel=1e-10)[0]
+    stretch = quad(lambda s: slope(s, k) ** 2, 0.0, 1.0, epsabs=0, epsrel=1e-10)[0]
+    return bend / stretch
+
+
+def test_every_point_of_a_random_sample_of_the_band_next_to_flat_is_a_c() -> None:
+    """Seeded random points with 1.2 < Z / √(1 − X) < 1.405, 1 − X from 1e-6 to 1e-3: each gets
+    its equilibrium, the free C, with the small-deflection energy to O(1 − X)."""
+    rng = np.random.default_rng(20261225)
+    eps = 10.0 ** rng.uniform(-6.0, -3.0, 400)
+    r = rng.uniform(1.2, 1.405, 400)
+    g = solve_grid(1.0 - eps, r * np.sqrt(eps))
+    assert list(np.flatnonzero(g.branch != "c_free")) == []
+    for i in range(0, 400, 40):
+        assert g.energy[i] / eps[i] == pytest.approx(_small_deflection_energy(r[i]), rel=200.0 * eps[i] + 1e-6)

@@ -394,6 +394,135 @@ def _near_flat(fam: _Family, xt: np.ndarray, zt: np.ndarray) -> list[tuple[np.nd
     return out
 
 
+@lru_cache(maxsize=None)
+def _linear_c_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Small-deflection C shapes clamped flat and moment-free at the tip: the signed load
+    parameter p, Z / √(1 − X) and the amplitude A per √(1 − X).
+
+    Linearised about the flat strip, w'''' + P w'' = 0 with w(0) = w'(0) = w''(1) = 0, so
+    w' = A k (cos k(1 − s) − cos k) under compression P = k² (p = k ∈ (0, π), the C family up to
+    the half-wave at π) and w' = A k (cosh k − cosh k(1 − s)) / cosh k under tension P = −k²
+    (p = −k); 1 − X = ½ ∫ w'² fixes A. Tension spans Z / √(1 − X) from √15 / 3 (no load) to √2
+    (the rim): the strip is pulled and the compression start of `_near_flat` has no root there.
+    Written without cancellation at small k (products of sines, 48-point Gauss–Legendre), in
+    closed form beyond k = 1/2.
+    """
+    from scipy.special import roots_legendre
+
+    p = np.concatenate([-np.geomspace(300.0, 1e-6, 1200), np.linspace(1e-6, np.pi - 1e-9, 600)])
+    k = np.abs(p)
+    t, wq = roots_legendre(48)
+    t, wq = (t + 1.0) / 2.0, wq / 2.0
+    kk, comp = k[:, None], p[:, None] > 0.0
+    with np.errstate(over="ignore"):
+        # w' / A at s = 1 − t.
+        dw = np.where(comp, 2.0 * kk * np.sin(kk * (1.0 + t) / 2.0) * np.sin(kk * (1.0 - t) / 2.0),
+                      2.0 * kk * np.sinh(kk * (1.0 + t) / 2.0) * np.sinh(kk * (1.0 - t) / 2.0) / np.cosh(kk))
+        sech = 1.0 / np.cosh(k)
+    c, si, th = np.cos(k), np.sin(k), np.tanh(k)
+    tip = np.where(p > 0.0, si - k * c, k - th)
+    integral = np.where(p > 0.0, k * k * (0.5 + si * c / (2.0 * k) - 2.0 * c * si / k + c * c),
+                        k * k * (1.0 - 1.5 * th / k + 0.5 * sech * sech))
+    small = k < 0.5
+    tip = np.where(small, np.sum(wq * dw, axis=1), tip)
+    integral = np.where(small, np.sum(wq * dw * dw, axis=1), integral)
+    amp = np.sqrt(2.0 / integral)
+    return p, tip * amp, amp
+
+
+def _force_to_unit(fx: np.ndarray, fz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ν, q) of the C near (1, 0) whose tip force is about (fx, fz) (see `_linear_c_table`).
+
+    θ0 = φ(1) − ψ, the tip slope less the force line's angle ψ = atan2(−fz, −fx); to first order
+    the slope is fz h(P), h = (1 − cos k) / (k² cos k) under compression P = −fx = k² and
+    (1 − sech k) / k² under tension (both ½ at P = 0). Under tension θ0 is π − δ with
+    δ = (atan y − y) + y sech k, y = fz / fx, computed as that small difference (which rounding
+    would lose; ν ~ −log δ). √|F| = (1 − q) K. The force is smooth where the load passes zero,
+    unlike (ν, q) (ν turns from −∞ to +∞ there); the shapes themselves are exact closed forms.
+    """
+    k = np.sqrt(np.abs(fx))
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        sech = 1.0 / np.cosh(k)
+        h = np.where(fx <= 0.0, 2.0 * np.sin(k / 2.0) ** 2 / (k * k * np.cos(k)),
+                     2.0 * np.sinh(k / 2.0) ** 2 * sech / (k * k))
+        h = np.where(k < 1e-4, 0.5 + 5.0 * fx / 24.0, h)
+        theta0 = fz * h + np.arctan2(fz, -fx)
+        y = fz / np.where(fx > 0.0, fx, 1.0)
+        y2 = y * y
+        atan_less_y = np.where(np.abs(y) < 0.1, -y * y2 * (1 / 3 - y2 * (1 / 5 - y2 * (1 / 7 - y2 / 9))), np.arctan(y) - y)
+        delta = atan_less_y + y * sech
+        nu = np.where(fx <= 0.0, np.log(np.tan(theta0 / 2.0)), -np.log(np.tan(delta / 2.0)))
+    q = 1.0 - np.sqrt(np.hypot(fx, fz)) / _quarter_period(np.nan_to_num(nu), _modulus(np.nan_to_num(nu))[1])
+    return nu, np.where(np.isfinite(nu), q, np.nan)
+
+
+def _near_flat_c(xt: np.ndarray, zt: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The free C near (1, 0) from its small-deflection shape; (ν, q, ok).
+
+    Z / √(1 − X) fixes the load (it falls monotonically from √2 under strong tension to 2 / √3 at
+    the half-wave) and 1 − X the amplitude; from there a damped Newton in the tip force (fx,
+    fz / √(1 − X)), where the map to the tip is well conditioned, with central differences and
+    backtracking.
+    """
+    n = xt.size
+    nu_f, q_f, ok_f = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=bool)
+    eps_t = 1.0 - xt
+    near = np.flatnonzero((eps_t > 0.0) & (eps_t < _FLAT_EPS))
+    p_tab, r_tab, amp_tab = _linear_c_table()
+    rt = zt[near] / np.sqrt(eps_t[near])
+    inside = (rt < r_tab[0]) & (rt > r_tab[-1])
+    near, rt = near[inside], rt[inside]
+    if near.size == 0:
+        return [(nu_f, q_f, ok_f)]
+    x, z, root = xt[near], zt[near], np.sqrt(eps_t[near])
+    # r falls as p rises: interpolate on the reversed arrays.
+    p = np.interp(rt, r_tab[::-1], p_tab[::-1])
+    k = np.abs(p)
+    fx = -p * k
+    g = np.interp(rt, r_tab[::-1], amp_tab[::-1]) * k**3 * np.where(p > 0.0, np.cos(k), 1.0)
+
+    def residual(fx: np.ndarray, g: np.ndarray, i: np.ndarray) -> np.ndarray:
+        u = _unit(*_force_to_unit(fx, g * root[i]))
+        return np.stack([(u.x - x[i]) / root[i] ** 2, (u.z - z[i]) / root[i]])
+
+    active = np.arange(near.size)
+    res = residual(fx, g, active)
+    for _ in range(40):
+        norm = np.hypot(*res[:, active])
+        active = active[np.isfinite(norm) & (norm * root[active] > 0.1 * _ACCEPT)]
+        if active.size == 0:
+            break
+        fa, ga, ra = fx[active], g[active], res[:, active]
+        hf, hg = 1e-6 * np.maximum(1.0, np.abs(fa)), 1e-6 * np.maximum(1.0, np.abs(ga))
+        jf = (residual(fa + hf, ga, active) - residual(fa - hf, ga, active)) / (2.0 * hf)
+        jg = (residual(fa, ga + hg, active) - residual(fa, ga - hg, active)) / (2.0 * hg)
+        det = jf[0] * jg[1] - jg[0] * jf[1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            df = np.nan_to_num(-(jg[1] * ra[0] - jg[0] * ra[1]) / det)
+            dg = np.nan_to_num(-(-jf[1] * ra[0] + jf[0] * ra[1]) / det)
+        # Halve the step until the residual falls (at most 30 times), then drop the iterates
+        # that no step improves.
+        step, better = np.ones(active.size), np.zeros(active.size, dtype=bool)
+        for _ in range(30):
+            todo = np.flatnonzero(~better)
+            if todo.size == 0:
+                break
+            fn, gn = fa[todo] + step[todo] * df[todo], ga[todo] + step[todo] * dg[todo]
+            rn = residual(fn, gn, active[todo])
+            fell = np.hypot(*rn) < np.hypot(*ra[:, todo])
+            done = active[todo[fell]]
+            fx[done], g[done], res[:, done] = fn[fell], gn[fell], rn[:, fell]
+            better[todo[fell]] = True
+            step[todo] /= 2.0
+        active = active[better]
+    nu, q = _force_to_unit(fx, g * root)
+    good = np.isfinite(nu) & (q > -1.0) & (q < 1.0)
+    u = _unit(np.where(good, nu, 0.0), np.where(good, q, 0.0))
+    ok = good & (np.hypot(u.x - x, u.z - z) < _ACCEPT)
+    nu_f[near], q_f[near], ok_f[near] = nu, q, ok
+    return [(nu_f, q_f, ok_f)]
+
+
 def _solve_taut(xt: np.ndarray, zt: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """C shapes pulled taut (u0 ≥ `_TAUT_MARGIN` from ±K), in the m → 1 limit; (ν, q, ok) per root, up to 3.
 
@@ -402,7 +531,11 @@ def _solve_taut(xt: np.ndarray, zt: np.ndarray) -> list[tuple[np.ndarray, np.nda
     must point at π/4 + t/2 (its components are in the ratio de : cos t), a scalar equation in t
     solved by bisection on a bracketing scan; then λ = 2 cos t / v_z, K = λ + u0 and ν = K − ln 4.
     """
-    ts = np.linspace(-np.pi / 2, np.pi / 2, 241)[1:-1]
+    # t = gd(u0): an even scan, and one even in u0 out to |u0| = 16, where a strip pulled nearly
+    # straight from near the flat state has its clamp (t within 1e-3 of ±π/2; the even scan's
+    # last point is 0.013 from it).
+    tail = 2.0 * np.arctan(np.tanh(np.linspace(2.5, 16.0, 541) / 2.0))
+    ts = np.unique(np.concatenate([-tail, np.linspace(-np.pi / 2, np.pi / 2, 241)[1:-1], tail]))
     # |tip − unit circle| ≤ 2 √(2 − 2 sin t) / λ ≤ 4 / λ: with λ ≥ 20 only r ≥ 0.8 can be taut.
     near = np.flatnonzero(np.hypot(xt, zt) >= 1.0 - 4.0 / _TAUT_MARGIN - 1e-9)
     full = [(np.full(xt.size, np.nan), np.full(xt.size, np.nan), np.zeros(xt.size, dtype=bool)) for _ in range(3)]
@@ -671,7 +804,8 @@ def _search_families(pick: _Pick, s_flat: _Pick, xt: np.ndarray, zt: np.ndarray,
     """Offer the free C and the upward S at targets `at`; keep the S followed from flat in s_flat."""
     x, z = xt[at], zt[at]
     fam_c = _sample_family(-1.0, 1.0)
-    for nu_c, q_c, ok_c in _solve_family(fam_c, x, z, nearest, starts) + _near_flat(fam_c, x, z):
+    near_flat = _near_flat(fam_c, x, z) + _near_flat_c(x, z)
+    for nu_c, q_c, ok_c in _solve_family(fam_c, x, z, nearest, starts) + near_flat:
         pick.offer(_energy(nu_c, q_c, ok_c), _CF, nu_c, q_c, 1.0, at)
 
     # Upward S: the downward-starting S family at the mirrored target. The sheet that holds the
