@@ -213,17 +213,50 @@ def test_taut_strips_match_collocation(x: float, z: float) -> None:
 
 def test_the_shipped_unit_disc_tables_are_the_solved_ones() -> None:
     """flexflip_cli/mechanics/unit_disc.npz, which every mechanics trial interpolates, is what the
-    elastica gives now (if this fails after a change to the elastica: python -m flexflip_cli.mechanics.unit_disc)."""
+    elastica gives now (if this fails after a change to the elastica: python -m flexflip_cli.mechanics.unit_disc):
+    the coarse grid and its refined cells in full, the fine patches of a random sample of them."""
     from flexflip_cli.mechanics import unit_disc
 
     shipped = unit_disc.shipped_tables()
     assert shipped is not None, "unit_disc.npz is missing or was made by other code: regenerate it"
-    for got, want in zip(shipped, unit_disc.solve_tables()):
-        assert got.shape == want.shape == (unit_disc.AXIS.size, unit_disc.AXIS.size)
-        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0)
+    coarse = unit_disc.solve_coarse()
+    for key in ("nu", "energy"):
+        assert shipped[key].shape == (unit_disc.AXIS.size, unit_disc.AXIS.size)
+        np.testing.assert_allclose(shipped[key], coarse[key], rtol=1e-12, atol=0.0)
+    np.testing.assert_array_equal(shipped["cells"], coarse["cells"])
+    pick = np.random.default_rng(5).choice(len(coarse["cells"]), size=12, replace=False)
+    fine = unit_disc.solve_patches(coarse["cells"][pick])
+    px, pz = unit_disc.patch_nodes(coarse["cells"][pick])
+    reachable = px**2 + pz**2 < 1.0  # beyond the rim a patch holds filled-in values
+    for key in ("nu_patches", "energy_patches"):
+        got, want = shipped[key][pick][reachable], fine[key][reachable]
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6 * float(np.max(np.abs(want))))
     mu, energy = unit_disc.unit_disc_tables()
-    assert mu([[0.5, 0.5]])[0] == pytest.approx(float(shipped[0][40, 40])) and mu([[2.0, 0.0]])[0] == 1e6
-    assert energy([[2.0, 0.0]])[0] == 0.0
+    assert mu([[2.0, 0.0]])[0] == 1e6 and energy([[2.0, 0.0]])[0] == 0.0
+    assert mu([[0.8, 0.6]])[0] == 1e6 and energy([[0.6, 0.8]])[0] == 0.0  # on the rim: unreachable
+
+
+def test_the_simulators_tables_give_the_direct_solvers_verdicts() -> None:
+    """At random points of the quarter disc (a sample the tables were not built from) the
+    interpolated μ_min and energy fall on the same side as the direct solve's of every friction
+    coefficient and flip energy tried, at ≥ 99.9 % of points. (The 81 × 81 grid alone, before its
+    cells were refined where branches meet, missed 0.4 %.)"""
+    from flexflip_cli.mechanics.unit_disc import unit_disc_tables
+
+    rng = np.random.default_rng(20261225)
+    x, z = rng.uniform(0.0, 1.0, 9000), rng.uniform(0.0, 1.0, 9000)
+    x, z = x[x * x + z * z < 1.0], z[x * x + z * z < 1.0]
+    g = solve_grid(x, z)
+    has_s = np.isfinite(g.s_mu_min)
+    mu = np.where(has_s, g.s_mu_min, g.mu_min)
+    energy = np.where(has_s, g.s_energy, g.energy)
+    mu_t, energy_t = (f(np.column_stack([x, z])) for f in unit_disc_tables())
+    for friction in (1.0, 2.0, 4.0):
+        assert np.mean((mu_t > friction) == (mu > friction)) >= 0.999, friction
+    for flip in (1.0, 5.0, 20.0):
+        assert np.mean((energy_t > flip) == (energy > flip)) >= 0.999, flip
+    # Away from the branch boundaries the values themselves agree closely.
+    assert np.median(np.abs(energy_t / energy - 1.0)) < 1e-3
 
 
 @pytest.mark.slow
