@@ -294,24 +294,35 @@ def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directo
             raise InputError(f"--out {out} appeared while the fit ran; nothing written (--force replaces it)")
     except FlexflipError as err:
         _fail(err)
-    with atomic_outputs(out) as (tmp,):
-        tmp.write_text(new_text, encoding="utf-8")
+    # A parameter the run does not identify makes the copy a guess: written only when asked.
+    refused = bool(cal.unidentified) and not force
+    if not refused:
+        with atomic_outputs(out) as (tmp,):
+            tmp.write_text(new_text, encoding="utf-8")
     if as_json:
-        doc = {**cal.to_json(), "run": str(run), "profile": str(profile), "out": str(out), "date": date}
+        doc = {**cal.to_json(), "run": str(run), "profile": str(profile), "out": str(out), "written": not refused,
+               "date": date}
         typer.echo(json.dumps(_finite_or_null(doc), indent=2, allow_nan=False))
-        return
-    typer.echo(f"run        {run}: {cal.n_trials} trials, {cal.n_configs} configurations")
-    typer.echo(f"{'parameter':<20}{'start':>10}{'fitted':>10}   95 % interval ({cal.ci_method})")
-    for name, value in cal.params.items():
-        lo, hi = cal.ci95[name]
-        typer.echo(f"{name:<20}{cal.start[name]:>10.4g}{value:>10.4g}   {lo:.4g} to {hi:.4g}")
-    g = cal.gof
-    typer.echo(f"log-likelihood {cal.log_likelihood:.2f} (start {cal.log_likelihood_start:.2f})")
-    typer.echo(f"fit        deviance {g.deviance:.1f} on {g.n_configs} configurations, bootstrap p = {g.p_deviance_bootstrap:.3f} "
-               f"(Pearson X² {g.pearson_x2:.1f}, p = {g.p_pearson_bootstrap:.3f}; {g.n_boot} replicates)")
+    else:
+        typer.echo(f"run        {run}: {cal.n_trials} trials, {cal.n_configs} configurations")
+        typer.echo(f"{'parameter':<20}{'start':>10}{'fitted':>10}   95 % interval ({cal.ci_method})")
+        for name, value in cal.params.items():
+            lo, hi = cal.ci95[name]
+            note = "  NOT IDENTIFIED" if name in cal.unidentified else ""
+            typer.echo(f"{name:<20}{cal.start[name]:>10.4g}{value:>10.4g}   {lo:.4g} to {hi:.4g}"
+                       f"  ({cal.ci_method_of.get(name, 'wald')}){note}")
+        g = cal.gof
+        typer.echo(f"log-likelihood {cal.log_likelihood:.2f} (start {cal.log_likelihood_start:.2f})")
+        typer.echo(f"fit        deviance {g.deviance:.1f} on {g.n_configs} configurations, bootstrap p = {g.p_deviance_bootstrap:.3f} "
+                   f"(Pearson X² {g.pearson_x2:.1f}, p = {g.p_pearson_bootstrap:.3f}; {g.n_boot} replicates)")
+    if refused:
+        typer.echo(f"flexflip: error: not identified by this run: {', '.join(cal.unidentified_why)}; "
+                   f"{out} not written (--force writes it)", err=True)
+        raise typer.Exit(2)
     if not cal.converged:
         typer.echo(f"flexflip: warning: the fit did not converge cleanly: {cal.message}", err=True)
-    typer.echo(f"wrote {out}")
+    if not as_json:
+        typer.echo(f"wrote {out}")
 
 
 def _finite_or_null(value):

@@ -271,17 +271,66 @@ def test_calibrate_model_bad_input(tmp_path):
     _one_line_error(flexflip("calibrate-model", mech, "--profile", copy, "--out", copy, "--force"))
     assert copy.read_text() == PAPER_PROFILE.read_text()
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temporaries left
+    # 24 trials do not pin six parameters: said so (not "converged"), every interval from the
+    # profile likelihood, and the copy is not written without --force.
+    fresh = tmp_path / "fresh.toml"
+    r = flexflip("calibrate-model", mech, "--profile", PAPER_PROFILE, "--out", fresh, "--json", "--n-boot", "200")
+    line = _one_line_error(r)
+    assert "not identified" in line and "--force" in line and not fresh.exists()
+    doc = json.loads(r.stdout)
+    assert doc["converged"] is False and doc["written"] is False and doc["unidentified"]
+    assert all(name in line for name in doc["unidentified"])
     # With --force the existing file is replaced by the calibrated copy; --json is machine-readable.
     r = flexflip("calibrate-model", mech, "--profile", PAPER_PROFILE, "--out", out, "--force", "--json", "--n-boot", "200")
     assert r.returncode == 0, r.stderr
-    # 24 trials do not pin six parameters: the intervals are null with the reason, and no numpy
-    # warning reaches the user.
-    assert "Warning" not in r.stderr, r.stderr
+    assert "Warning" not in r.stderr and "not converge" in r.stderr, r.stderr
     doc = json.loads(r.stdout)
-    unavailable = "not available" in doc["ci_method"]
-    assert unavailable == all(v == [None, None] for v in doc["ci95"].values())
-    doc = json.loads(r.stdout)
+    assert doc["converged"] is False and doc["written"] is True and doc["unidentified"]
+    assert all(None not in v for v in doc["ci95"].values()) and set(doc["ci_method_of"].values()) == {"profile"}
     assert set(doc["params"]) == set(doc["ci95"]) == set(PLANTED) and doc["out"] == str(out)
     assert {"deviance", "pearson_x2", "p_deviance_bootstrap", "p_pearson_bootstrap", "n_boot"} <= set(doc["gof"])
     assert doc["n_trials"] == 24 and doc["gof"]["n_boot"] == 200
     assert tomllib.loads(out.read_text())["calibration"]["n_trials"] == 24
+
+
+class _PlantedLikelihood:
+    """A logistic stand-in for the outcome model in which `angle_noise_deg` has no effect: the
+    planted truth that the fit must call that parameter unidentified and pin the others."""
+
+    def __init__(self, seed: int) -> None:
+        from flexflip_cli.analysis.law import ConfigCounts
+
+        rng = np.random.default_rng(seed)
+        self.design = rng.normal(size=(300, 5))
+        n = np.full(300, 20.0)
+        self.counts = ConfigCounts(np.zeros(300), np.zeros(300), np.zeros(300), n, np.zeros(300))
+        self.truth = {"base_offset_mm": 30.0, "base_depth_mm": 41.0, "compliance_mm": 5.0,
+                      "flip_energy_n_mm": 1.0, "position_noise_mm": 0.8, "angle_noise_deg": 0.5}
+        k = rng.binomial(n.astype(int), self.probability(self.truth)).astype(float)
+        self.counts = ConfigCounts(np.zeros(300), np.zeros(300), np.zeros(300), n, k)
+
+    def probability(self, v: dict[str, float]) -> np.ndarray:
+        from scipy.special import expit
+
+        u = np.array([(v["base_offset_mm"] - 30.0) / 2.0, (v["base_depth_mm"] - 41.0) / 2.0,
+                      np.log(v["compliance_mm"] / 5.0), np.log(v["flip_energy_n_mm"]), np.log(v["position_noise_mm"] / 0.8)])
+        return expit(self.design @ u * 0.8 + 0.3 * self.design[:, 0])
+
+
+def test_an_unidentified_parameter_is_reported_and_the_fit_not_converged():
+    from flexflip_cli.mechanics.calibrate import fit_calibration
+
+    lik = _PlantedLikelihood(3)
+    start = {"base_offset_mm": 29.0, "base_depth_mm": 42.4, "compliance_mm": 4.0, "flip_energy_n_mm": 0.6,
+             "position_noise_mm": 1.0, "angle_noise_deg": 0.5}
+    bounds = {"base_offset_mm": (14.0, 44.0), "base_depth_mm": (27.4, 57.4), "compliance_mm": (0.1, 12.0),
+              "flip_energy_n_mm": (1e-3, 50.0), "position_noise_mm": (0.05, 4.0), "angle_noise_deg": (0.02, 2.0)}
+    cal = fit_calibration(lik, start, n_boot=100, bounds=bounds)
+    assert cal.unidentified == ("angle_noise_deg",) and not cal.converged
+    assert "angle_noise_deg" in cal.message and cal.ci_method_of["angle_noise_deg"] == "profile"
+    # Its profile is flat: the interval runs to both search bounds.
+    assert cal.ci95["angle_noise_deg"] == pytest.approx((0.02, 2.0))
+    for name, value in lik.truth.items():
+        if name != "angle_noise_deg":
+            lo, hi = cal.ci95[name]
+            assert lo <= value <= hi, (name, lo, hi)

@@ -337,13 +337,18 @@ class Calibration:
     converged: bool
     message: str
     at_bound: tuple[str, ...] = ()
+    unidentified: tuple[str, ...] = ()
+    ci_method_of: dict[str, str] = field(default_factory=dict)  # "wald" or "profile" per parameter
+    unidentified_why: tuple[str, ...] = ()  # each unidentified parameter with the reason
 
     def to_json(self) -> dict[str, Any]:
         return {"params": self.params, "ci95": {k: list(v) for k, v in self.ci95.items()}, "start": self.start,
                 "log_likelihood": self.log_likelihood, "log_likelihood_start": self.log_likelihood_start,
                 "gof": self.gof.to_json(), "n_trials": self.n_trials, "n_configs": self.n_configs,
                 "ci_method": self.ci_method, "converged": self.converged, "message": self.message,
-                "at_bound": list(self.at_bound)}
+                "at_bound": list(self.at_bound), "unidentified": list(self.unidentified),
+                "unidentified_why": list(self.unidentified_why),
+                "ci_method_of": dict(self.ci_method_of)}
 
 
 def binomial_log_likelihood(p: np.ndarray, n: np.ndarray, k: np.ndarray) -> float:
@@ -384,15 +389,103 @@ def goodness_of_fit(p: np.ndarray, counts: Counts, n_params: int, n_boot: int, s
                          float((1 + np.sum(x2_b >= x2)) / (n_boot + 1)), int(n_boot))
 
 
+# Where the Wald interval is not to be trusted the profile likelihood gives the interval: when the
+# observed information is singular, the estimate is on its search bound, or the Wald half-width
+# exceeds this (fit space: a factor e^1.5 ≈ 4.5 for the log-scale parameters, 3 mm for offsets).
+_WALD_HALF_WIDTH = {True: 1.5, False: 3.0}
+# A parameter is not identified by the run when its profile stays below the χ²₁ cut-off out to a
+# search bound on either side (flat), or its interval spans more than a factor 100 (log scale) or
+# more than 10 mm (offsets).
+_IDENTIFIED_SPAN = {True: math.log(100.0), False: 10.0}
+_CHI2_95 = 3.841458820694124  # χ²₁ 0.95 quantile: the profile likelihood's 95 % cut-off
+
+
+def _profile_bound(nll, u_hat: np.ndarray, f_hat: float, i: int, direction: float, step: float,
+                   lo: np.ndarray, hi: np.ndarray, hess: np.ndarray) -> tuple[float, bool]:
+    """Where the profile deviance 2 (min over the others of nll − nll̂) of parameter i crosses the
+    95 % cut-off going from û_i in `direction` (fit space); (that point, True) or (the search
+    bound, False) if the profile stays below the cut-off up to it (a flat profile).
+
+    Outward steps double from `step`. Where holding the others at the fit already stays below
+    the cut-off the profile does too (it is the lower), and no re-fit is needed; elsewhere the
+    others are re-fitted with L-BFGS-B, started where the observed information puts their
+    optimum (−H_oo⁺ H_oi Δu_i from the fit). The crossing is found on the signed root deviance,
+    which is linear in u_i where the profile is quadratic, narrowed by two false-position steps.
+    """
+    from scipy import optimize
+
+    others = np.array([j for j in range(u_hat.size) if j != i])
+    bound = hi[i] if direction > 0 else lo[i]
+    slope = -np.linalg.pinv(hess[np.ix_(others, others)]) @ hess[others, i]
+    slope = np.where(np.isfinite(slope), slope, 0.0)
+
+    def deviance_at(t: float) -> float:
+        def sub(v: np.ndarray) -> float:
+            u = u_hat.copy()
+            u[others], u[i] = v, t
+            return nll(u)
+
+        warm = np.clip(u_hat[others] + slope * (t - u_hat[i]), lo[others], hi[others])
+        f_warm = sub(warm)
+        res = optimize.minimize(sub, warm, method="L-BFGS-B", bounds=list(zip(lo[others], hi[others])),
+                                options={"eps": 1e-5, "maxiter": 15})
+        return 2.0 * (min(float(res.fun), f_warm) - f_hat)
+
+    def held_at(t: float) -> float:
+        u = u_hat.copy()
+        u[i] = t
+        return 2.0 * (nll(u) - f_hat)
+
+    def root(d: float) -> float:
+        return math.sqrt(max(d, 0.0))
+
+    def crossing(t_in: float, r_in: float, t_out: float, r_out: float) -> float:
+        """Linear in the root deviance between a point inside and one outside (bisection if flat)."""
+        if not r_out - r_in > 1e-12:
+            return 0.5 * (t_in + t_out)
+        return t_in + min(max((cut - r_in) / (r_out - r_in), 0.0), 1.0) * (t_out - t_in)
+
+    if held_at(bound) < _CHI2_95:
+        return bound, False
+    cut = math.sqrt(_CHI2_95)
+    t_in, r_in, r_in_fitted = u_hat[i], 0.0, True
+    for _ in range(8):
+        t = float(np.clip(t_in + direction * step, lo[i], hi[i]))
+        held = held_at(t)
+        d = held if held < _CHI2_95 else deviance_at(t)
+        if d >= _CHI2_95:
+            t_out, r_out = t, root(d)
+            if not r_in_fitted:
+                r_in = root(deviance_at(t_in))
+            for _ in range(2):
+                t_mid = crossing(t_in, r_in, t_out, r_out)
+                r_mid = root(deviance_at(t_mid))
+                if r_mid >= cut:
+                    t_out, r_out = t_mid, r_mid
+                else:
+                    t_in, r_in = t_mid, r_mid
+            return crossing(t_in, r_in, t_out, r_out), True
+        if t == bound:
+            return bound, False
+        # Held below the cut-off the profile's own value is lower still: re-fitted only if the
+        # crossing turns out to lie beyond.
+        t_in, r_in, r_in_fitted = t, root(d), held >= _CHI2_95
+        step *= 2.0
+    return t_in, False
+
+
 def fit_calibration(lik: OutcomeLikelihood, start: dict[str, float], *, n_boot: int = 2000, seed: int = 0,
                     bounds: dict[str, tuple[float, float]] | None = None) -> Calibration:
     """Maximise the binomial likelihood of the run's counts over FITTED, from `start` (the profile's values).
 
     Intervals: Wald intervals from the observed information (the finite-difference Hessian of the
     log-likelihood) in the fit space (log scale for the positive parameters, so an interval never
-    crosses 0). Profile-likelihood intervals would re-fit five parameters at every trial value
-    (minutes); the coverage of these is measured over planted runs instead
-    (tests/benchmarks/bench_calibrate.py).
+    crosses 0) where they can be trusted; elsewhere (singular information, an estimate on its
+    bound, a Wald interval wider than `_WALD_HALF_WIDTH`) the profile likelihood's, which re-fits
+    the other five parameters along the way (`_profile_bound`). A parameter whose profile is flat
+    out to a search bound, or whose interval spans orders of magnitude, is reported as not
+    identified (`unidentified`), and the fit as not converged. Coverage is measured over planted
+    runs (tests/benchmarks/bench_calibrate.py).
     """
     from scipy import optimize, stats
 
@@ -428,20 +521,42 @@ def fit_calibration(lik: OutcomeLikelihood, start: dict[str, float], *, n_boot: 
         se = np.full(len(names), np.nan)
         method += ": not available, the observed information is singular at the fit"
     zq = float(stats.norm.ppf(0.975))
+    # An estimate on its search bound has no two-sided Wald interval worth the name.
+    at_bound = tuple(n for i, n in enumerate(names) if min(u_hat[i] - lo[i], hi[i] - u_hat[i]) < 1e-3)
+    f_hat = float(res.fun)
+    ci_of: dict[str, str] = {}
+    unidentified: list[str] = []
     for i, n in enumerate(names):
-        if np.isfinite(se[i]):
-            ci[n] = (_from_fit_space(n, u_hat[i] - zq * se[i]), _from_fit_space(n, u_hat[i] + zq * se[i]))
+        log_scale = n in LOG_SCALE
+        wald_ok = np.isfinite(se[i]) and zq * se[i] <= _WALD_HALF_WIDTH[log_scale] and n not in at_bound
+        if wald_ok:
+            a, b = u_hat[i] - zq * se[i], u_hat[i] + zq * se[i]
+            ci_of[n], crossed = "wald", (True, True)
         else:
-            ci[n] = (math.nan, math.nan)
+            # The first step: the conditional standard error 1 / √H_ii (no larger than the profile's).
+            step = float(se[i]) if np.isfinite(se[i]) and se[i] > 0 else (
+                1.0 / math.sqrt(hess[i, i]) if hess[i, i] > 0 else (0.25 if log_scale else 1.0))
+            step = min(step, 0.25 * (hi[i] - lo[i]))
+            (a, lo_ok), (b, hi_ok) = (_profile_bound(nll, u_hat, f_hat, i, d, step, lo, hi, hess) for d in (-1.0, 1.0))
+            ci_of[n], crossed = "profile", (lo_ok, hi_ok)
+        if not all(crossed):
+            unidentified.append(f"{n} (profile flat to the {'lower' if not crossed[0] else 'upper'} search bound)")
+        elif b - a > _IDENTIFIED_SPAN[log_scale]:
+            unidentified.append(f"{n} (interval {_from_fit_space(n, a):.3g} to {_from_fit_space(n, b):.3g})")
+        ci[n] = (_from_fit_space(n, a), _from_fit_space(n, b))
+    if any(v == "profile" for v in ci_of.values()):
+        method += "; profile likelihood (χ²₁ cut-off) for " + ", ".join(n for n in names if ci_of[n] == "profile")
     p_hat = lik.probability(values(u_hat))
     gof = goodness_of_fit(p_hat, counts, len(names), n_boot, seed)
-    # An estimate on its search bound has no two-sided Wald interval worth the name: said so.
-    at_bound = tuple(n for i, n in enumerate(names) if min(u_hat[i] - lo[i], hi[i] - u_hat[i]) < 1e-3)
     message = str(res.message)
     if at_bound:
         message += f"; on the search bound: {', '.join(at_bound)} (its interval is not reliable)"
-    return Calibration(values(u_hat), ci, dict(start), -float(res.fun), ll_start, gof, counts.n_trials,
-                       int(counts.n.size), method, bool(res.success) and not at_bound, message, at_bound)
+    if unidentified:
+        message += f"; not identified by this run: {', '.join(unidentified)}"
+    ok = bool(res.success) and not at_bound and not unidentified
+    return Calibration(values(u_hat), ci, dict(start), -f_hat, ll_start, gof, counts.n_trials,
+                       int(counts.n.size), method, ok, message, at_bound,
+                       tuple(u.split(" ")[0] for u in unidentified), ci_of, tuple(unidentified))
 
 
 def default_bounds(start: dict[str, float], lik: OutcomeLikelihood) -> dict[str, tuple[float, float]]:
