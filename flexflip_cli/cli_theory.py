@@ -90,7 +90,7 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
                nz: int = typer.Option(101, "--nz", help="grid points in Z over [0, 1]"),
                out: Path = typer.Option(..., "--out", help="CSV to write"),
                plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 3a / 3b: writes PLOT's .png and .svg"),
-               view: str = typer.Option("least", "--view", help="least (least-energy shape) or s-from-flat (the paper's Fig. 3a)"),
+               view: str = typer.Option("s-from-flat", "--view", help="s-from-flat (the S followed from flat where it reaches: the map the simulator uses, the paper's Fig. 3a) or least (the least-energy shape)"),
                width: str = typer.Option("double", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
     """Energy and friction maps over the reachable region (the paper's Fig. 3a and 3b)."""
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
@@ -121,18 +121,21 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
 
 @theory_app.command("paths")
 def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand], [mechanics], [strip], [regulators]"),
-          plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 6"),
+          plot: Optional[Path] = typer.Option(None, "--plot", help="the paper's Fig. 7: writes PLOT's .png and .svg"),
           x_mm: float = typer.Option(60.0, "--x-mm", help="hand x on the law (paper: 60)"),
-          width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
-    """Finger #2 tip paths for configurations on θ = −0.90 z + 120.5 (Fig. 6)."""
+          width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)"),
+          view: str = typer.Option("s-from-flat", "--view", help="the energy map behind the paths: s-from-flat (the simulator's) or least")) -> None:
+    """Finger #2 tip paths for configurations on θ = −0.90 z + 120.5 (the paper's Fig. 7)."""
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
-    from flexflip_cli.mechanics.maps import law_paths, plot_paths
+    from flexflip_cli.mechanics.maps import VIEWS, law_paths, plot_paths
 
     try:
         if not math.isfinite(x_mm):
             raise InputError("--x-mm: must be a finite number")
         if width not in WIDTHS_IN:
             raise InputError("--width: single or double")
+        if view not in VIEWS:
+            raise InputError(f"--view: one of {', '.join(VIEWS)}")
         cfg = load_mechanics_config(profile)
         if plot is not None:
             for f in figure_paths(plot):
@@ -144,7 +147,7 @@ def paths(profile: Path = typer.Option(..., "--profile", help="TOML with [hand],
         typer.echo(f"x={cfg_row.x_mm:.0f} z={cfg_row.z_mm:.0f} θ={cfg_row.theta_deg:.1f}  "
                    f"table contact {cfg_row.table_mm:.1f} mm  min z {cfg_row.min_z_nominal_mm:.1f} mm")
     if plot is not None:
-        png, svg = plot_paths(cfg, result, plot, width)
+        png, svg = plot_paths(cfg, result, plot, width, view)
         typer.echo(f"wrote {png} and {svg}")
 
 
@@ -179,9 +182,9 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
                      pressures: Optional[str] = typer.Option(None, "--pressures", help="comma-separated MPa, one per image (sorted by name)"),
                      mm_per_px: float = typer.Option(1.0, "--mm-per-px", help="image scale"),
                      out: Optional[Path] = typer.Option(None, "--out", help="write k_per_mpa and r2 as JSON"),
-                     plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 4: writes PLOT's .png and .svg"),
+                     plot: Optional[Path] = typer.Option(None, "--plot", help="the paper's Fig. 5: writes PLOT's .png and .svg"),
                      width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
-    """Fit finger curvature against pressure (Fig. 4): prints k_per_mpa and R²."""
+    """Fit finger curvature against pressure (the paper's Fig. 5): prints k_per_mpa and R²."""
     import numpy as np
 
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths

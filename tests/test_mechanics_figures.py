@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +47,8 @@ def test_paths_figure_files_at_print_width(tmp_path: Path) -> None:
     assert svg_width_in(svg) == pytest.approx(7.2, abs=0.01) and (tmp_path / "fig6.png").exists()
     assert min(svg_font_sizes_pt(svg)) >= 7.0
     texts = svg_texts(svg)
-    assert any(t.startswith("config. 1:") for t in texts) and "path 1" in texts and "path 5" in texts
+    assert any(t.startswith("configs. 1–5:") for t in texts) and "1" in texts and "5" in texts
+    assert "finger #2 tip at 0 MPa" in texts and "branch boundary" in texts  # the legend
 
 
 def _colour_bars_match_their_axes(fig) -> int:
@@ -139,3 +141,44 @@ def test_a_figure_is_written_whole_or_not_at_all(tmp_path, monkeypatch):
     png, svg = save(fig, tmp_path / "fig3.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig3.png", "fig3.svg"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and svg.read_text().lstrip().startswith("<?xml")
+
+
+@functools.cache
+def _figures() -> tuple:
+    """Every mechanics figure at both widths (and both views of the maps), drawn once."""
+    from flexflip_cli.cli_theory import load_mechanics_config
+    from flexflip_cli.mechanics.finger import curvature_figure, fit_curvature, read_curvature_csv
+
+    x, z = np.meshgrid(np.linspace(-1, 1, 41), np.linspace(0, 1, 21), indexing="ij")
+    grid = solve_grid(x, z)
+    cfg = load_mechanics_config(Path(__file__).resolve().parents[1] / "hardware_profiles" / "paper_ur10.toml")
+    paths = law_paths(cfg)
+    p, k = read_curvature_csv(Path(__file__).resolve().parents[1] / "data" / "curvature.csv")
+    out = []
+    for width in ("single", "double"):
+        for view in ("s-from-flat", "least"):
+            out.append((f"map {view} {width}", map_figure(grid, view, width)))
+        out.append((f"paths {width}", paths_figure(cfg, paths, width)))
+        out.append((f"curvature {width}", curvature_figure(p, k, fit_curvature(p, k), width)))
+    return tuple(out)
+
+
+def test_no_label_of_any_figure_overlaps_another_or_leaves_its_place() -> None:
+    from tests.figure_checks import layout_problems
+
+    problems = {name: layout_problems(fig) for name, fig in _figures()}
+    assert {name: found for name, found in problems.items() if found} == {}
+
+
+def test_every_line_style_and_marker_of_the_maps_is_in_a_legend() -> None:
+    for name, fig in _figures():
+        if name.startswith("curvature"):
+            continue
+        styles = {(ln.get_color(), ln.get_linestyle() if len(ln.get_xdata()) > 1 else "none", ln.get_marker())
+                  for ax in fig.axes for ln in ax.lines}
+        legend = {(h.get_color(), h.get_linestyle(), h.get_marker()) for lg in fig.legends for h in lg.legend_handles}
+        legend_kinds = {(c, s) for c, s, _ in legend} | {(c, m) for c, _, m in legend}
+        for colour, style, marker in styles:
+            assert (colour, style) in legend_kinds or (colour, marker) in legend_kinds, (name, colour, style, marker)
+        # The branch boundaries are contour lines: dashed white, in the legend.
+        assert ("white", "--") in legend_kinds, name

@@ -5,7 +5,7 @@ bases), x_h along the strip's X and z_h along Z when θ = 0 (palm down). A point
 strip frame S as (x, z) + R(θ) p_H with R(θ) = [[cos θ, sin θ], [−sin θ, cos θ]], so positive θ
 raises finger #2, which sits on the tip side (−x_h). Each finger is an arc of length ℓ leaving
 its base at `finger_angle_deg / 2` from the palm normal and curling towards the palm with
-curvature k_per_mpa × p (the paper's Fig. 4).
+curvature k_per_mpa × p (the paper's Fig. 5; its source numbers it so).
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def fit_curvature(pressures_mpa: np.ndarray, curvatures_per_mm: np.ndarray) -> C
     if p.size < 2 or p.size != k.size or not (np.all(np.isfinite(p)) and np.all(np.isfinite(k))):
         raise ValueError("need at least two finite (pressure, curvature) pairs of equal count")
     slope = float(np.dot(p, k) / np.dot(p, p))
-    # R² of the through-origin model against the mean (the usual definition for Fig. 4's line).
+    # R² of the through-origin model against the mean (the usual definition for the curvature figure's line).
     ss_res = float(np.sum((k - slope * p) ** 2))
     ss_tot = float(np.sum((k - k.mean()) ** 2))
     r2 = 1.0 - ss_res / ss_tot if ss_tot > 0 else float(stats.pearsonr(p, k)[0] ** 2)
@@ -161,8 +161,16 @@ def read_curvature_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def plot_curvature_fit(pressures_mpa: np.ndarray, curvatures_per_mm: np.ndarray, fit: CurvatureFit,
                        path: Path, width: str = "single") -> tuple[Path, Path]:
-    """Fig. 4: curvature against pressure with the fitted line through the origin and its R²."""
-    from flexflip_cli.mechanics.figstyle import new_figure, save
+    """The curvature figure (the paper's Fig. 5) as PNG and SVG (see `curvature_figure`)."""
+    from flexflip_cli.mechanics.figstyle import save
+
+    return save(curvature_figure(pressures_mpa, curvatures_per_mm, fit, width), path)
+
+
+def curvature_figure(pressures_mpa: np.ndarray, curvatures_per_mm: np.ndarray, fit: CurvatureFit,
+                     width: str = "single"):
+    """Curvature against pressure with the fitted line through the origin and its R²."""
+    from flexflip_cli.mechanics.figstyle import new_figure
 
     fig = new_figure(width, 0.75)
     ax = fig.add_subplot()
@@ -176,5 +184,5 @@ def plot_curvature_fit(pressures_mpa: np.ndarray, curvatures_per_mm: np.ndarray,
     ax.set_xlim(0.0, line[-1])
     ax.set_ylim(bottom=0.0)
     ax.legend(loc="upper left", frameon=False)
-    return save(fig, path)
+    return fig
 
