@@ -134,7 +134,7 @@ def test_calibrate_model_recovers_planted_hand_parameters_as_the_readme_says(tmp
     _, printed, _ = run_as_written(lines, cwd)
     fitted = {}
     for line in printed.splitlines():
-        m = re.match(r"^(\w+_(?:mm|n_mm|deg))\s+(\S+)\s+(\S+)\s+(\S+) to (\S+)$", line)
+        m = re.match(r"^(\w+_(?:mm|n_mm|deg))\s+(\S+)\s+(\S+)\s+(\S+) to (\S+)\s+\((?:wald|profile)\)$", line)
         if m:
             fitted[m.group(1)] = tuple(float(v) for v in m.groups()[1:])
     assert set(fitted) == set(PLANTED), printed
