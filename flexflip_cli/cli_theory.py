@@ -278,8 +278,14 @@ def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directo
         text = profile.read_text(encoding="utf-8")
         from flexflip_cli.mechanics.calibrate import calibrate, calibrated_profile_text  # after the quick checks
 
+        import numpy as np
+
         with pulled_copy(source) as run_dir:  # a shared run: pulled into a temporary run directory
-            cal = calibrate(run_dir, prof, n_boot=n_boot, seed=seed)
+            try:
+                cal = calibrate(run_dir, prof, n_boot=n_boot, seed=seed)
+            except (ArithmeticError, np.linalg.LinAlgError) as err:
+                # Not seen on any run; said in one line if a run ever breaks the numerics.
+                raise InputError(f"{run}: the fit failed numerically ({type(err).__name__}: {err}); nothing written") from None
         run = source  # what the copy and the output name: the directory, or the shared run
         date = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
         try:

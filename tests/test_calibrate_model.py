@@ -334,3 +334,28 @@ def test_an_unidentified_parameter_is_reported_and_the_fit_not_converged():
         if name != "angle_noise_deg":
             lo, hi = cal.ci95[name]
             assert lo <= value <= hi, (name, lo, hi)
+
+
+def test_a_fit_that_breaks_numerically_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
+    import typer
+    from typer.testing import CliRunner
+
+    from flexflip_cli import cli_theory
+    from flexflip_cli.mechanics import calibrate as calibrate_module
+
+    mech = tmp_path / "mech"
+    r = flexflip("sweep", "--profile", PAPER_PROFILE, "--dry-run", "--outcome-model", "mechanics", "--out", mech,
+                 "--no-progress", *TINY)
+    assert r.returncode == 0, r.stderr
+
+    def broken(*_args, **_kwargs):
+        raise ZeroDivisionError("float division by zero")
+
+    monkeypatch.setattr(calibrate_module, "calibrate", broken)
+    app = typer.Typer()
+    app.command("calibrate-model")(cli_theory.calibrate_model)
+    app.command("noop")(lambda: None)
+    out = tmp_path / "p.toml"
+    res = CliRunner().invoke(app, ["calibrate-model", str(mech), "--profile", str(PAPER_PROFILE), "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert res.stderr.count("\n") == 1 and "failed numerically" in res.stderr and not out.exists()
