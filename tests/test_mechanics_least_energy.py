@@ -110,10 +110,10 @@ def _small_deflection_energy(r: float) -> float:
 
 
 def test_every_point_of_a_random_sample_of_the_band_next_to_flat_is_a_c() -> None:
-    """Seeded random points with 1.2 < Z / √(1 − X) < 1.405, 1 − X from 1e-6 to 1e-3: each gets
+    """Seeded random points with 1.2 < Z / √(1 − X) < 1.405, 1 − X from 1e-8 to 1e-3: each gets
     its equilibrium, the free C, with the small-deflection energy to O(1 − X)."""
     rng = np.random.default_rng(20261225)
-    eps = 10.0 ** rng.uniform(-6.0, -3.0, 400)
+    eps = 10.0 ** rng.uniform(-8.0, -3.0, 400)
     r = rng.uniform(1.2, 1.405, 400)
     g = solve_grid(1.0 - eps, r * np.sqrt(eps))
     assert list(np.flatnonzero(g.branch != "c_free")) == []

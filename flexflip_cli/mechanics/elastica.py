@@ -71,6 +71,9 @@ _LN4 = float(np.log(4.0))
 # Taut shapes from the m → 1 limit keep u0 at least this far from ±K (so K ≥ 20, 1 − m < 1e-16):
 # the limit's error is O(e^(−2 × margin)), below double precision.
 _TAUT_MARGIN = 20.0
+# From this λ on, a root of the limit is a start for Newton on the exact forms (pulled strips next
+# to the flat state, where the small-deflection start of `_near_flat_c` loses θ0).
+_TAUT_START = 10.0
 _ACCEPT = 1e-10
 # Near-flat starts (`_near_flat`) for targets with 1 − X below _FLAT_EPS (Z ~ √(1 − X) there),
 # scaled from shapes at ν = _NU_FLAT (θ0 ≈ 3e-5 rad), where the leading-order scaling holds to ~1e-9.
@@ -585,11 +588,18 @@ def _taut_roots(xt: np.ndarray, zt: np.ndarray, ts: np.ndarray) -> list[tuple[np
         u0 = np.arcsinh(np.tan(t))
         big_k = lam + u0
         ok = has & (lam >= _TAUT_MARGIN) & (u0 + big_k >= _TAUT_MARGIN)
-        nu = np.where(ok, big_k - _LN4, np.nan)
-        q = np.where(ok, u0 / np.where(ok, big_k, 1.0), np.nan)
+        # Less taut (λ from _TAUT_START on) the limit is only a start: Newton on the exact forms.
+        polish = has & ~ok & (lam >= _TAUT_START) & (u0 + big_k >= _TAUT_START)
+        usable = ok | polish
+        nu = np.where(usable, big_k - _LN4, np.nan)
+        q = np.where(usable, u0 / np.where(usable, big_k, 1.0), np.nan)
         if ok.any():
             u = _unit(np.where(ok, nu, 0.0), np.where(ok, q, 0.0))
             ok &= np.hypot(u.x - xt, u.z - zt) < _ACCEPT
+        idx = np.flatnonzero(polish)
+        if idx.size:
+            nu_p, q_p, ok_p = _newton(_sample_family(-1.0, 1.0), nu[idx], q[idx], xt[idx], zt[idx], 16)
+            nu[idx], q[idx], ok[idx] = nu_p, q_p, ok_p
         out.append((nu, q, ok))
     return out
 
