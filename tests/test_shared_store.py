@@ -420,7 +420,8 @@ def test_calibrate_model_fits_a_shared_run_as_it_fits_the_run_pulled_from_the_st
     r = flexflip("sweep", "--store", url, "--run", name, "--profile", PAPER_PROFILE, "--dry-run", "--outcome-model",
                  "mechanics", *grid, "--no-progress")
     assert r.returncode == 0, r.stderr
-    fit = ["--profile", PAPER_PROFILE, "--json", "--n-boot", "100"]
+    # 12 trials leave parameters unidentified: --force writes the copies all the same.
+    fit = ["--profile", PAPER_PROFILE, "--json", "--n-boot", "100", "--force"]
     shared = flexflip("calibrate-model", "--store", url, "--run", name, "--out", tmp_path / "a.toml", *fit)
     assert shared.returncode == 0, shared.stderr
     assert flexflip("pull", "--store", url, "--run", name, "--out", tmp_path / "pulled").returncode == 0
