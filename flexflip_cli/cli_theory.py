@@ -92,7 +92,7 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
                nz: int = typer.Option(101, "--nz", help="grid points in Z over [0, 1]"),
                out: Path = typer.Option(..., "--out", "-o", help="CSV to write"),
                plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 3a / 3b: writes PLOT's .png and .svg"),
-               view: str = typer.Option("least", "--view", help="least (least-energy shape) or s-from-flat (the paper's Fig. 3a)"),
+               view: str = typer.Option("s-from-flat", "--view", help="s-from-flat (the S followed from flat where it reaches: the map the simulator uses, the paper's Fig. 3a) or least (the least-energy shape)"),
                width: str = typer.Option("double", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
     """Energy and friction maps over the reachable region (the paper's Fig. 3a and 3b)."""
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
@@ -123,19 +123,22 @@ def energy_map(nx: int = typer.Option(201, "--nx", help="grid points in X over [
 
 @theory_app.command("paths")
 def paths(profile: Path = typer.Option(..., "--profile", "-p", help="TOML with [hand], [mechanics], [strip], [regulators]"),
-          plot: Optional[Path] = typer.Option(None, "--plot", help="PNG of Fig. 6"),
+          plot: Optional[Path] = typer.Option(None, "--plot", help="the paper's Fig. 7: writes PLOT's .png and .svg"),
           x_mm: float = typer.Option(60.0, "--x-mm", help="hand x on the law (paper: 60)"),
           width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)"),
+          view: str = typer.Option("s-from-flat", "--view", help="the energy map behind the paths: s-from-flat (the simulator's) or least"),
           as_json: bool = typer.Option(False, "--json", help="one JSON record per configuration")) -> None:
-    """Finger #2 tip paths for configurations on θ = −0.90 z + 120.5 (Fig. 6)."""
+    """Finger #2 tip paths for configurations on θ = −0.90 z + 120.5 (the paper's Fig. 7)."""
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
-    from flexflip_cli.mechanics.maps import law_paths, plot_paths
+    from flexflip_cli.mechanics.maps import VIEWS, law_paths, plot_paths
 
     try:
         if not math.isfinite(x_mm):
             raise InputError("--x-mm: must be a finite number")
         if width not in WIDTHS_IN:
             raise InputError("--width: single or double")
+        if view not in VIEWS:
+            raise InputError(f"--view: one of {', '.join(VIEWS)}")
         cfg = load_mechanics_config(profile)
         if plot is not None:
             for f in figure_paths(plot):
@@ -150,7 +153,7 @@ def paths(profile: Path = typer.Option(..., "--profile", "-p", help="TOML with [
         typer.echo(f"x={cfg_row.x_mm:.0f} z={cfg_row.z_mm:.0f} θ={cfg_row.theta_deg:.1f}  "
                    f"table contact {cfg_row.table_mm:.1f} mm  min z {cfg_row.min_z_nominal_mm:.1f} mm")
     if plot is not None:
-        png, svg = plot_paths(cfg, result, plot, width)
+        png, svg = plot_paths(cfg, result, plot, width, view)
         typer.echo(f"wrote {png} and {svg}", err=as_json)
 
 
@@ -185,9 +188,9 @@ def calibrate_finger(csv: Optional[Path] = typer.Option(None, "--csv", help="CSV
                      pressures: Optional[str] = typer.Option(None, "--pressures", help="comma-separated MPa, one per image (sorted by name)"),
                      mm_per_px: Optional[float] = typer.Option(None, "--mm-per-px", help="image scale in mm per pixel; needed with --images (measure a ruler in the frame)"),
                      out: Optional[Path] = typer.Option(None, "--out", "-o", help="write k_per_mpa and r2 as JSON"),
-                     plot: Optional[Path] = typer.Option(None, "--plot", help="Fig. 4: writes PLOT's .png and .svg"),
+                     plot: Optional[Path] = typer.Option(None, "--plot", help="the paper's Fig. 5: writes PLOT's .png and .svg"),
                      width: str = typer.Option("single", "--width", help="figure width: single (3.5 in) or double (7.2 in)")) -> None:
-    """Fit finger curvature against pressure (Fig. 4): prints k_per_mpa and R²."""
+    """Fit finger curvature against pressure (the paper's Fig. 5): prints k_per_mpa and R²."""
     import numpy as np
 
     from flexflip_cli.mechanics.figstyle import WIDTHS_IN, figure_paths
@@ -284,8 +287,14 @@ def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directo
         text = profile.read_text(encoding="utf-8")
         from flexflip_cli.mechanics.calibrate import calibrate, calibrated_profile_text  # after the quick checks
 
+        import numpy as np
+
         with pulled_copy(source) as run_dir:  # a shared run: pulled into a temporary run directory
-            cal = calibrate(run_dir, prof, n_boot=n_boot, seed=seed)
+            try:
+                cal = calibrate(run_dir, prof, n_boot=n_boot, seed=seed)
+            except (ArithmeticError, np.linalg.LinAlgError) as err:
+                # Not seen on any run; said in one line if a run ever breaks the numerics.
+                raise InputError(f"{run}: the fit failed numerically ({type(err).__name__}: {err}); nothing written") from None
         run = source  # what the copy and the output name: the directory, or the shared run
         date = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
         try:
@@ -303,24 +312,35 @@ def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directo
             raise InputError(f"--out {out} appeared while the fit ran; nothing written (--force replaces it)")
     except FlexflipError as err:
         _fail(err)
-    with atomic_outputs(out) as (tmp,):
-        tmp.write_text(new_text, encoding="utf-8")
+    # A parameter the run does not identify makes the copy a guess: written only when asked.
+    refused = bool(cal.unidentified) and not force
+    if not refused:
+        with atomic_outputs(out) as (tmp,):
+            tmp.write_text(new_text, encoding="utf-8")
     if as_json:
-        doc = {**cal.to_json(), "run": str(run), "profile": str(profile), "out": str(out), "date": date}
+        doc = {**cal.to_json(), "run": str(run), "profile": str(profile), "out": str(out), "written": not refused,
+               "date": date}
         typer.echo(json.dumps(_finite_or_null(doc), indent=2, allow_nan=False))
-        return
-    typer.echo(f"run        {run}: {cal.n_trials} trials, {cal.n_configs} configurations")
-    typer.echo(f"{'parameter':<20}{'start':>10}{'fitted':>10}   95 % interval ({cal.ci_method})")
-    for name, value in cal.params.items():
-        lo, hi = cal.ci95[name]
-        typer.echo(f"{name:<20}{cal.start[name]:>10.4g}{value:>10.4g}   {lo:.4g} to {hi:.4g}")
-    g = cal.gof
-    typer.echo(f"log-likelihood {cal.log_likelihood:.2f} (start {cal.log_likelihood_start:.2f})")
-    typer.echo(f"fit        deviance {g.deviance:.1f} on {g.n_configs} configurations, bootstrap p = {g.p_deviance_bootstrap:.3f} "
-               f"(Pearson X² {g.pearson_x2:.1f}, p = {g.p_pearson_bootstrap:.3f}; {g.n_boot} replicates)")
+    else:
+        typer.echo(f"run        {run}: {cal.n_trials} trials, {cal.n_configs} configurations")
+        typer.echo(f"{'parameter':<20}{'start':>10}{'fitted':>10}   95 % interval ({cal.ci_method})")
+        for name, value in cal.params.items():
+            lo, hi = cal.ci95[name]
+            note = "  NOT IDENTIFIED" if name in cal.unidentified else ""
+            typer.echo(f"{name:<20}{cal.start[name]:>10.4g}{value:>10.4g}   {lo:.4g} to {hi:.4g}"
+                       f"  ({cal.ci_method_of.get(name, 'wald')}){note}")
+        g = cal.gof
+        typer.echo(f"log-likelihood {cal.log_likelihood:.2f} (start {cal.log_likelihood_start:.2f})")
+        typer.echo(f"fit        deviance {g.deviance:.1f} on {g.n_configs} configurations, bootstrap p = {g.p_deviance_bootstrap:.3f} "
+                   f"(Pearson X² {g.pearson_x2:.1f}, p = {g.p_pearson_bootstrap:.3f}; {g.n_boot} replicates)")
+    if refused:
+        typer.echo(f"flexflip: error: not identified by this run: {', '.join(cal.unidentified_why)}; "
+                   f"{out} not written (--force writes it)", err=True)
+        raise typer.Exit(2)
     if not cal.converged:
         typer.echo(f"flexflip: warning: the fit did not converge cleanly: {cal.message}", err=True)
-    typer.echo(f"wrote {out}")
+    if not as_json:
+        typer.echo(f"wrote {out}")
 
 
 def _finite_or_null(value):
