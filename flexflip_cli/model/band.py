@@ -471,11 +471,12 @@ def fit_posterior(frame: Frame, obs: Observations, rng: np.random.Generator, n_p
     """The posterior as importance-weighted draws from a mixture of t proposals, one around the
     Laplace fit of each distinct local optimum within 10 nats of the best.
 
-    With x-shape `auto` the smooth and the free x-shape are both fitted and the free one taken
-    where a likelihood-ratio test at their optima rejects the smooth one at X_SHAPE_LEVEL: the
-    smooth shape carries sparse runs (an x with few trials borrows from its neighbours), the free
-    one a full grid whose peak and width follow no quadratic (whose centre line a wrong x-shape
-    would bias); the test says which the trials support.
+    With x-shape `auto` the smooth and the free x-shape are both fitted; where a likelihood-ratio
+    test at their optima rejects the smooth one at X_SHAPE_LEVEL, the free one is taken if the
+    Laplace approximation of the evidence favours it too, else the pooled one if it favours that:
+    the smooth shape carries sparse runs (an x with few trials borrows from its neighbours), the
+    free one a full grid whose peak and width follow no quadratic (whose centre line a wrong
+    x-shape would bias), the pooled one the runs between.
     """
     test = variant_test = None
     wanted = frame.variant
@@ -606,8 +607,19 @@ def _choose_x_shape(frame: Frame, obs: Observations, rng: np.random.Generator, n
     # Free per x only where the trials reject smooth and also favour free by the Laplace
     # approximation of their evidence (the priors' Occam factor: with few trials per x a free
     # shape fits noise, and its per-x counts then scatter the x interval).
-    if p < X_SHAPE_LEVEL and log_evidence(obj_f, opt_f[0]) > log_evidence(obj_s, opt_s[0]):
+    ev_s, ev_f = log_evidence(obj_s, opt_s[0]), log_evidence(obj_f, opt_f[0])
+    if p < X_SHAPE_LEVEL and ev_f > ev_s:
         return free, obj_f, opt_f, (lr, df, p)
+    if p < X_SHAPE_LEVEL:
+        # The quadratic is rejected but the trials are too few for a free shape: the pooled one,
+        # each x's departure from the quadratic shrunk toward it, where its evidence is the better.
+        pooled = dataclasses.replace(frame, x_shape="pooled")
+        obj_p = _Objective(pooled, obs)
+        seeded = np.concatenate([start[:3 + d_s], np.zeros(d_f), start[3 + d_s:3 + 2 * d_s], np.zeros(d_f),
+                                 start[3 + 2 * d_s:]])
+        opt_p = [_minimise(obj_p, seeded)]
+        if log_evidence(obj_p, opt_p[0]) > ev_s:
+            return pooled, obj_p, opt_p, (lr, df, p)
     return smooth, obj_s, opt_s, (lr, df, p)
 
 
