@@ -95,8 +95,10 @@ def test_adaptive_sweep_finds_a_planted_band(tmp_path):
     # here the truth only has to be within twice the half-width, i.e. not grossly overconfident.
     lo, hi = law["slope_ci95"]
     assert lo - (hi - lo) / 2 <= SLOPE <= hi + (hi - lo) / 2, (lo, hi)
-    assert law["x_interval_mm"] == planted_interval(PlantedBand(), GRID) == [40.0, 60.0]
-    assert law["slope_half_width"] <= 0.05 and law["theta_half_width"] <= 0.5 and law["p_interval"] >= 0.9
+    # Every x decided (the stop on verdicts), the ones `in` the planted interval.
+    assert law["x_interval_in_mm"] == planted_interval(PlantedBand(), GRID) == [40.0, 60.0]
+    assert all(v["verdict"] != "undecided" for v in law["x_verdicts"])
+    assert law["slope_half_width"] <= 0.05 and law["theta_half_width"] <= 0.5
     # Far fewer trials than the grid, all of them on grid configurations, numbered by batch.
     df = read_trials(tmp_path / "run")
     assert len(df) == result.done < GRID.n_configs
@@ -122,8 +124,16 @@ def test_aiming_at_the_law_only_stops_on_the_law_and_recovers_it(tmp_path):
     assert result.status == "finished" and final["reason"] == "targets met"
     law = final["law"]
     assert law["slope_half_width"] <= 0.05 and law["theta_half_width"] <= 0.5
-    assert abs(law["slope_deg_per_mm"] - SLOPE) <= 0.05
     assert abs(law["theta_mid_deg"] - (SLOPE * 118.0 + INTERCEPT)) <= 0.5
+    # One run is one draw of a 95 % interval: over three seeds (simulated), at least two hold the
+    # planted slope (P ≥ 0.99 for a calibrated interval).
+    from flexflip_cli.adaptive.planner import simulate
+
+    held = 0
+    for other in (5, 6, 7):
+        lo, hi = simulate(GRID, settings, other, PlantedBand()).final.slope_ci95
+        held += lo <= SLOPE <= hi
+    assert held >= 2
     # The stop did not wait for the x interval: some step before the last had the law's targets unmet.
     assert any(d["law"] and d["law"]["slope_half_width"] > 0.05 for d in decisions[1:-1])
     assert final["targets"]["asked"] == ["slope", "theta"]
@@ -155,7 +165,7 @@ def test_a_band_whose_x_shape_is_no_quadratic_gets_the_rules_interval(tmp_path, 
     result, decisions = run_planted(tmp_path / "run", settings, seed=seed, model=model)
     law = decisions[-1]["law"]
     assert decisions[-1]["x_rule"] == rule
-    assert law["x_interval_mm"] == truth, law["x_membership"]
+    assert law["x_interval_in_mm"] == truth, law["x_verdicts"]
     assert abs(law["slope_deg_per_mm"] - SLOPE) <= 0.05
     assert abs(law["theta_mid_deg"] - (SLOPE * 118.0 + INTERCEPT)) <= 0.5
     assert result.done < GRID.n_configs
@@ -187,7 +197,8 @@ def test_the_x_interval_is_the_one_the_full_grid_would_report(tmp_path, seed):
     result, decisions = run_planted(tmp_path / "run", AdaptiveSettings(max_trials=1500, batch=40), seed=seed, model=model)
     final = decisions[-1]
     assert final["reason"] == "targets met" and final["x_rule"] == "grid"
-    assert final["law"]["x_interval_mm"] == truth and final["law"]["p_interval"] >= 0.9
+    assert final["law"]["x_interval_in_mm"] == truth, final["law"]["x_verdicts"]
+    assert all(v["verdict"] != "undecided" for v in final["law"]["x_verdicts"])
     assert abs(final["law"]["slope_deg_per_mm"] - SLOPE) <= 0.05
     manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
     assert manifest["adaptive"]["x_rule"] == "grid"
@@ -225,24 +236,26 @@ class EdgeBand(PlantedBand):
 
 
 @pytest.mark.slow
-def test_an_x_on_the_rules_edge_is_named_as_undecided(tmp_path):
-    """When one grid x sits on the threshold rule's edge the interval cannot settle: the budget ends
-    the run, and the decision names that x as undecided with a count/best range that straddles the
-    rule's fraction, while the best x is decided."""
+def test_an_x_on_the_rules_edge_gets_a_verdict_and_the_design_stops_on_its_targets(tmp_path):
+    """One grid x sits on the threshold rule's edge: no finite run decides it, so it is not where
+    the budget goes. The design stops on its targets, the edge x called `in`, `out` or `at the cut`
+    (each within the tolerance of the truth), the best x `in`; while it was open, the decisions
+    named it with its count/best range."""
     model = EdgeBand()
     assert abs(model.ratio - 0.7) < 0.05
-    settings = AdaptiveSettings(max_trials=600, batch=40)
+    settings = AdaptiveSettings(max_trials=1500, batch=40)
     result, decisions = run_planted(tmp_path / "run", settings, seed=2, model=model)
     final = decisions[-1]
-    assert final["reason"] == "--max-trials 600 reached"
-    members = {m["x_mm"]: m for m in final["law"]["x_membership"]}
-    assert sorted(members) == [40.0, 50.0, 60.0, 70.0, 80.0]
-    edge = members[70.0]
-    assert 0.1 < edge["p_in"] < 0.9 and edge["ratio_q05"] < 0.7 < edge["ratio_q95"]
-    assert members[50.0]["p_in"] >= 0.9  # the best x is decided
+    assert final["reason"] == "targets met" and result.done < settings.max_trials
+    verdicts = {v["x_mm"]: v["verdict"] for v in final["law"]["x_verdicts"]}
+    assert sorted(verdicts) == [40.0, 50.0, 60.0, 70.0, 80.0]
+    assert verdicts[70.0] in ("in", "out", "at the cut") and verdicts[50.0] == "in"
     from flexflip_cli.adaptive.planner import decision_line
 
-    line = decision_line(final)
+    opened = [d for d in decisions if d["law"] and any(v["verdict"] == "undecided" and v["x_mm"] == 70.0
+                                                       for v in d["law"]["x_verdicts"])]
+    assert opened, "the edge x was never undecided"
+    line = decision_line(opened[-1])
     assert "; undecided " in line and "70 mm: P(in) " in line.split("; undecided ", 1)[1]
 
 
@@ -272,7 +285,7 @@ def test_a_grid_without_a_feasible_cell_stops_early_and_says_why(tmp_path, model
     assert final["reason"].startswith("no configuration of the grid reaches the threshold"), final["reason"]
     assert final["law"]["x_interval_mm"] is None and final["law"]["p_interval"] >= 0.9
     assert decisions[-2]["law"]["x_interval_mm"] is None and decisions[-2]["law"]["p_interval"] >= 0.9
-    assert result.done <= 400 < settings.max_trials
+    assert result.done <= 0.4 * settings.max_trials
     assert len(read_trials(tmp_path / "run")) == result.done
 
 

@@ -31,7 +31,9 @@ def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
         assert res.exit_code == 0, res.output
         docs[method] = json.loads(res.stdout)
         assert len(list((tmp_path / method).glob("*.png"))) == 3
-    assert set(docs["threshold"]) | {"model"} == set(docs["band"])
+    # The band model adds its model and what it says of every x; nothing of the law's layout changes.
+    assert set(docs["threshold"]) | {"model", "x_rule", "x_tolerance", "x_verdicts", "x_interval_most_likely_mm",
+                                     "p_x_interval_most_likely"} == set(docs["band"])
     assert set(docs["threshold"]["law"]) == set(docs["band"]["law"])
     assert docs["band"]["law"]["slope_ci95"][0] < -0.9 < docs["band"]["law"]["slope_ci95"][1]
 

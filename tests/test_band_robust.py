@@ -75,14 +75,29 @@ def test_the_threshold_interval_holds_its_estimate_and_its_estimand() -> None:
     assert hits >= 5
 
 
-def test_a_band_the_model_cannot_describe_gets_no_threshold_interval_and_a_warning() -> None:
+def test_a_lopsided_band_gets_its_threshold_interval_from_the_asymmetric_variant() -> None:
+    """The plain band's check rejects a lopsided band; the band model's asymmetric variant describes
+    it, so the threshold method's bootstrap draws from that variant and says so."""
     truth = _paper_truth(width_ratio_above=3.0)
+    df = truth.trials(np.random.default_rng(5))
+    report = fit_report(df, "both", n_boot=100)
+    assert report.checks is not None and report.checks.misfit()
+    assert report.model.particles.frame.variant == "asymmetric"
+    lo, hi = report.threshold.slope_ci95
+    assert lo <= report.threshold.slope_deg_per_mm <= hi
+    assert "asymmetric variant" in report.threshold.ci_method
+    assert any("plain band is rejected" in n for n in report.notes)
+    assert not any("lopsided" in w for w in report.warnings)  # the variant fitted has it
+
+
+def test_a_band_no_variant_describes_gets_no_threshold_interval_and_a_warning() -> None:
+    truth = _paper_truth(peak_drop_per_mm=0.08)
     df = truth.trials(np.random.default_rng(5))
     report = fit_report(df, "both", n_boot=100)
     assert report.checks is not None and report.checks.misfit()
     assert math.isnan(report.threshold.slope_ci95[0])
     assert "does not describe" in report.threshold.ci_note
-    assert any("lopsided" in w for w in report.warnings)
+    assert any("peak that changes with z" in w for w in report.warnings)
     doc = report.to_json()
     assert doc["threshold"]["law"]["slope_ci95"] == [None, None]
     assert doc["threshold"]["law"]["ci_note"]

@@ -59,16 +59,17 @@ def test_a_verdict_keeps_the_chance_of_an_error_beyond_the_tolerance_below_its_b
     """below: P(count/best ≥ cut − tolerance); above: P(count/best ≤ cut + tolerance)."""
     v = verdict(p_in, below, above, target)
     assert v in ("in", "out", "at the cut", "undecided")
+    strict = 1 - (1 - target) / 2  # a one-sided call holds its error to half the others'
     if v == "in":  # wrong beyond the tolerance means count/best < cut − tolerance
-        assert p_in >= target or below >= target
+        assert p_in >= target or below >= strict
     if v == "out":
-        assert p_in <= 1 - target or above >= target
+        assert p_in <= 1 - target or above >= strict
     if v == "at the cut":
         assert below >= target and above >= target and 1 - target < p_in < target
     if p_in >= target:
         assert v == "in"
     if v == "undecided":
-        assert below < target and above < target
+        assert below < strict and above < strict and not (below >= target and above >= target)
 
 
 @settings(max_examples=30, deadline=None)
@@ -185,7 +186,7 @@ def test_an_x_on_the_cut_does_not_spend_the_budget(seed):
     band = _AtTheCut(grid)
     sim = simulate(grid, AdaptiveSettings(), seed, band)
     final = sim.decisions[-1]
-    assert final.reason == "targets met" and len(sim.trials) < 1000
+    assert final.reason == "targets met" and len(sim.trials) < AdaptiveSettings().max_trials
     verdicts = {x: v for x, v, _ in final.summary.x_verdicts}
     assert verdicts[40.0] == "out" and all(verdicts[x] == "in" for x in (50.0, 60.0, 70.0))
     assert verdicts[80.0] in ("in", "out", "at the cut")

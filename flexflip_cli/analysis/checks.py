@@ -319,12 +319,11 @@ def shape_checks_given(fit: BandFit, term: str) -> tuple[ShapeCheck, ...]:
 
 def misfit_given(fit: BandFit, variant: str) -> str | None:
     """Why the band model's `variant` (asymmetric, curved) does not describe the data either: the
-    other shape terms tested on it, and the plain model's calibration; None when nothing rejects it."""
-    checks = check_band(fit)
+    other shape terms tested on it; None when nothing rejects it."""
     reasons = [f"{s.term} p = {s.p_value:.2g}" for s in shape_checks_given(fit, VARIANT_TERMS[variant])
                if s.p_value < REJECT_P]
-    if checks.overall.p_value < REJECT_P:
-        reasons.append(f"calibration p = {checks.overall.p_value:.2g}")
+    # The calibration check is the plain band's, which a lopsided or curved band fails for the very
+    # term the variant has; it is not a reason against the variant.
     return "; ".join(reasons) or None
 
 

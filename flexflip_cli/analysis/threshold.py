@@ -267,8 +267,9 @@ def _bootstrap(configs: ConfigCounts, threshold: float, x_fraction: float, n_boo
             p_true, source = variant[1][:n_boot], f"the band model's {variant[0]} variant (its posterior)"
             misfit = None
     if misfit:
-        return (f"no interval: the band model does not describe these data ({misfit}); "
-                "`--method band --shape auto` fits its asymmetric or curved variant"), None, plain
+        hint = ("; `--method band --shape auto` fits its asymmetric or curved variant"
+                if any(term in misfit for term in VARIANT_TERMS.values()) else "")
+        return f"no interval: the band model does not describe these data ({misfit}){hint}", None, plain
     if p_true is None and (band.draws is None or band.design is None):
         return "no interval: the band model was fitted without parameter draws", None, plain
     rng = np.random.default_rng(seed + 1)

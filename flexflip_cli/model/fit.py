@@ -5,10 +5,9 @@ answer.
 
 Why the posterior and not profile likelihood: on sparse and adaptive runs (a few hundred trials,
 most cells untested) the likelihood is far from quadratic and the band's shape exponent often sits
-at a bound; profile intervals there covered the planted slope in 77 % of random designs instead of
-95 %. The posterior — weak priors scaled to the grid, a Laplace fit at each local optimum
-corrected by importance sampling — covers it as often as it says on full, partial and adaptive
-designs alike (`tests/benchmarks/bench_coverage.py`).
+at a bound, where profile intervals come out too narrow. The posterior — weak priors scaled to the
+grid, a Laplace fit at each local optimum corrected by importance sampling — is measured on full,
+partial, adaptive and sparse designs by `tests/benchmarks/bench_model_coverage.py`.
 """
 
 from __future__ import annotations

@@ -110,12 +110,14 @@ def verdict(p_in: float, p_not_below: float, p_not_above: float, p_target: float
         return "in"
     if p_in <= 1.0 - p_target:
         return "out"
-    not_below, not_above = p_not_below >= p_target, p_not_above >= p_target
-    if not_below and not_above:
+    if p_not_below >= p_target and p_not_above >= p_target:
         return "at the cut"
-    if not_below:
+    # One side only: the chance of an error beyond the tolerance is held to half the other calls'
+    # (an early, sparse posterior is where a one-sided call would otherwise go wrong).
+    strict = 1.0 - 0.5 * (1.0 - p_target)
+    if p_not_below >= strict:
         return "in"
-    if not_above:
+    if p_not_above >= strict:
         return "out"
     return "undecided"
 
