@@ -91,14 +91,7 @@ def probe_rtde(host: str, timeout_s: float, port: int = RTDE_PORT) -> None:
                          + payload)
             reply = b""
             while len(reply) < 4:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise TimeoutError
-                sock.settimeout(remaining)
-                chunk = sock.recv(64)
-                if not chunk:
-                    raise HardwareError(f"{where} closed the connection without an RTDE answer")
-                reply += chunk
+                reply += _recv_before(sock, deadline, 64, f"{where} closed the connection without an RTDE answer")
         except TimeoutError:
             raise HardwareError(
                 f"no RTDE answer from {where} within {timeout_s:g} s"
@@ -110,6 +103,19 @@ def probe_rtde(host: str, timeout_s: float, port: int = RTDE_PORT) -> None:
         raise HardwareError(f"{where} does not speak RTDE (reply type {kind})")
     if not accepted:
         raise HardwareError(f"{where} refused RTDE protocol version {_RTDE_PROTOCOL_VERSION}")
+
+
+def _recv_before(sock: socket.socket, deadline: float, size: int, closed: str) -> bytes:
+    """The next bytes from `sock` before `deadline` (time.monotonic); TimeoutError past it, a
+    HardwareError saying `closed` when the peer closes."""
+    remaining = deadline - time.monotonic()
+    if remaining <= 0:
+        raise TimeoutError
+    sock.settimeout(remaining)
+    chunk = sock.recv(size)
+    if not chunk:
+        raise HardwareError(closed)
+    return chunk
 
 
 DASHBOARD_PORT = 29999
@@ -132,14 +138,7 @@ def dashboard_query(host: str, commands: Sequence[str], timeout_s: float,
     def line() -> str:
         nonlocal buffer
         while b"\n" not in buffer:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise TimeoutError
-            sock.settimeout(remaining)
-            chunk = sock.recv(4096)
-            if not chunk:
-                raise HardwareError(f"the {where} closed the connection")
-            buffer += chunk
+            buffer += _recv_before(sock, deadline, 4096, f"the {where} closed the connection")
         text, buffer = buffer.split(b"\n", 1)
         return text.decode("utf-8", "replace").strip()
 
