@@ -392,6 +392,7 @@ class UrArm:
             self.set_tcp(config.tcp_offset)
             if config.payload_kg is not None:
                 self.set_payload(config.payload_kg, config.payload_cog_m)
+            self._await_stream()
         except BaseException:
             self.close()
             raise
@@ -553,6 +554,19 @@ class UrArm:
                                     f"(stopped {here.distance_mm(pose):.1f} mm and "
                                     f"{here.angle_to_deg(pose):.1f}° short)")
             time.sleep(_POLL_S)
+
+    def _await_stream(self) -> None:
+        """Wait until the receive stream carries data sent after the TCP was set (controller time
+        _CATCH_UP_S on): the packages before it report the TCP pose of the old offset, and a move
+        back to a pose read from them would go where the arm never was (the offset away)."""
+        receive = self._receive_()
+        give_up = time.monotonic() + _STALE_S
+        try:
+            stamp = float(receive.getTimestamp()) + _CATCH_UP_S
+            while float(receive.getTimestamp()) < stamp and time.monotonic() < give_up:
+                time.sleep(_POLL_S / 5)
+        except RuntimeError as e:
+            raise HardwareError(f"UR arm: the receive stream failed after setTcp: {e}") from e
 
     def _stop_reason_after(self, receive: Any, stamp: float) -> str | None:
         """The stop reason once the receive stream has reached controller time `stamp` (or has
