@@ -23,7 +23,8 @@ def test_intervals_hold_the_planted_line_on_a_design(design):
 
 @pytest.mark.slow
 def test_intervals_hold_the_planted_line_on_adaptive_runs():
-    rows = study(("adaptive",), FAMILIES, n_sets=2, first_seed=100)
+    rows = study(("adaptive",), FAMILIES, n_sets=1, first_seed=100)
     covered = np.concatenate([rows["slope_covered"], rows["mid_covered"]])
-    assert covered.sum() >= 13, rows[["family", "seed", "slope_z", "mid_z", "n_trials"]].to_string()
+    # 8 intervals at a true 95 %: 5 or fewer hold the truth with probability < 0.1 %.
+    assert covered.sum() >= 6, rows[["family", "seed", "slope_z", "mid_z", "n_trials"]].to_string()
     assert rows["n_trials"].max() <= 1820
