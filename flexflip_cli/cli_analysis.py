@@ -30,7 +30,9 @@ StoreOpt = Annotated[Optional[str], typer.Option("--store", help="Shared run sto
 RunNameOpt = Annotated[Optional[str], typer.Option("--run", help="Shared run name (with --store).")]
 # The band model's settings (model/fit.py): one definition for fit and report.
 XShapeOpt = Annotated[Optional[str], typer.Option(
-    "--x-shape", help="Band model: peak and width smooth in x (smooth, the design's; default) or free per x.")]
+    "--x-shape", help="Band model's peak and width over x: auto (default; smooth unless the trials reject it, "
+    "then free or pooled), smooth (quadratic), pooled (quadratic plus each x's shrunk departure; the design's) "
+    "or free (per x). Default on an adaptive run: the run's own.")]
 XRuleFitOpt = Annotated[Optional[str], typer.Option(
     "--x-rule", help="Band model's x interval: the one a full grid most likely reports (grid) or the rule on the "
     "rates (rates). Default: an adaptive run's own, else grid.")]
