@@ -54,7 +54,10 @@ def design_line(decision: dict[str, Any]) -> str:
              else f"{decision.get('n_chosen', 0)} trials chosen ({decision.get('reason', '')})")
     law = decision.get("law") or {}
     where = f"; x {verdicts_text(law)}" if law else ""
-    return f"design    batch {decision.get('batch', 0)}: {state}{where}; {targets_text(decision)}"
+    # One part a line, so each fits a terminal (the stop's reason is kept whole: scripts read it).
+    parts = [f"batch {decision.get('batch', 0)}: {state}"] + ([where.lstrip("; ")] if where else [])
+    parts.append(targets_text(decision))
+    return "design    " + "\n          ".join(parts)
 
 
 def run_status_json(st: Any, live: Any, sentinel: dict[str, Any] | None,

@@ -189,6 +189,26 @@ def _verdict_notes(model: ModelFit) -> list[str]:
     return [f"band model x: {'; '.join(parts)}"] if parts else []
 
 
+def _wrap(head: str, text: str, width: int = 80) -> list[str]:
+    """`text` after `head`, wrapped to `width` columns, the later lines indented under it."""
+    import textwrap
+
+    return textwrap.wrap(text, width, initial_indent=head, subsequent_indent=" " * len(head),
+                         break_on_hyphens=False) or [head.rstrip()]
+
+
+def _pack(head: str, parts: list[str], width: int = 80) -> list[str]:
+    """`parts` two spaces apart after `head`, as many to a line as fit in `width` columns."""
+    lines, line = [], head
+    for part in parts:
+        if line.strip() and len(line) + 2 + len(part) > width and line != head:
+            lines.append(line)
+            line = " " * len(head) + part
+        else:
+            line = line + ("  " if line != head else "") + part
+    return lines + [line]
+
+
 def _x_text(pair: tuple[float, float]) -> str:
     return f"{pair[0]:g}–{pair[1]:g} mm" if all(math.isfinite(v) for v in pair) else "none"
 
@@ -217,13 +237,13 @@ def format_fit(fit: LawFit) -> str:
         f"feasible {fit.n_feasible} (rate ≥ {fit.threshold:g})",
         f"law      θ̂ = {fit.slope_deg_per_mm:+.3f} z {fit.intercept_deg:+.2f}   (deg, mm; R² {fit.r2:.3f}, "
         f"residual sd {fit.residual_sd_deg:.2f}°)",
-        f"95 %     slope {_ci(fit.slope_ci95, '+.3f')}   intercept {_ci(fit.intercept_ci95, '.2f')}"
-        f"   θ̂({fit.z_mid_mm:g}) = {fit.theta_mid_deg:.2f}° {_ci(fit.theta_mid_ci95, '.2f')}",
+        f"95 %     slope {_ci(fit.slope_ci95, '+.3f')}   intercept {_ci(fit.intercept_ci95, '.2f')}",
+        f"         θ̂({fit.z_mid_mm:g}) = {fit.theta_mid_deg:.2f}° {_ci(fit.theta_mid_ci95, '.2f')}",
     ]
     if fit.ci_note:
-        lines.append(f"         intervals: {fit.ci_note}")
+        lines += _wrap("         intervals: ", fit.ci_note)
     elif fit.ci_method:
-        lines.append(f"         intervals: {fit.ci_method}")
+        lines += _wrap("         intervals: ", fit.ci_method)
     x_lo, x_hi = fit.x_interval_mm
     inside = (lambda x: x_lo <= x <= x_hi) if x_lo == x_lo else (lambda x: False)
     if x_lo == x_lo:
@@ -248,17 +268,18 @@ def format_model(model: ModelFit) -> str:
     m = model.model_json()
     lo, hi = m["floor_ci95"]
     frame, tests = model.particles.frame, model.particles.variant_test or {}
-    lines = [f"band     {frame.variant} band, {frame.x_shape} x-shape; floor {100 * m['floor']:.2f} % "
-             f"[{100 * lo:.2f}, {100 * hi:.2f}] %; shape {m['shape']:.2f} (2 = Gaussian, larger = flatter top)"]
+    lines = _wrap("band     ", f"{frame.variant} band, {frame.x_shape} x-shape; floor {100 * m['floor']:.2f} % "
+                  f"[{100 * lo:.2f}, {100 * hi:.2f}] %; shape {m['shape']:.2f} (2 = Gaussian, larger = flatter top)")
     if tests:
-        lines.append("         against the plain band (LR p): " + "  ".join(f"{v} {p:.2g}" for v, (_, p) in tests.items()))
+        lines += _wrap("         ", "against the plain band (LR p): "
+                       + "  ".join(f"{v} {p:.2g}" for v, (_, p) in tests.items()))
     if model.summary.variant is not None:
         _, name, value, (vlo, vhi) = model.summary.variant
         lines.append(f"         {name.replace('_', ' ')} {value:.4g} [{vlo:.4g}, {vhi:.4g}]"
                      + ("; the law is the least-squares line through the curved centre over the tested z"
                         if frame.variant == "curved" else "; θ̂ is the midpoint of the band's half-peak edges"))
-    lines.append(f"   x (mm)  peak   width (deg)  verdict (x rule {model.context.x_rule}, tolerance "
-                 f"{model.context.x_tolerance:g} of the cut)")
+    lines.append(f"         verdicts: x rule {model.context.x_rule}, tolerance {model.context.x_tolerance:g} of the cut")
+    lines.append("   x (mm)  peak   width (deg)  verdict")
     verdicts = {x: v for x, v, _ in model.summary.x_verdicts}
     for x, peak, width, p_in in model.per_x():
         lines.append(f"   {x:6g}  {peak:5.3f}  {width:6.2f}       {verdicts.get(x, '?'):<10} P(in) {p_in:.2f}")
@@ -286,14 +307,15 @@ def format_checks(report: FitReport) -> str:
     lines = []
     if report.checks is not None:
         c = report.checks
-        per_x = "  ".join(f"{k.x_mm:g}: p={k.p_value:.2f}" for k in c.calibration)
-        lines.append(f"checks   calibration per x  {per_x}")
+        lines += _pack("checks   calibration per x  ", [f"{k.x_mm:g}: p={k.p_value:.2f}" for k in c.calibration])
         lines.append("         shape (LR p)       " + "  ".join(
             f"{s.term} {s.p_value:.2g}" for s in c.shape))
     for name, message in report.errors.items():
         lines.append(f"         {name} method could not fit: {message}")
-    lines += [f"note     {n}" for n in report.notes]
-    lines += [f"warning  {w}" for w in report.warnings]
+    for n in report.notes:
+        lines += _wrap("note     ", n)
+    for w in report.warnings:
+        lines += _wrap("warning  ", w)
     if not report.warnings:
         lines.append("         no warnings")
     return "\n".join(lines)
