@@ -576,24 +576,24 @@ class Controller:
         self.pending = None
         self.record("protective_stop", reason=reason)
 
+    def _end_program(self, event: str) -> None:
+        """The arm halted and the control script ended (no command is carried out until replayed)."""
+        self._halt()
+        self.runtime_state = STOPPED
+        self.control_program = False
+        self.pending = None
+        self.record(event)
+
     def inject(self, fault: str) -> None:
         with self.lock:
             if fault == "protective_stop":
                 self._protective_stop("injected")
             elif fault == "emergency_stop":
-                self._halt()
                 self.safety_mode = ROBOT_EMERGENCY_STOP
                 self.robot_mode = POWER_OFF
-                self.runtime_state = STOPPED
-                self.control_program = False
-                self.pending = None
-                self.record("emergency_stop")
+                self._end_program("emergency_stop")
             elif fault == "stop_program":
-                self._halt()
-                self.runtime_state = STOPPED
-                self.control_program = False
-                self.pending = None
-                self.record("program_stopped")
+                self._end_program("program_stopped")
             elif fault == "stall":
                 self.stalled = True
                 self.record("stall")
@@ -1126,6 +1126,14 @@ class UrEmulator:
 
     def state(self) -> dict[str, Any]:
         return self.request("state")
+
+    def _end_program(self, event: str) -> None:
+        """The arm halted and the control script ended (no command is carried out until replayed)."""
+        self._halt()
+        self.runtime_state = STOPPED
+        self.control_program = False
+        self.pending = None
+        self.record(event)
 
     def inject(self, fault: str) -> None:
         self.request("inject", fault=fault)
