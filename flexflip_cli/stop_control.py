@@ -26,6 +26,9 @@ class ProcessSignals:
     def __init__(self) -> None:
         self.caught = 0
         self.quiet = False  # set once the exit code is being decided: nothing may raise then
+        # The stop raised where Python cannot pass it on (a weakref callback, a `__del__`, an
+        # import's lock clean-up): it is reported there as "ignored", so it is held here instead.
+        self.swallowed: Interrupted | None = None
 
     def __call__(self, signum: int, frame: Any) -> None:
         self.caught += 1
@@ -33,6 +36,22 @@ class ProcessSignals:
             return
         self.quiet = True  # the clean-up this starts must not be cut short by the next one
         raise Interrupted("terminated (SIGTERM)" if signum == signal.SIGTERM else "interrupted (Ctrl-C)")
+
+    def _unraisable(self, unraisable: Any) -> None:
+        """sys.unraisablehook: a stop that landed in a callback is kept, not printed."""
+        stop = stop_in(unraisable.exc_value)
+        if stop is None:
+            _DEFAULT_UNRAISABLE_HOOK(unraisable)
+            return
+        if self.swallowed is None:
+            self.swallowed = stop if isinstance(stop, Interrupted) else Interrupted("interrupted (Ctrl-C)")
+
+    def raise_swallowed(self) -> None:
+        """Raise the stop a callback swallowed, if one did: called where the command can still
+        act on it (a sweep, before its first trial)."""
+        stop, self.swallowed = self.swallowed, None
+        if stop is not None:
+            raise stop
 
     @classmethod
     def installed(cls) -> ProcessSignals:
@@ -43,7 +62,11 @@ class ProcessSignals:
         handler = cls()
         for signum in STOP_SIGNALS:
             signal.signal(signum, handler)
+        sys.unraisablehook = handler._unraisable
         return handler
+
+
+_DEFAULT_UNRAISABLE_HOOK = sys.unraisablehook
 
 
 def run_command(command: Callable[[], int], signals: ProcessSignals) -> int:
@@ -190,6 +213,8 @@ class StopControl:
         old_term = signal.signal(signal.SIGTERM, self._on_sigterm)
         previous, _ACTIVE_CONTROL = _ACTIVE_CONTROL, self
         try:
+            if isinstance(old_int, ProcessSignals):
+                old_int.raise_swallowed()  # a stop lost in a callback before the sweep began
             yield self
         finally:
             _ACTIVE_CONTROL = previous

@@ -223,3 +223,40 @@ def test_a_stop_while_the_next_batch_is_chosen_ends_the_decision_at_once(tmp_pat
     r = subprocess.run([sys.executable, "-m", "flexflip_cli", "sweep", "--resume", str(run), "--no-progress"], env=env,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+SWALLOWED = """
+import gc, signal, sys, weakref
+from flexflip_cli.errors import Interrupted
+from flexflip_cli.stop_control import ProcessSignals, StopControl
+
+signals = ProcessSignals.installed()
+
+class Thing:
+    pass
+
+thing = Thing()
+ref = weakref.ref(thing, lambda _: signal.raise_signal(signal.%s))  # the handler runs in the callback
+del thing
+gc.collect()
+print("after the callback", flush=True)
+try:
+    with StopControl().installed():
+        print("a trial ran", flush=True)
+except Interrupted as exc:
+    print("stopped:", exc, flush=True)
+"""
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_a_stop_that_lands_in_a_callback_is_not_lost_nor_printed(signame):
+    """Python reports an exception raised in a weakref callback or `__del__` as "ignored" with a
+    traceback and goes on: the stop must neither print one nor let the sweep run to its end."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-c", SWALLOWED % signame], env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert "Traceback" not in done.stderr and "ignored" not in done.stderr, done.stderr
+    lines = done.stdout.splitlines()
+    assert lines[0] == "after the callback"
+    assert "a trial ran" not in lines
+    assert lines[-1].startswith("stopped: "), done.stdout
