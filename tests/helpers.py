@@ -87,3 +87,10 @@ def timed(baseline: Callable[[], float] | None = None) -> Iterator[Timing]:
     finally:
         timing.elapsed_s = time.monotonic() - t0
         timing.baseline_s = max(before, baseline())
+
+
+def docs_text() -> str:
+    """README and every page of docs/, in the site's order: what the documentation says, wherever
+    a passage lives."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    return "\n\n".join(p.read_text() for p in pages)

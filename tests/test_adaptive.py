@@ -16,7 +16,7 @@ import sqlite3
 
 import numpy as np
 import pytest
-from helpers import flexflip, tree
+from helpers import docs_text, flexflip, tree
 from scipy.stats import binom
 
 from flexflip_cli import sweeps
@@ -302,9 +302,7 @@ def test_a_planted_band_inside_the_grid_never_stops_as_missing(tmp_path):
 def test_the_cli_sweep_of_a_grid_that_misses_the_band_ends_early_and_fit_refuses(tmp_path):
     """README's command: on the mock rig a grid at z 116–117 mm (the surrogate's band lies above
     θ = 12° there) stops after the trials README quotes instead of the 1820-trial budget."""
-    from helpers import ROOT
-
-    quoted = int(re.search(r"there\) stops after (\d+) trials \(zero successes\)", (ROOT / "README.md").read_text()).group(1))
+    quoted = int(re.search(r"there\) stops after (\d+) trials \(zero successes\)", docs_text()).group(1))
     r = flexflip("sweep", "--adaptive", "--out", str(tmp_path / "run"), "--no-progress", "--z", "116:117:1")
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == str(tmp_path / "run")  # stdout: the run; the decisions go to stderr
@@ -479,6 +477,7 @@ def test_plan_adaptive_predicts_the_mock_sweep_it_simulates(tmp_path):
     assert final["reason"] == est["reason"] and final["law"] == est["law"]
 
 
+@pytest.mark.slow
 def test_fit_plot_and_report_draw_where_an_adaptive_runs_trials_went(tmp_path):
     """fit --plot and report on an adaptive run add the two adaptive figures; the batch map has a
     panel per tested x whose titles count every trial of the run."""

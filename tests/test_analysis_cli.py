@@ -38,6 +38,7 @@ def test_fit_both_methods_json_and_plot(run_dir: Path, tmp_path: Path) -> None:
     assert docs["band"]["law"]["slope_ci95"][0] < -0.9 < docs["band"]["law"]["slope_ci95"][1]
 
 
+@pytest.mark.slow
 def test_fit_plot_a_file_name_writes_fig5_there_and_the_rest_beside_it(run_dir: Path, tmp_path: Path) -> None:
     from tests.figure_checks import png_size_px
 
@@ -82,6 +83,7 @@ def test_report_command(run_dir: Path, tmp_path: Path) -> None:
     assert (tmp_path / "rep" / "report.html").stat().st_size > 10000
 
 
+@pytest.mark.slow
 def test_report_out_a_page_name_writes_that_page(run_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "pages" / "report.html"
     (tmp_path / "pages").mkdir()

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from helpers import MOCK_PROFILE, PAPER_PROFILE, ROOT, flexflip
+from helpers import MOCK_PROFILE, PAPER_PROFILE, ROOT, docs_text, flexflip
 from make_example_data import PLANTED_HAND as PLANTED
 
 # data/planted_hand.toml: paper_ur10.toml with PLANTED's values, each away from the profile's
@@ -69,14 +69,14 @@ def test_the_planted_profile_holds_the_planted_values():
 
 def readme_block(after: str) -> list[str]:
     """The command lines of the first ```sh block after `after` in the README."""
-    text = (ROOT / "README.md").read_text()
+    text = docs_text()
     block = re.search(r"```sh\n(.*?)```", text[text.index(after):], re.S).group(1)
     return [line.strip() for line in block.splitlines() if line.strip()]
 
 
 def readme_table(after: str) -> list[list[str]]:
     """The body rows of the first Markdown table after `after` in the README, cells stripped."""
-    text = (ROOT / "README.md").read_text()
+    text = docs_text()
     rows = []
     for line in text[text.index(after):].splitlines():
         if line.startswith("|"):
@@ -152,7 +152,7 @@ def test_calibrate_model_recovers_planted_hand_parameters_as_the_readme_says(tmp
         lo_q, hi_q = (number(v) for v in row[4].split(" to "))
         for quoted, got in ((number(row[3]), est), (lo_q, lo), (hi_q, hi)):
             assert abs(quoted - got) <= 0.0051, (key, quoted, got)
-    text = (ROOT / "README.md").read_text()
+    text = docs_text()
     ll, ll0 = (float(v) for v in re.search(r"log-likelihood (\S+) \(start (\S+)\)", printed).groups())
     dev, p_boot = (float(v) for v in re.search(r"deviance (\S+) on 1820 configurations, bootstrap p = (\S+) ", printed).groups())
     assert f"Log-likelihood {ll:.2f} (P's values: {ll0:.2f})".replace(" -", " −") in text

@@ -8,7 +8,7 @@ import pytest
 
 from fakes.listeners import tcp_listener, unused_loopback_host
 from fakes.serial_fakes import PtyBridge, pty_bridge
-from helpers import PAPER_PROFILE, flexflip, interpreter_start, invoke, timed
+from helpers import PAPER_PROFILE, docs_text, flexflip, interpreter_start, invoke, timed
 
 SMALL = ["--x", "40:80:20", "--z", "120:132:4", "--theta", "0:12:4", "--repeats", "2"]
 
@@ -161,9 +161,7 @@ def test_the_mechanics_dry_run_of_the_papers_grid_lands_near_the_papers_law(tmp_
 
 def test_the_readmes_validation_rates_of_the_mechanics_dry_run_reproduce(tmp_path):
     """README, Mechanics: its commands as written, for each grammage; the counts it quotes."""
-    from helpers import ROOT
-
-    text = (ROOT / "README.md").read_text()
+    text = docs_text()
     block = re.search(r"Table II's 78\.5–95\.4 %:\n\n```sh\n(.*?)```", text, re.S).group(1).splitlines()
     quoted = re.search(r"succeed (\d+)/65 \(([\d.]+) %\) at 70 gsm and (\d+)/65 \(([\d.]+) %\) at ([\d, and]+) gsm", text)
     rest = [int(g) for g in re.findall(r"\d+", quoted.group(5))]

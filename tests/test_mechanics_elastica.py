@@ -211,6 +211,7 @@ def test_taut_strips_match_collocation(x: float, z: float) -> None:
     assert 1.0 / sol.mu_min == pytest.approx(abs(normal) / abs(tangential), abs=1e-9)
 
 
+@pytest.mark.slow
 def test_the_shipped_unit_disc_tables_are_the_solved_ones() -> None:
     """flexflip_cli/mechanics/unit_disc.npz, which every mechanics trial interpolates, is what the
     elastica gives now (if this fails after a change to the elastica: python -m flexflip_cli.mechanics.unit_disc):

@@ -39,6 +39,7 @@ def test_map_figure_files_at_print_width_with_panel_labels(tmp_path: Path, width
     assert "(a)" in texts and "(b)" in texts
 
 
+@pytest.mark.slow
 def test_paths_figure_files_at_print_width(tmp_path: Path) -> None:
     r = CliRunner().invoke(_app(), ["theory", "paths", "--profile", str(EXAMPLE), "--plot", str(tmp_path / "fig6.svg"),
                                     "--width", "double"])
@@ -62,6 +63,7 @@ def _colour_bars_match_their_axes(fig) -> int:
     return checked
 
 
+@pytest.mark.slow
 def test_colour_bars_are_the_height_of_their_axes() -> None:
     x, z = np.meshgrid(np.linspace(-1, 1, 41), np.linspace(0, 1, 21), indexing="ij")
     grid = solve_grid(x, z)
@@ -163,6 +165,7 @@ def _figures() -> tuple:
     return tuple(out)
 
 
+@pytest.mark.slow
 def test_no_label_of_any_figure_overlaps_another_or_leaves_its_place() -> None:
     from tests.figure_checks import layout_problems
 

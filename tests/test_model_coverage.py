@@ -10,6 +10,7 @@ import pytest
 from tests.model_coverage import FAMILIES, study
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("design", ["full", "subset", "sparse"])
 def test_intervals_hold_the_planted_line_on_a_design(design):
     rows = study((design,), FAMILIES, n_sets=2, first_seed=100)

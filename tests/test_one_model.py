@@ -32,6 +32,7 @@ def _last_decision(run) -> dict:
         conn.close()
 
 
+@pytest.mark.slow
 def test_fit_status_and_the_design_give_one_answer_on_an_adaptive_run(tmp_path):
     run = tmp_path / "ad"
     r = flexflip("sweep", "--adaptive", "--out", run, "--no-progress", "--seed", "3")

@@ -207,6 +207,7 @@ def alarms_over_resumes(run, limit: int = 40) -> list[int]:
     raise AssertionError(f"the run did not finish in {limit} resumes")
 
 
+@pytest.mark.slow
 def test_a_worn_mock_rig_raises_the_alarm_and_the_run_resumes(tmp_path):
     profile = drift_profile(tmp_path, after=100, peak=0.3, over=50)
     run = tmp_path / "run"
@@ -308,6 +309,7 @@ def test_the_readme_figures_of_the_paper_grid_chart():
     assert "h 5.59, in-control ARL 5025 sentinel trials, ARL at 0.82 29.3; P(false alarm in this plan) 3.3 %" in text
 
 
+@pytest.mark.slow
 def test_fits_and_rates_leave_the_sentinel_out(tmp_path):
     run = tmp_path / "run"
     r = flexflip("sweep", "--out", run, "--no-progress", "--x", "50:70:10", "--z", "120:132:4", "--theta", "0:12:6",
@@ -364,6 +366,7 @@ def test_an_adaptive_run_places_its_sentinels_as_a_grid_sweep_does_and_its_desig
         assert d["law"]["n_trials"] == before.count(False)
 
 
+@pytest.mark.slow
 def test_a_worn_rig_alarms_an_adaptive_run_and_each_resume_goes_on_as_the_uninterrupted_run(tmp_path):
     from flexflip_cli.adaptive.planner import AdaptiveSettings
 

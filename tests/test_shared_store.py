@@ -156,6 +156,7 @@ def three_workers_scenario(url: str, tmp_path: Path, grid: GridSpec, factor: flo
     assert hashes == 3
 
 
+@pytest.mark.slow
 def test_three_workers_one_killed_one_interrupted_every_trial_committed_once(pg_server, tmp_path):
     three_workers_scenario(pg_server.url, tmp_path, GridSpec(AxisRange(40, 80, 20), AxisRange(120, 132, 2),
                                                              AxisRange(0, 12, 3), 4), factor=0.02)
@@ -377,6 +378,7 @@ def test_two_workers_share_an_adaptive_design_each_batch_planned_once_as_the_jou
         assert again.stop == recorded["stop"]
 
 
+@pytest.mark.slow
 def test_sweep_adaptive_on_a_store_then_status_fit_and_figures(pg_server, tmp_path):
     url = pg_server.url
     name = f"cli-adaptive-{uuid.uuid4().hex[:8]}"
@@ -395,6 +397,7 @@ def test_sweep_adaptive_on_a_store_then_status_fit_and_figures(pg_server, tmp_pa
     assert {p.stem for p in (tmp_path / "fig").glob("*.png")} >= {"adaptive_trials_by_batch", "adaptive_half_widths"}
 
 
+@pytest.mark.slow
 def test_bad_adaptive_store_input_exits_2_and_writes_nothing(pg_server, tmp_path):
     url = pg_server.url
     ref, _ = new_adaptive_run(url)
@@ -412,6 +415,7 @@ def test_bad_adaptive_store_input_exits_2_and_writes_nothing(pg_server, tmp_path
     assert _tables(url) == before
 
 
+@pytest.mark.slow
 def test_calibrate_model_fits_a_shared_run_as_it_fits_the_run_pulled_from_the_store(pg_server, tmp_path):
     from tests.helpers import PAPER_PROFILE
 
@@ -600,6 +604,7 @@ def test_sweep_store_refuses_an_existing_run_name(pg_server):
 # --- the analysis commands, pull and push -------------------------------------------------
 
 
+@pytest.mark.slow
 def test_sweep_store_then_analysis_pull_and_push_round_trip(pg_server, tmp_path):
     url = pg_server.url
     name = f"cli-{uuid.uuid4().hex[:8]}"

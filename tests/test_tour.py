@@ -138,12 +138,17 @@ def test_the_example_data_holds_the_papers_numbers():
 
 
 def test_ci_runs_readme_command_b_verbatim():
-    """`.ci/run` ends with README's set-up command (b), so CI checks what a newcomer runs."""
+    """`.ci/run` runs README's set-up command (b) as written, so CI checks what a newcomer runs;
+    after it only the tests it leaves out (`slow`) and the documentation site's strict build."""
     text = (ROOT / "README.md").read_text()
     section = text[text.index("(b) Install what the tests need"):]
     command = re.search(r"```sh\n(.*?)\n```", section, re.S).group(1).strip()
-    ci_lines = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines() if line.strip()]
-    assert ci_lines[-1] == command
+    ci_lines = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
+                if line.strip() and not line.startswith("#")]
+    at = ci_lines.index(command)
+    assert '-m "not slow"' in command
+    assert ci_lines[at + 1:] == ["python -m pytest -q -n 3 -m slow",
+                                 "pip install '.[docs]' && mkdocs build --strict --site-dir \"$(mktemp -d)\""]
     if " -n " in f"{command} ":  # workers need pytest-xdist in the test extra the command installs
         import tomllib
 

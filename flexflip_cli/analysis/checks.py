@@ -343,7 +343,7 @@ def disagreement(threshold: LawFit, band: LawFit, x_interval: bool = True) -> li
             out.append(f"threshold and band disagree beyond their intervals on the {name}: "
                        f"{a:+.3f} [{ca[0]:+.3f}, {ca[1]:+.3f}] against {b:+.3f} "
                        f"[{cb[0]:+.3f}, {cb[1]:+.3f}] {unit} (thresholding is pulled toward the "
-                       "side of a clipped θ range with more room; see README, or a wrong band "
+                       "side of a clipped θ range with more room; see docs/methods/fit.md, or a wrong band "
                        "shape biases the band model — look at --plot)")
     ends = (threshold.x_interval_mm, band.x_interval_mm)
     if x_interval and all(math.isfinite(v) for pair in ends for v in pair) and ends[0] != ends[1]:

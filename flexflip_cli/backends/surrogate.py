@@ -6,7 +6,7 @@ can be checked against known answers:
 - success concentrates on a band around θ = −0.90 z + 120.5. The band's own centre line is
   θ = −0.95 z + 126.85 (the same θ at z = 127 mm): the paper's threshold-and-least-squares
   analysis of a band clipped by the tested θ range 0–12° flattens the slope, and these values
-  make that analysis return the paper's −0.90 (see the README on fit methods);
+  make that analysis return the paper's −0.90 (see docs/methods/fit.md);
 - the band is widest for x on a plateau around 60 mm and narrows toward 30 and 90 mm;
 - failures carry the paper's modes: `no_contact` when z is too large for θ (above the band),
   `stuck_on_table` when too small (below it), `tip_not_pocketed` when x is too large.
