@@ -39,13 +39,19 @@ XRuleFitOpt = Annotated[Optional[str], typer.Option(
 ShapeOpt = Annotated[Optional[str], typer.Option(
     "--shape", help="Band model across θ: plain, asymmetric (a half-width each side), curved (a quadratic "
     "centre line) or auto (the plain band unless the trials reject it; default).")]
+# Several runs: pooled when their grid, profile and outcome source agree; `--by run` each alone.
+RunsArg = Annotated[Optional[list[Path]], typer.Argument(
+    help="Run directory or CSV of trials; several run directories of one grid, profile and outcome source "
+    "are pooled (--by run: each alone).")]
+ByOpt = Annotated[Optional[str], typer.Option(
+    "--by", help="run: one result per run given, not pooled; rig (fit): per-rig success rates of a shared run.")]
 XToleranceFitOpt = Annotated[Optional[float], typer.Option(
     "--x-tolerance", help="Band model: an x whose count/best lies within this of the cut (P ≥ 0.9) is 'at the cut'. "
     "Default: an adaptive run's own, else 0.05.")]
 
 
 def fit(
-    run: Annotated[Optional[Path], typer.Argument(help="Run directory or CSV of trials.")] = None,
+    runs: RunsArg = None,
     method: Annotated[str, typer.Option(
         help="threshold (the paper's), band (max. likelihood) or both side by side.")]
     = "threshold",
@@ -60,8 +66,7 @@ def fit(
         help="Write the figures (PNG, SVG) into this directory, or Fig. 5 as NAME.png / NAME.svg and the rest beside it.")]
     = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the fit as JSON.")] = False,
-    by: Annotated[Optional[str], typer.Option("--by", help="rig: per-rig success rates where the rigs share configurations.")]
-    = None,
+    by: ByOpt = None,
     store: StoreOpt = None,
     run_name: RunNameOpt = None,
     x_shape: XShapeOpt = None,
@@ -70,9 +75,8 @@ def fit(
     shape: ShapeOpt = None,
 ) -> None:
     """Fit the z–θ law and the x interval, with the band model's checks. Exit 2 on bad input."""
-    from flexflip_cli.analysis.load import check_fit_options, load_trials
+    from flexflip_cli.analysis.load import check_fit_options
     from flexflip_cli.analysis.provenance import source_of_trials
-    from flexflip_cli.cli_shared import source_of
 
     try:
         check_fit_options(seed=seed, plot=plot)
@@ -84,10 +88,28 @@ def fit(
             raise InputError(f"unknown fit method {method!r}; choose one of {', '.join(METHODS)}")
         validate_fit_options(threshold, x_fraction, n_boot)
         check_options(x_rule, x_tolerance, x_shape, shape)
-        if by not in (None, "rig"):
-            raise InputError(f"--by: only 'rig' is known, got {by!r}")
-        source = source_of(run, store, run_name, "a run directory or CSV")
-        df = load_trials(source)
+        if by not in (None, "rig", "run"):
+            raise InputError(f"--by: 'run' or 'rig', got {by!r}")
+        if by == "run":
+            if plot is not None:
+                raise InputError("--plot draws one fit; give it without --by run")
+            each = _read_each(runs, store, run_name)
+            from flexflip_cli.analysis.methods import fit_report, format_report
+
+            results = []
+            for run, df in each:
+                _note_exclusions(df, run)
+                context = context_of(run, x_rule=x_rule, x_tolerance=x_tolerance, x_shape=x_shape, variant=shape,
+                                     seed=seed)
+                results.append((run, fit_report(df, method, threshold, x_fraction, n_boot=n_boot, seed=seed,
+                                                source=source_of_trials(run, df), context=context)))
+            if as_json:
+                typer.echo(json.dumps({"by": "run", "runs": [{"run": str(run), **result.to_json()}
+                                                             for run, result in results]}, indent=2))
+            else:
+                typer.echo("\n\n".join(f"run      {run}\n{format_report(result)}" for run, result in results))
+            return
+        source, df, pooled = _read_runs(runs, store, run_name, "a run directory or CSV")
         _note_exclusions(df)
         from flexflip_cli.analysis.methods import fit_report, format_report  # the fit's modules, once the input reads
 
@@ -116,78 +138,85 @@ def fit(
                 paths += write_adaptive_figures(df, read_batches(source), figure_target(plot)[0])
     except FlexflipError as exc:
         raise _fail(exc) from None
-    typer.echo(json.dumps(result.to_json(), indent=2) if as_json else format_report(result))
+    if as_json:
+        typer.echo(json.dumps({**result.to_json(), **({"pooled": pooled.to_json()} if pooled else {})}, indent=2))
+    else:
+        typer.echo((pooled.line() + "\n" if pooled else "") + format_report(result))
     for path in paths:
         typer.echo(f"wrote {path}", err=as_json)
 
 
 def rates(
-    runs: Annotated[Optional[list[Path]], typer.Argument(
-        help="Run directory or CSV of trials; several run directories of one grid and profile are pooled.")] = None,
+    runs: RunsArg = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print records as JSON.")] = False,
     as_csv: Annotated[bool, typer.Option("--csv", help="Print CSV.")] = False,
-    by: Annotated[Optional[str], typer.Option("--by", help="run: each run's rates, not the pooled ones.")] = None,
+    by: ByOpt = None,
     store: StoreOpt = None,
     run_name: RunNameOpt = None,
 ) -> None:
     """Per-configuration success rates with Wilson 95 % intervals (success/failure trials)."""
     from flexflip_cli.analysis.intervals import config_rates
-    from flexflip_cli.analysis.load import load_pooled, load_trials
     from flexflip_cli.analysis.provenance import source_of_trials
-    from flexflip_cli.cli_shared import source_of
 
     try:
         if as_json and as_csv:
             raise InputError("choose one of --json and --csv")
         if by not in (None, "run"):
             raise InputError(f"--by: only 'run' is known, got {by!r}")
-        runs = list(runs or [])
-        if len(runs) > 1:
-            if store is not None or run_name is not None:
-                raise InputError("give run directories or --store URL --run NAME, not both")
-            df = load_pooled(runs)
-            source = " + ".join(sorted({source_of_trials(r) for r in runs}))
-        else:
-            run_source = source_of(runs[0] if runs else None, store, run_name, "a run directory or CSV")
-            df = load_trials(run_source)
-            source = source_of_trials(run_source, df)
-        if by == "run" and "run" not in df.columns:
-            raise InputError("--by run needs several run directories")
-        _note_exclusions(df)
+        pooled = None
         if by == "run":
             import pandas as pd
 
-            table = pd.concat([config_rates(part).assign(run=name)[["run", *config_rates(part).columns]]
-                               for name, part in df.groupby("run", sort=False)], ignore_index=True)
+            each = _read_each(runs, store, run_name)
+            for run, df in each:
+                _note_exclusions(df, run)
+            table = pd.concat([config_rates(df).assign(run=str(run)).pipe(lambda t: t[["run", *t.columns[:-1]]])
+                               for run, df in each], ignore_index=True)
+            source = " + ".join(sorted({source_of_trials(run, df) for run, df in each}))
         else:
+            run_source, df, pooled = _read_runs(runs, store, run_name, "a run directory or CSV")
+            source = source_of_trials(run_source, df)
+            _note_exclusions(df)
             table = config_rates(df)
     except FlexflipError as exc:
         raise _fail(exc) from None
     table = table.rename(columns={"trials": "n"})
     if as_json:
-        typer.echo(json.dumps({"source": source, "configurations": json.loads(
-            table.to_json(orient="records"))}, indent=2))
+        typer.echo(json.dumps({"source": source, "pooled": pooled.to_json() if pooled else None,
+                               "configurations": json.loads(table.to_json(orient="records"))}, indent=2))
     elif as_csv:
         # Provenance as a column, as `export` writes it: a comment line would make pandas.read_csv
         # read the whole table as one column.
+        if pooled:
+            typer.echo(f"flexflip: note: {pooled.line().removeprefix('pooled').strip()}", err=True)
         typer.echo(table.assign(outcome_source=source).to_csv(index=False, float_format="%.6g"), nl=False)
     else:
         typer.echo(f"source   {source}")
-        typer.echo(table.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+        if pooled:
+            typer.echo(pooled.line())
+        text = lambda t: t.to_string(index=False, float_format=lambda v: f"{v:.3g}")  # noqa: E731
+        if by == "run":  # a heading per run: a column of paths would push the table past 80 columns
+            typer.echo("\n".join(f"run      {run}\n{text(part.drop(columns='run'))}"
+                                  for run, part in table.groupby("run", sort=False)))
+        else:
+            typer.echo(text(table))
 
 
 def report(
-    run: Annotated[Optional[Path], typer.Argument(help="Run directory.")] = None,
+    runs: Annotated[Optional[list[Path]], typer.Argument(
+        help="Run directory; several of one grid, profile and outcome source are pooled into one page "
+        "(--by run: a page each).")] = None,
     out: Annotated[Path, typer.Option("--out", "-o", help="The page (a name ending .html) or a directory for "
                                       "report.html and its figures.")] = ...,
     n_boot: Annotated[int, typer.Option(help="Bootstrap replicates.")] = 1000,
     seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
+    by: ByOpt = None,
     store: StoreOpt = None,
     run_name: RunNameOpt = None,
 ) -> None:
     """Write one self-contained HTML report of a run. Exit 2 on bad input."""
     from flexflip_cli.analysis.methods import validate_fit_options
-    from flexflip_cli.analysis.load import check_fit_options
+    from flexflip_cli.analysis.load import Pooling, check_fit_options, load_pooled
     from flexflip_cli.analysis.report import write_report
     from flexflip_cli.cli_shared import pulled_copy, source_of
 
@@ -198,14 +227,34 @@ def report(
 
         if out.exists() and not out.is_dir() and not is_page_path(out):
             raise InputError(f"--out {out} is an existing file; give a directory for report.html or a page NAME.html")
-        source = source_of(run, store, run_name)
-        if isinstance(source, Path) and not source.is_dir():
-            raise InputError(f"{run} is not a run directory")
-        with pulled_copy(source) as run_dir:
-            path = write_report(run_dir, out, n_boot=n_boot, seed=seed)
+        if by not in (None, "run"):
+            raise InputError(f"--by: only 'run' is known, got {by!r}")
+        runs = list(runs or [])
+        for run in runs:
+            if not run.is_dir():
+                raise InputError(f"{run} is not a run directory")
+        lines = []
+        if by == "run":
+            _read_each(runs, store, run_name)  # each one readable before a page is written
+            if is_page_path(out):
+                raise InputError(f"--by run writes a page per run: give --out a directory, not {out}")
+            names = [run.resolve().name for run in runs]
+            if len(set(names)) != len(names):
+                raise InputError("--by run names each page's folder after its run: two runs share a name")
+            for run, name in zip(runs, names):
+                lines.append(f"wrote {write_report(run, out / name, n_boot=n_boot, seed=seed)}")
+        elif len(runs) > 1:
+            if store is not None or run_name is not None:
+                raise InputError("give run directories or --store URL --run NAME, not both")
+            lines.append(Pooling.of(load_pooled(runs)).line())
+            lines.append(f"wrote {write_report(runs, out, n_boot=n_boot, seed=seed)}")
+        else:
+            source = source_of(runs[0] if runs else None, store, run_name)
+            with pulled_copy(source) as run_dir:
+                lines.append(f"wrote {write_report(run_dir, out, n_boot=n_boot, seed=seed)}")
     except FlexflipError as exc:
         raise _fail(exc) from None
-    typer.echo(f"wrote {path}")
+    typer.echo("\n".join(lines))
 
 
 def table(
@@ -377,13 +426,41 @@ def exclude(
     typer.echo(f"{len(active)} trial{'s' if len(active) != 1 else ''} of {run} excluded now", err=True)
 
 
-def _note_exclusions(df) -> None:
+def _note_exclusions(df, run=None) -> None:
     """Say on stderr how many trials `flexflip exclude` took out of what is printed."""
     from flexflip_cli.exclusions import exclusion_note
 
     note = exclusion_note(df)
     if note:
-        typer.echo(f"flexflip: note: {note}", err=True)
+        typer.echo(f"flexflip: note: {f'{run}: ' if run is not None else ''}{note}", err=True)
+
+
+def _read_runs(runs, store, run_name, what: str):
+    """(source, trials, pooling or None): one run (directory, CSV or shared run), or several run
+    directories pooled when grid, profile and outcome source agree (an InputError otherwise)."""
+    from flexflip_cli.analysis.load import Pooling, load_pooled, load_trials
+    from flexflip_cli.cli_shared import source_of
+
+    runs = list(runs or [])
+    if len(runs) > 1:
+        if store is not None or run_name is not None:
+            raise InputError("give run directories or --store URL --run NAME, not both")
+        df = load_pooled(runs)
+        return runs[0], df, Pooling.of(df)
+    source = source_of(runs[0] if runs else None, store, run_name, what)
+    return source, load_trials(source), None
+
+
+def _read_each(runs, store, run_name) -> list:
+    """[(run, trials)] of each run directory or CSV given, for `--by run` (no agreement needed)."""
+    from flexflip_cli.analysis.load import load_trials
+
+    runs = list(runs or [])
+    if store is not None or run_name is not None or len(runs) < 2:
+        raise InputError("--by run needs several run directories")
+    if len({Path(r).resolve() for r in runs}) != len(runs):
+        raise InputError("a run is given twice")
+    return [(run, load_trials(run)) for run in runs]
 
 
 def stop(

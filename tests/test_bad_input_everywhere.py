@@ -24,6 +24,8 @@ def work(tmp_path_factory) -> Path:
     w = tmp_path_factory.mktemp("work")
     r = flexflip("sweep", "--out", w / "run", *SMALL)
     assert r.returncode == 0, r.stderr
+    r = flexflip("sweep", "--out", w / "run2", *SMALL, "--x", "40:60:20")  # another grid
+    assert r.returncode == 0, r.stderr
     (w / "inf.csv").write_text("x_mm,z_mm,theta_deg,success\n60,127,6,1\n60,inf,6,0\n70,127,5,1\n")
     (w / "ninf.csv").write_text("x_mm,z_mm,theta_deg,success\n60,127,-inf,1\n")
     (w / "existing.txt").write_text("keep me\n")
@@ -70,6 +72,13 @@ CASES = {
     "fit -inf coordinate in a CSV": ["fit", "ninf.csv", "--json"],
     "fit plot onto an existing file": ["fit", "run", "--plot", "existing.txt", "--n-boot", "10"],
     "fit no such run": ["fit", "nothing-here"],
+    "fit pooling two grids": ["fit", "run", "run2", "--plot", "figs.png"],
+    "fit pooling a run twice": ["fit", "run", "run"],
+    "fit by run of one run": ["fit", "run", "--by", "run"],
+    "fit by an unknown": ["fit", "run", "run2", "--by", "day"],
+    "rates pooling two grids": ["rates", "run", "run2", "--csv"],
+    "report pooling two grids": ["report", "run", "run2", "--out", "rep.html", "--n-boot", "10"],
+    "report by run onto a page": ["report", "run", "run2", "--by", "run", "--out", "rep.html"],
     "report onto an existing file": ["report", "run", "--out", "existing.txt", "--n-boot", "10"],
     "report n-boot negative": ["report", "run", "--out", "rep", "--n-boot", "-5"],
     "export into a directory": ["export", "run", "--csv", "adir"],
@@ -103,7 +112,7 @@ def snapshot(root: Path) -> dict[str, tuple[int, int]]:
     # A reader of a WAL journal maps SQLite's own index files (-shm, -wal) beside it: not a file
     # flexflip writes, and left out; the journal itself and every other file are compared.
     return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")
-            if not p.name.endswith(("-shm", "-wal")) and p != root / "run"}
+            if not p.name.endswith(("-shm", "-wal")) and p not in (root / "run", root / "run2")}
 
 
 @pytest.mark.parametrize("args", CASES.values(), ids=CASES.keys())

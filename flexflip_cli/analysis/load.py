@@ -4,6 +4,7 @@ pandas DataFrame. A shared run reads into the same columns as a journal (plus `w
 from __future__ import annotations
 
 import sqlite3
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +153,35 @@ def load_pooled(paths: list[Path]) -> pd.DataFrame:
         df["run"] = str(path)
         frames.append(df)
     return pd.concat(frames, ignore_index=True)
+
+
+POOLED_ON: tuple[str, ...] = ("grid", "profile", "outcome source")
+
+
+@dataclass(frozen=True)
+class Pooling:
+    """Which runs a pooled frame (load_pooled) holds and how many counted trials each gave."""
+
+    runs: tuple[str, ...]
+    counted_trials: tuple[int, ...]
+
+    @classmethod
+    def of(cls, df: pd.DataFrame) -> "Pooling":
+        counted = df.loc[counted_mask(df), "run"].value_counts()
+        runs = tuple(dict.fromkeys(df["run"]))
+        return cls(runs, tuple(int(counted.get(r, 0)) for r in runs))
+
+    def to_json(self) -> dict[str, object]:
+        return {"runs": list(self.runs), "counted_trials": list(self.counted_trials), "agree_on": list(POOLED_ON)}
+
+    def line(self, width: int = 80) -> str:
+        """One line: how many runs, that they agree, the counted trials of each (their sum when
+        the terms would not fit `width` columns)."""
+        head = f"pooled   {len(self.runs)} runs of one grid, profile and outcome source: "
+        terms = " + ".join(map(str, self.counted_trials))
+        if len(head) + len(terms) + len(" trials") > width:
+            terms = str(sum(self.counted_trials))
+        return f"{head}{terms} trials"
 
 
 def _check_finite_coordinates(df: pd.DataFrame, path: Path) -> None:

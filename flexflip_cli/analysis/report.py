@@ -310,44 +310,64 @@ def is_page_path(out: Path) -> bool:
     return Path(out).suffix.lower() in (".html", ".htm") and not Path(out).is_dir()
 
 
-def write_report(run_dir: Path | str, out_dir: Path | str, *,
+def write_report(run_dir: Path | str | Sequence[Path | str], out_dir: Path | str, *,
                  threshold: float = DEFAULT_THRESHOLD, x_fraction: float = DEFAULT_X_FRACTION,
                  n_boot: int = 1000, seed: int = 0) -> Path:
     """Write out_dir/report.html (and the figures it embeds under out_dir/figures); its path.
 
     An out_dir named `*.html` that is not a directory is the page itself: written there, its
-    figures embedded only (the page is self-contained), so one file is what appears.
+    figures embedded only (the page is self-contained), so one file is what appears. Several run
+    directories are pooled (load.load_pooled: one grid, profile and outcome source) into one page.
     """
-    run_dir, out_dir = Path(run_dir), Path(out_dir)
+    from flexflip_cli.analysis.load import Pooling, load_pooled
+
+    runs = [Path(r) for r in run_dir] if isinstance(run_dir, (list, tuple)) else [Path(run_dir)]
+    out_dir = Path(out_dir)
     if is_page_path(out_dir):
         import tempfile
 
+        if len(runs) > 1:
+            load_pooled(runs)  # runs that do not pool are refused before a folder is made
         out_dir.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix=".flexflip-report.", dir=out_dir.parent) as tmp:
-            made = write_report(run_dir, tmp, threshold=threshold, x_fraction=x_fraction, n_boot=n_boot, seed=seed)
+            made = write_report(runs, tmp, threshold=threshold, x_fraction=x_fraction, n_boot=n_boot, seed=seed)
             with atomic_outputs(out_dir) as (partial,):
                 os.replace(made, partial)
         return out_dir
-    df = load_trials(run_dir)
-    manifest = read_manifest(run_dir) if run_dir.is_dir() else {}
+    pooling = None
+    if len(runs) > 1:
+        df = load_pooled(runs)
+        pooling = Pooling.of(df)
+    else:
+        df = load_trials(runs[0])
+    manifest = read_manifest(runs[0]) if runs[0].is_dir() else {}
     status_html = ""
-    if run_dir.is_dir():
-        st = read_status(run_dir)
-        status_html = (f"<p>Status <b>{_e(st.status)}</b>: {st.done}/{st.planned} trials done, "
-                       f"{st.faults} faults retried, rig time {_e(format_duration(st.rig_time_s))}"
-                       f", updated {_e(st.updated_at)}.</p>")
+    for run in runs:
+        if run.is_dir():
+            st = read_status(run)
+            status_html += (f"<p>{_e(run.name) + ': ' if pooling else ''}Status <b>{_e(st.status)}</b>: "
+                            f"{st.done}/{st.planned} trials done, "
+                            f"{st.faults} faults retried, rig time {_e(format_duration(st.rig_time_s))}"
+                            f", updated {_e(st.updated_at)}.</p>")
+    if pooling is not None:
+        status_html += (f"<p><b>Pooled</b>: {len(runs)} runs of one grid, profile and outcome source "
+                        f"({' + '.join(map(str, pooling.counted_trials))} counted trials); the manifest below "
+                        f"is the first run's.</p>")
     source = source_of_manifest(manifest)
     from flexflip_cli.model.fit import context_of
 
-    fits = _fit_both(df, threshold, x_fraction, n_boot, seed, source, context_of(run_dir, seed=seed))
+    fits = _fit_both(df, threshold, x_fraction, n_boot, seed, source, context_of(runs[0], seed=seed))
     with atomic_directory(out_dir) as into:  # a full disk leaves neither a page nor an empty folder
-        _write_page(into, run_dir, df, manifest, fits, status_html, source)
+        _write_page(into, runs, df, manifest, fits, status_html, source)
     return out_dir / "report.html"
 
 
-def _write_page(into: Path, run_dir: Path, df: pd.DataFrame, manifest: dict, fits, status_html: str, source: str) -> None:
+def _write_page(into: Path, runs: list[Path], df: pd.DataFrame, manifest: dict, fits, status_html: str,
+                source: str) -> None:
     """report.html and its figures (under figures/), into the directory `into`."""
-    title = str(manifest.get("label") or run_dir.name)
+    run_dir = runs[0]
+    title = (str(manifest.get("label") or run_dir.name) if len(runs) == 1
+             else "pooled: " + " + ".join(r.name for r in runs))
     sections = [
         ("Run", status_html + _manifest_section(manifest)),
         ("Outcomes", _counts_section(df)),
@@ -356,12 +376,12 @@ def _write_page(into: Path, run_dir: Path, df: pd.DataFrame, manifest: dict, fit
         ("Figures", _figures_section(df, fits.threshold or fits.band, into / "figures")),
         ("Timing per phase", _timing_section(df, manifest)),
     ]
-    if manifest.get("adaptive"):
+    if manifest.get("adaptive") and len(runs) == 1:
         sections.insert(3, ("Adaptive design", _adaptive_section(run_dir, df, into / "figures")))
     body = "".join(f"<h2>{_e(name)}</h2>{content}" for name, content in sections)
     page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>flexflip report: {_e(title)}</title><style>{_CSS}</style></head>"
             f"<body><h1>flexflip report: {_e(title)}</h1>"
-            f'<p class="note">{_e(run_dir)}</p>'
+            f'<p class="note">{_e(" + ".join(map(str, runs)))}</p>'
             f'<p class="source">Outcomes from: <b>{_e(source)}</b></p>{body}</body></html>\n')
     (into / "report.html").write_text(page, encoding="utf-8")
