@@ -566,6 +566,7 @@ def _register() -> None:
 
     app.command("fit")(cli_analysis.fit)
     app.command("rates")(cli_analysis.rates)
+    app.command("compare")(cli_analysis.compare)
     app.command("report")(cli_analysis.report)
     app.command("table")(cli_analysis.table)
     app.command("status")(cli_analysis.status)

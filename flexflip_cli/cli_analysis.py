@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
-from flexflip_cli.cli_common import check_bounds
+from flexflip_cli.cli_common import JsonOpt, NBootOpt, SeedOpt, check_bounds
 from flexflip_cli.errors import FlexflipError, InputError
 
 # pandas, scipy.stats and matplotlib are imported by each command when it runs: importing them
@@ -59,9 +59,8 @@ def fit(
     = DEFAULT_THRESHOLD,
     x_fraction: Annotated[float, typer.Option(help="x interval: count ≥ this × the best.")]
     = DEFAULT_X_FRACTION,
-    n_boot: Annotated[int, typer.Option(
-        help="Bootstrap replicates / parameter draws (0: no intervals).")] = 1000,
-    seed: Annotated[int, typer.Option(help="Seed of the resampling.")] = 0,
+    n_boot: NBootOpt = 1000,
+    seed: SeedOpt = 0,
     plot: Annotated[Optional[Path], typer.Option(
         help="Write the figures (PNG, SVG) into this directory, or Fig. 5 as NAME.png / NAME.svg and the rest beside it.")]
     = None,
@@ -479,3 +478,49 @@ def stop(
     except FlexflipError as exc:
         raise _fail(exc) from None
     typer.echo(f"{run}: {live.describe()}")
+
+
+COMPARE_METHODS = ("band", "threshold")
+
+
+def compare(
+    run_a: Annotated[Path, typer.Argument(help="Run directory or CSV of trials (A).")],
+    run_b: Annotated[Path, typer.Argument(help="Run directory or CSV of trials (B), on A's grid.")],
+    method: Annotated[str, typer.Option(help="band (the band model's posterior; default) or threshold (the paper's).")]
+    = "band",
+    n_boot: NBootOpt = 1000,
+    seed: SeedOpt = 0,
+    as_json: JsonOpt = False,
+) -> None:
+    """Compare two runs of one design: B − A of the slope and of θ̂ at the reference z, with 95 %
+    intervals and a test, and the x verdicts side by side. Exit 2 on bad input."""
+    from flexflip_cli.analysis.compare import check_designs, compare_reports, design_of
+    from flexflip_cli.analysis.load import check_fit_options, load_trials, read_manifest
+    from flexflip_cli.analysis.provenance import source_of_trials
+
+    try:
+        check_fit_options(seed=seed)
+        if method not in COMPARE_METHODS:
+            raise InputError(f"unknown compare method {method!r}; choose one of {', '.join(COMPARE_METHODS)}")
+        from flexflip_cli.analysis.methods import validate_fit_options
+
+        validate_fit_options(DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, n_boot)
+        if n_boot == 0:
+            raise InputError("--n-boot 0 gives no intervals to compare; give at least 1")
+        if run_a.exists() and run_b.exists() and run_a.resolve() == run_b.resolve():
+            raise InputError(f"{run_a} is given twice: compare two runs")
+        frames = [load_trials(run) for run in (run_a, run_b)]
+        manifests = [read_manifest(run) if run.is_dir() else {} for run in (run_a, run_b)]
+        check_designs(str(run_a), design_of(manifests[0], frames[0]), str(run_b), design_of(manifests[1], frames[1]))
+        from flexflip_cli.analysis.methods import fit_report
+        from flexflip_cli.model.fit import context_of
+
+        reports = [fit_report(df, method, n_boot=n_boot, seed=seed, source=source_of_trials(run, df),
+                              context=context_of(run, seed=seed)) for run, df in zip((run_a, run_b), frames)]
+        notes = []
+        if reports[0].source != reports[1].source:
+            notes.append(f"the outcomes come from different sources ({reports[0].source} vs {reports[1].source})")
+        comparison = compare_reports(str(run_a), reports[0], str(run_b), reports[1], tuple(notes))
+    except FlexflipError as exc:
+        raise _fail(exc) from None
+    typer.echo(json.dumps(comparison.to_json(), indent=2) if as_json else comparison.format())

@@ -6,7 +6,7 @@ modules it registers (`cli_shared`, `cli_analysis`, ...) can all use it without 
 from __future__ import annotations
 
 import sys
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 from typer.core import TyperGroup
@@ -14,6 +14,12 @@ from typer.core import TyperGroup
 from flexflip_cli.durations import hms  # noqa: F401 - the one format of durations, for every command
 
 EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_STORAGE, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+
+
+# Options several commands share, defined once.
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as one JSON object.")]
+NBootOpt = Annotated[int, typer.Option(help="Bootstrap replicates / parameter draws (0: no intervals).")]
+SeedOpt = Annotated[int, typer.Option(help="Seed of the resampling.")]
 
 
 # `-h` as well as `--help`, on every command (a group's setting is inherited by its commands).

@@ -31,6 +31,8 @@ COMMANDS = {
     "fit by run": ["fit", "{r}/day1", "{r}/day2", "--by", "run", "--n-boot", "0"],
     "rates pooled": ["rates", "{r}/day1", "{r}/day2"],
     "rates by run": ["rates", "{r}/day1", "{r}/day2", "--by", "run"],
+    "compare": ["compare", "{r}/day1", "{r}/day2", "--n-boot", "100"],
+    "compare threshold": ["compare", "{r}/day1", "{r}/day2", "--method", "threshold", "--n-boot", "100"],
 }
 
 
