@@ -40,6 +40,7 @@ app = typer.Typer(
 
 from flexflip_cli.cli_common import EXIT_HARDWARE, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, EXIT_STORAGE  # noqa: F401
 from flexflip_cli.cli_common import ask_to_continue as _ask_to_continue
+from flexflip_cli.cli_common import YesOpt
 from flexflip_cli.cli_common import hms as _hms
 
 
@@ -347,9 +348,15 @@ def sweep(
     sentinel_warmup: Optional[int] = SentinelWarmupOpt,
     notify: Optional[str] = NotifyOpt,
     json_out: bool = JsonSummaryOpt,
+    yes: YesOpt = False,
 ) -> None:
     """Run a sweep (or resume one), journalling every trial."""
+    from functools import partial
+
     from flexflip_cli import sweeps
+    from flexflip_cli.cli_common import confirm_real_start
+
+    confirm = partial(confirm_real_start, yes=yes)
 
     sentinel_options = {"every": sentinel_every, "baseline": sentinel_baseline, "drop": sentinel_drop,
                         "arl": sentinel_arl, "warmup": sentinel_warmup}  # fmt: skip
@@ -365,7 +372,7 @@ def sweep(
         settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
         spec = _grid(grid, x, z, theta, repeats)
         sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
-                     progress, adaptive=settings, as_json=json_out)
+                     progress, adaptive=settings, as_json=json_out, confirm=confirm)
         return
     if resume is not None:
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
@@ -377,7 +384,7 @@ def sweep(
         given += given_sentinel
         if given or dry_run or outcome_model:
             raise InputError(f"--resume takes the grid, order and profile from the run; drop {', '.join(given) or '--dry-run'}")
-        store, prof = sweeps.open_run(resume)
+        store, prof = sweeps.open_run(resume, confirm=partial(confirm, what="resumed sweep"))
     else:
         settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
         watch = _sentinel(sentinel, sentinel_options)
@@ -385,9 +392,11 @@ def sweep(
         prof = sweeps.prepare_profile(profile, dry_run, outcome_model)
         out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{prof.name}"
         if settings is not None:
-            store = sweeps.create_adaptive_run(out, prof, spec, settings, seed, label=label, sentinel=watch)
+            store = sweeps.create_adaptive_run(out, prof, spec, settings, seed, label=label, sentinel=watch,
+                                               confirm=confirm)
         else:
-            store = sweeps.create_run(out, prof, spec, order or "random", seed, label=label, command="sweep", sentinel=watch)
+            store = sweeps.create_run(out, prof, spec, order or "random", seed, label=label, command="sweep", sentinel=watch,
+                                      confirm=confirm)
         typer.echo(f"run        {store.path}", err=True)
     _run(store, prof, progress, notify, json_out)
 
@@ -451,9 +460,13 @@ def trials(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
     notify: Optional[str] = NotifyOpt,
     json_out: bool = JsonSummaryOpt,
+    yes: YesOpt = False,
 ) -> None:
     """Validation trials: one configuration repeated, as a run of its own (the paper's Table II)."""
     from dataclasses import replace
+    from functools import partial
+
+    from flexflip_cli.cli_common import confirm_real_start
 
     from flexflip_cli import sweeps
     from flexflip_cli.grid import AxisRange, GridSpec
@@ -477,7 +490,8 @@ def trials(
     spec = GridSpec(AxisRange.checked(x_mm, x_mm, 1, "x"), AxisRange.checked(z_mm, z_mm, 1, "z"),
                     AxisRange.checked(theta_deg, theta_deg, 1, "theta"), repeats)  # fmt: skip
     out = out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-trials"
-    store = sweeps.create_run(out, prof, spec, "blocked", seed, label=label, command="trials")
+    store = sweeps.create_run(out, prof, spec, "blocked", seed, label=label, command="trials",
+                              confirm=partial(confirm_real_start, yes=yes, what="validation trials"))
     typer.echo(f"run        {store.path}", err=True)
     _run(store, prof, progress, notify, json_out)
 

@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 
 from flexflip_cli.analysis.defaults import DEFAULT_THRESHOLD, DEFAULT_X_FRACTION
-from flexflip_cli.cli_common import JsonOpt, NBootOpt, SeedOpt, check_bounds
+from flexflip_cli.cli_common import JsonOpt, NBootOpt, ResampleSeedOpt, check_bounds
 from flexflip_cli.errors import FlexflipError, InputError
 
 # pandas, scipy.stats and matplotlib are imported by each command when it runs: importing them
@@ -60,7 +60,7 @@ def fit(
     x_fraction: Annotated[float, typer.Option(help="x interval: count ≥ this × the best.")]
     = DEFAULT_X_FRACTION,
     n_boot: NBootOpt = 1000,
-    seed: SeedOpt = 0,
+    seed: ResampleSeedOpt = 0,
     plot: Annotated[Optional[Path], typer.Option(
         help="Write the figures (PNG, SVG) into this directory, or Fig. 5 as NAME.png / NAME.svg and the rest beside it.")]
     = None,
@@ -489,7 +489,7 @@ def compare(
     method: Annotated[str, typer.Option(help="band (the band model's posterior; default) or threshold (the paper's).")]
     = "band",
     n_boot: NBootOpt = 1000,
-    seed: SeedOpt = 0,
+    seed: ResampleSeedOpt = 0,
     as_json: JsonOpt = False,
 ) -> None:
     """Compare two runs of one design: B − A of the slope and of θ̂ at the reference z, with 95 %

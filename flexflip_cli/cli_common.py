@@ -19,7 +19,9 @@ EXIT_OK, EXIT_INPUT, EXIT_HARDWARE, EXIT_STORAGE, EXIT_INTERRUPTED = 0, 2, 3, 4,
 # Options several commands share, defined once.
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as one JSON object.")]
 NBootOpt = Annotated[int, typer.Option(help="Bootstrap replicates / parameter draws (0: no intervals).")]
-SeedOpt = Annotated[int, typer.Option(help="Seed of the resampling.")]
+ResampleSeedOpt = Annotated[int, typer.Option(help="Seed of the resampling.")]
+YesOpt = Annotated[bool, typer.Option(
+    "--yes", "-y", help="Real rig: start moving without asking (needed without a terminal).")]
 
 
 # `-h` as well as `--help`, on every command (a group's setting is inherited by its commands).
@@ -102,3 +104,31 @@ def ask_to_continue(reason: str) -> bool:
         return False
     typer.echo(f"flexflip: paused: {reason}", err=True)
     return typer.confirm("Rig is safe. Fix the cause, then continue?", default=False, err=True)
+
+
+def confirm_real_start(prof: Any, n_trials: int | None, rig_time_s: float | None, *, yes: bool,
+                       what: str = "sweep") -> None:
+    """Before a real rig's first move: the plan (trials, rig time, devices) and a question at a
+    terminal; `--yes` skips it; without a terminal and without `--yes`, InputError. A mock rig or a
+    dry run moves nothing real and is never asked about."""
+    from flexflip_cli.errors import InputError
+
+    if prof.is_mock or yes:
+        return
+    if not sys.stdin.isatty():
+        raise InputError(f"{prof.name} drives a real rig and there is no terminal to ask before the arm moves; "
+                         "add --yes to start it (or --dry-run)")
+    devices = prof.devices
+    arm = devices.get("arm", "?")
+    if arm != "mock":
+        arm += f" at {prof.section('arm').get('host', '?')}"
+    lines = [f"flexflip: {what} on a real rig (profile {prof.name})",
+             f"  profile    {prof.source}",
+             f"  trials     {n_trials if n_trials is not None else 'those left in the shared run'}",
+             f"  rig time   ≈ {hms(rig_time_s) if rig_time_s is not None else 'unknown'}",
+             f"  devices    arm {arm}, regulators {devices.get('regulators', '?')},",
+             f"             camera {devices.get('camera', '?')}, localizer {devices.get('localizer', '?')}, "
+             f"judge {devices.get('judge', '?')}"]
+    typer.echo("\n".join(lines), err=True)
+    if not typer.confirm("Start moving the arm?", default=False, err=True):
+        raise InputError("not started: the answer was no (nothing was written)")

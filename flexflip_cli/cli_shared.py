@@ -8,7 +8,7 @@ from typing import Annotated, Iterator, Optional
 
 import typer
 
-from flexflip_cli.cli_common import check_bounds
+from flexflip_cli.cli_common import YesOpt, check_bounds, confirm_real_start
 from flexflip_cli.errors import FlexflipError, InputError
 
 MAX_REAL_TIME_FACTOR = 100.0  # `worker --real-time-factor`: a mock trial paced at most 100 × its rig time
@@ -106,7 +106,7 @@ def _no_decisions(display):
 
 
 def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: bool, adaptive=None,
-                 as_json: bool = False) -> None:
+                 as_json: bool = False, confirm=None) -> None:
     """`sweep --store URL --run NAME [--adaptive]`: create the shared run (plan, or every candidate
     of an adaptive one, checked first), then work it."""
     from flexflip_cli import sweeps
@@ -118,6 +118,8 @@ def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: b
     else:
         trials, manifest = sweeps.plan_run(prof, spec, order, seed, label=label, command="sweep")
         what = f"{len(trials)} trials"
+    if confirm is not None:  # the question before a real rig moves, before the shared run is created
+        confirm(prof, adaptive.max_trials if adaptive is not None else len(trials), manifest["estimated_rig_time_s"])
     create_shared_run(ref, manifest, trials)
     typer.echo(f"run        {ref} created ({what}); more rigs: flexflip worker --store URL --run {ref.name} --profile P",
                err=True)
@@ -133,6 +135,7 @@ def worker(
         "--real-time-factor", help="Mock rig only: phase waits also take this × their rig time in wall time (0 to 100).")] = 0.0,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show the progress bar.")] = True,
     as_json: Annotated[bool, typer.Option("--json", help="Print how this rig's share ended as one JSON object.")] = False,
+    yes: YesOpt = False,
 ) -> None:
     """Join a shared run from this rig and work it until no trial is left. Exit 3 if the store is unreachable."""
     from flexflip_cli import sweeps
@@ -143,6 +146,7 @@ def worker(
         prof = sweeps.prepare_profile(profile, dry_run)
         if real_time_factor and not prof.is_mock:
             raise InputError("--real-time-factor paces a mock rig; use it with --dry-run or a mock profile")
+        confirm_real_start(prof, None, None, yes=yes, what=f"worker on shared run {ref.name}")
         work_shared(ref, prof, progress=progress, real_time_factor=real_time_factor, as_json=as_json)
     except FlexflipError as exc:
         raise _fail(exc) from None

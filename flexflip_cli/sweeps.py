@@ -19,6 +19,10 @@ if TYPE_CHECKING:
     from flexflip_cli.adaptive.planner import AdaptivePlanner, AdaptiveSettings
 
 
+# The CLI's question before a real rig's first move: (profile, trials, rig time in s) -> None or InputError.
+Confirm = Callable[[Profile, Any, Any], None]
+
+
 def prepare_profile(path: Path | None, dry_run: bool, outcome_model: str | None = None) -> Profile:
     """Load a profile; a dry run mocks every device, and may pick the mock's outcome model."""
     from dataclasses import replace
@@ -59,9 +63,13 @@ def create_run(
     command: str = "sweep",
     extra: dict | None = None,
     sentinel: SentinelSpec | None = None,
+    confirm: Confirm | None = None,
 ) -> RunStore:
-    """Plan and check everything, then create the run; bad input writes nothing."""
+    """Plan and check everything, then create the run; bad input writes nothing. `confirm` (the
+    CLI's question before a real rig moves) is asked last, before anything is written."""
     trials, manifest = plan_run(prof, spec, order, seed, label=label, command=command, extra=extra, sentinel=sentinel)
+    if confirm is not None:
+        confirm(prof, len(trials), manifest["estimated_rig_time_s"])
     return RunStore.create(out, manifest, trials, sync=journal_sync(prof))
 
 
@@ -99,10 +107,12 @@ def plan_run(
 
 def create_adaptive_run(
     out: Path, prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int, *, label: str = "",
-    sentinel: SentinelSpec | None = None,
+    sentinel: SentinelSpec | None = None, confirm: Confirm | None = None,
 ) -> RunStore:
     """An adaptive run: every candidate configuration checked now, the plan grown batch by batch."""
     manifest = adaptive_manifest(prof, spec, settings, seed, label=label, sentinel=sentinel)
+    if confirm is not None:
+        confirm(prof, settings.max_trials, manifest["estimated_rig_time_s"])
     return RunStore.create(out, manifest, [], sync=journal_sync(prof))
 
 
@@ -196,13 +206,21 @@ def planner_for(store: RunStore, on_decision: Callable[[dict[str, Any]], None] |
                            SentinelSpec.from_mapping(sentinel) if sentinel else None)
 
 
-def open_run(path: Path) -> tuple[RunStore, Profile]:
+def open_run(path: Path, confirm: Confirm | None = None) -> tuple[RunStore, Profile]:
+    """Reopen a run to resume it; `confirm` is asked (with the trials left) before it is opened."""
     from flexflip_cli.store import MANIFEST, read_manifest, validate_manifest
 
     manifest = read_manifest(path)
     validate_manifest(manifest, Path(path) / MANIFEST)
     prof = profile_from_manifest(manifest["profile"], f"{path}/manifest.json", bool(manifest.get("dry_run")))
     check_preconditions(prof)
+    if confirm is not None and not prof.is_mock:
+        from flexflip_cli.analysis.status import read_status
+
+        st = read_status(path)
+        left = max(0, st.planned - st.done)
+        per_trial = float(manifest.get("estimated_rig_time_s") or 0.0) / max(1, int(manifest.get("n_trials") or 1))
+        confirm(prof, left, per_trial * left)
     return RunStore.open(path, sync=journal_sync(prof)), prof
 
 

@@ -76,7 +76,7 @@ def test_a_signal_during_the_connection_check_leaves_no_child(tmp_path, command,
         profile = ur_profile(tmp_path, host)
         args = ["check", "--profile", str(profile)] if command == "check" else [
             "sweep", "--profile", str(profile), "--out", str(tmp_path / "run"),
-            "--x", "60", "--z", "127", "--theta", "6", "--repeats", "1", "--no-progress"]
+            "--x", "60", "--z", "127", "--theta", "6", "--repeats", "1", "--no-progress", "--yes"]
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         proc = subprocess.Popen([sys.executable, "-m", "flexflip_cli", *args], env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -93,7 +93,7 @@ def test_resuming_without_a_terminal_is_refused_before_anything_moves(tmp_path):
         prof = profile(tmp_path, judge="operator", port=port)
         run = tmp_path / "run"
         answered = _at_a_terminal(["sweep", "--profile", str(prof), "--out", str(run), "--x", "60:70:10", "--z", "127",
-                                   "--theta", "6", "--repeats", "1", "--no-progress"], answer="s")
+                                   "--theta", "6", "--repeats", "1", "--no-progress", "--yes"], answer="s")
         assert answered.returncode == 130, answered.stderr  # one trial judged, then Ctrl-C
         before = list(bridge.received)
         r = flexflip("sweep", "--resume", run, "--no-progress", stdin=subprocess.DEVNULL)

@@ -42,7 +42,7 @@ def serial_profile(tmp_path: Path, port: str) -> Path:
 
 def sweep(*args: str) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen([sys.executable, "-m", "flexflip_cli", "sweep", *args], env=env,
+    return subprocess.Popen([sys.executable, "-m", "flexflip_cli", "sweep", *args, "--yes"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -51,7 +51,7 @@ def hand_rotation(theta_deg: float) -> Pose:
 def sweep(profile: Path, out: Path, *args: str) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     return subprocess.Popen([sys.executable, "-m", "flexflip_cli", "sweep", "--profile", str(profile),
-                             "--out", str(out), "--no-progress", "--seed", "1", *args],
+                             "--out", str(out), "--no-progress", "--seed", "1", "--yes", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
@@ -163,7 +163,7 @@ def test_a_safety_stop_mid_sweep_is_a_fault_the_rig_is_made_safe_and_the_sweep_r
         stopped_log = emu.log()
         recover(emu, fault)
         resumed = subprocess.run([sys.executable, "-m", "flexflip_cli", "sweep", "--resume", str(run),
-                                  "--no-progress"], capture_output=True, text=True, timeout=300,
+                                  "--no-progress", "--yes"], capture_output=True, text=True, timeout=300,
                                  env={**os.environ, "PYTHONPATH": str(ROOT)})
     words = fault.replace("_", " ")
     assert proc.returncode == 3
