@@ -463,21 +463,51 @@ def _read_each(runs, store, run_name) -> list:
 
 
 def stop(
-    run: Annotated[Path, typer.Argument(help="Run directory of a sweep running on this host.")],
+    run: Annotated[Optional[Path], typer.Argument(help="Run directory of a sweep running on this host.")] = None,
     wait: Annotated[bool, typer.Option("--wait/--no-wait", help="Wait until the sweep has stopped.")] = True,
+    store: StoreOpt = None,
+    run_name: RunNameOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Stop a running sweep as a first Ctrl-C would: it finishes its trial, makes the rig safe and stops (resumable)."""
+    from flexflip_cli.cli_shared import source_of
     from flexflip_cli.cli_status import request_stop, wait_stopped
 
     try:
+        source = source_of(run, store, run_name, "a run directory")
+        if not isinstance(source, Path):
+            _stop_shared(source, wait, as_json)
+            return
         owner = request_stop(run)
         typer.echo(f"flexflip: asked the sweep (pid {owner.pid}) to finish its trial and stop", err=True)
         if not wait:
+            if as_json:
+                typer.echo(json.dumps({"run": str(run), "asked": [owner.pid], "state": None}))
             return
         live = wait_stopped(run)
     except FlexflipError as exc:
         raise _fail(exc) from None
-    typer.echo(f"{run}: {live.describe()}")
+    typer.echo(json.dumps({"run": str(run), "asked": [owner.pid], "state": live.state}) if as_json
+               else f"{run}: {live.describe()}")
+
+
+def _stop_shared(ref, wait: bool, as_json: bool, interval_s: float = 0.5) -> None:
+    """`stop --store URL --run R`: every worker of the shared run asked; with --wait, until none works it."""
+    from flexflip_cli.shared_store import read_shared_status, request_stop
+
+    asked = request_stop(ref)
+    typer.echo(f"flexflip: asked {len(asked)} worker{'s' if len(asked) != 1 else ''} of {ref.name} to finish "
+               "their trial and stop", err=True)
+    st = None
+    while wait:
+        st = read_shared_status(ref)
+        if not any(r["worker"] in asked and r["state"] in ("running", "stopping", "paused") for r in st["rigs"]):
+            break
+        time.sleep(interval_s)
+    if as_json:
+        typer.echo(json.dumps({"run": ref.name, "asked": asked, "state": st["state"] if st else None}))
+    elif st is not None:
+        typer.echo(f"{ref.name}: {st['state']}: {st['done']}/{st['planned']} trials done")
 
 
 COMPARE_METHODS = ("band", "threshold")

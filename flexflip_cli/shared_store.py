@@ -345,6 +345,8 @@ class SharedRunStore:
         self.worker = f"{rig.host}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.notify = notify or (lambda msg: None)
         self.should_stop: Callable[[], bool] = lambda: False
+        # `flexflip stop --store URL --run R` (request_stop): what the heartbeat calls when it reads it.
+        self.on_stop_request: Callable[[], None] = lambda: None
         # Whether this rig may run a trial (its profile's limits); trials appended after the worker
         # joined (an adaptive batch) are checked as they are claimed, and a refused one is left
         # in the queue for a rig that can run it.
@@ -390,6 +392,8 @@ class SharedRunStore:
         try:
             self._release(f"worker {self.worker} stopped during this trial")
             status = "finished" if self._nothing_left() else self._status
+            if status == "finished" and self.should_stop():  # asked to stop (Ctrl-C, `flexflip stop`) with trials left
+                status = "stopped"
             self.conn.execute(
                 "UPDATE flexflip_workers SET status = %s, current_trial = NULL, last_seen = now(), rig_time_s = %s"
                 " WHERE run = %s AND worker = %s",
@@ -460,8 +464,8 @@ class SharedRunStore:
                     self.record_attempt(self._in_flight, 0, "aborted", "the run store was unreachable during this trial",
                                         _utc_now(), 0.0)
             self.conn.execute(
-                "UPDATE flexflip_workers SET status = 'running', last_seen = now() WHERE run = %s AND worker = %s",
-                (self.ref.name, self.worker),
+                f"UPDATE flexflip_workers SET status = {_KEEP_STOPPING}, last_seen = now() WHERE run = %s AND worker = %s",
+                ("running", "running", self.ref.name, self.worker),
             )
         self.notify("flexflip: the run store is back; going on")
 
@@ -486,12 +490,14 @@ class SharedRunStore:
                         # 'done': our own commit raced this beat; anything else: taken over.
                         if (row is None or row[0] != "done") and self._claimed == claimed:
                             self._claim_lost.set()
-                conn.execute(
-                    "UPDATE flexflip_workers SET last_seen = now(), current_trial = %s, rig_time_s = %s, status = %s"
-                    " WHERE run = %s AND worker = %s",
-                    (self._in_flight, self._rig_time_s, self._status, self.ref.name, self.worker),
-                )
+                row = conn.execute(
+                    "UPDATE flexflip_workers SET last_seen = now(), current_trial = %s, rig_time_s = %s,"
+                    f" status = {_KEEP_STOPPING} WHERE run = %s AND worker = %s RETURNING status",
+                    (self._in_flight, self._rig_time_s, self._status, self._status, self.ref.name, self.worker),
+                ).fetchone()
                 self._lost.clear()
+                if row is not None and row[0] == STOPPING:
+                    self.on_stop_request()
             except Exception:  # noqa: BLE001 - any failure here means: the store is not reachable now
                 self._lost.set()
                 if conn is not None:
@@ -763,8 +769,9 @@ class SharedRunStore:
             self._rig_time_s = float(extra["rig_time_s"])
         with self._db():
             self.conn.execute(
-                "UPDATE flexflip_workers SET status = %s, rig_time_s = %s, last_seen = now() WHERE run = %s AND worker = %s",
-                (status, self._rig_time_s, self.ref.name, self.worker),
+                f"UPDATE flexflip_workers SET status = {_KEEP_STOPPING}, rig_time_s = %s, last_seen = now()"
+                " WHERE run = %s AND worker = %s",
+                (status, status, self._rig_time_s, self.ref.name, self.worker),
             )
 
 
@@ -827,6 +834,35 @@ def read_table(ref: SharedRun, table: str):
     return df
 
 
+# A worker asked to stop (`flexflip stop --store`): it finishes its trial, then stops. The state
+# stays until the worker writes a final one (stopped, finished, ...); 'running' or 'paused' from
+# the worker itself do not overwrite it, so a request is never lost between two heartbeats.
+STOPPING = "stopping"
+_KEEP_STOPPING = (f"CASE WHEN status = '{STOPPING}' AND %s IN ('running', 'paused') THEN status ELSE %s END")
+
+
+def request_stop(ref: SharedRun) -> list[str]:
+    """Ask every live worker of the shared run to finish its trial and stop (resumable: a worker
+    started later works on); the workers asked. InputError when none is working the run."""
+    conn = connect(ref.url)
+    try:
+        if not _has_schema(conn):
+            raise StoreError(f"no run named {ref.name!r} in the store (it holds no flexflip runs)")
+        with conn.transaction():
+            _run_row(conn, ref.name)
+            asked = conn.execute(
+                f"UPDATE flexflip_workers SET status = '{STOPPING}' WHERE run = %s AND status IN ('running', 'paused')"
+                " AND (lease_s IS NULL OR last_seen > now() - make_interval(secs => lease_s)) RETURNING worker",
+                (ref.name,)).fetchall()
+    except _db_errors() as exc:
+        raise _lost(exc, ref.url) from None
+    finally:
+        conn.close()
+    if not asked:
+        raise InputError(f"no worker is working shared run {ref.name!r}: nothing to stop")
+    return [w[0] for w in asked]
+
+
 def read_shared_status(ref: SharedRun) -> dict[str, Any]:
     """Progress of a shared run in one snapshot: totals, claims, and one entry per rig (worker)."""
     conn = connect(ref.url)
@@ -867,7 +903,7 @@ def read_shared_status(ref: SharedRun) -> dict[str, Any]:
     for w in workers:
         silent_s, lease = float(w[7]), float(w[8])
         status = w[4]
-        if status == "running" and lease and silent_s > lease:
+        if status in ("running", STOPPING) and lease and silent_s > lease:
             status = "lost"  # no heartbeat for a whole lease: the process is gone
         rigs.append({
             "worker": w[0], "rig_profile": w[1], "rig_profile_hash": w[2], "rig_host": w[3], "state": status,
@@ -880,7 +916,7 @@ def read_shared_status(ref: SharedRun) -> dict[str, Any]:
             "current_trial": None, "rig_time_s": None, "last_seen_s": None,
             "trials": int(p[2]), "successes": int(p[3]), "counted": int(p[4]), "faults": int(p[5]),
         })
-    running = any(r["state"] == "running" for r in rigs)
+    running = any(r["state"] in ("running", STOPPING) for r in rigs)
     if done == planned and planned and not design_open:
         state = "finished"
     elif running:

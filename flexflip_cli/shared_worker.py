@@ -118,6 +118,13 @@ def open_worker(ref: SharedRun, prof: Profile, *, notify: Callable[[str], None] 
     return store
 
 
+def _asked_to_stop(control: StopControl, notify: Callable[[str], None]) -> None:
+    """`flexflip stop --store` reached this worker (its heartbeat read it): a first Ctrl-C's stop."""
+    if not control.stop_requested:
+        control.request_stop()
+        notify("flexflip: asked to stop (flexflip stop): finishing the current trial, then stopping")
+
+
 def run_worker(
     store: SharedRunStore,
     prof: Profile,
@@ -138,6 +145,7 @@ def run_worker(
     notify = notify or (lambda msg: print(msg, file=sys.stderr))
     store.notify = notify
     store.should_stop = lambda: control.stop_requested
+    store.on_stop_request = lambda: _asked_to_stop(control, notify)
     guarded = interlock_rig(rig, store.check_link, real_time_factor)
     wall0 = time.monotonic()
     try:
