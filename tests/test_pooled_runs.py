@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from helpers import PAPER_PROFILE, invoke, tree
+from helpers import PAPER_PROFILE, docs_text, invoke, tree
 from tests.synthetic import PlantedBand, make_band_trials, write_run
 
 SMALL = ["--x", "50:70:10", "--z", "120:130:2", "--theta", "0:12:2", "--repeats", "2", "--no-progress"]
@@ -118,11 +118,9 @@ def test_two_halves_of_one_planted_data_set_pooled_recover_the_truth_as_the_whol
 
 
 def test_the_readme_quotes_the_pooled_line_its_tour_prints(tmp_path) -> None:
-    from helpers import ROOT
-
     grid = ["--x", "50:70:10", "--z", "120:130:1", "--theta", "0:12:2", "--repeats", "3", "--no-progress"]
     assert invoke("sweep", *grid, "--order", "serpentine", "--out", tmp_path / "b").exit_code == 0
     assert invoke("sweep", *grid, "--seed", "2", "--out", tmp_path / "b2").exit_code == 0
     line = invoke("fit", tmp_path / "b", tmp_path / "b2", "--n-boot", "0").stdout.splitlines()[0]
-    readme = " ".join((ROOT / "README.md").read_text().split())
+    readme = " ".join(docs_text().split())
     assert f"`{line}`".replace("pooled   ", "pooled ") in readme.replace("pooled   ", "pooled "), line
