@@ -3,6 +3,13 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import settings
+
+# No per-example deadline: a test's speed is a benchmark's business, and on a busy shared machine
+# an example that takes 260 ms once and 100 ms on its replay is not a failure of the code
+# (hypothesis then reports it as flaky). Each test's own `@settings` still sets its examples.
+settings.register_profile("flexflip", deadline=None)
+settings.load_profile("flexflip")
 
 
 @pytest.fixture(scope="session")
