@@ -493,7 +493,8 @@ def stop(
 
 def _stop_shared(ref, wait: bool, as_json: bool, interval_s: float = 0.5) -> None:
     """`stop --store URL --run R`: every worker of the shared run asked; with --wait, until none works it."""
-    from flexflip_cli.shared_store import read_shared_status, request_stop
+    from flexflip_cli.shared_stop import request_stop
+    from flexflip_cli.shared_store import read_shared_status
 
     asked = request_stop(ref)
     typer.echo(f"flexflip: asked {len(asked)} worker{'s' if len(asked) != 1 else ''} of {ref.name} to finish "

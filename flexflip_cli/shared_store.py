@@ -90,6 +90,12 @@ _SCHEMA_LOCK = 0x666C6578  # advisory lock id: two first workers never race on C
 
 _PLAN_COLUMNS = ("trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "batch")
 
+# A worker asked to stop (shared_stop.request_stop): it finishes its trial, then stops. The state
+# stays until the worker writes a final one (stopped, finished, ...); 'running' or 'paused' from
+# the worker itself do not overwrite it, so a request is never lost between two heartbeats.
+STOPPING = "stopping"
+_KEEP_STOPPING = (f"CASE WHEN status = '{STOPPING}' AND %s IN ('running', 'paused') THEN status ELSE %s END")
+
 
 def _planned(row) -> PlannedTrial:
     """A plan row as a PlannedTrial (with its batch number where PlannedTrial has one)."""
@@ -832,35 +838,6 @@ def read_table(ref: SharedRun, table: str):
     if table == "trials":
         df = df.drop(columns=["committed_at"])
     return df
-
-
-# A worker asked to stop (`flexflip stop --store`): it finishes its trial, then stops. The state
-# stays until the worker writes a final one (stopped, finished, ...); 'running' or 'paused' from
-# the worker itself do not overwrite it, so a request is never lost between two heartbeats.
-STOPPING = "stopping"
-_KEEP_STOPPING = (f"CASE WHEN status = '{STOPPING}' AND %s IN ('running', 'paused') THEN status ELSE %s END")
-
-
-def request_stop(ref: SharedRun) -> list[str]:
-    """Ask every live worker of the shared run to finish its trial and stop (resumable: a worker
-    started later works on); the workers asked. InputError when none is working the run."""
-    conn = connect(ref.url)
-    try:
-        if not _has_schema(conn):
-            raise StoreError(f"no run named {ref.name!r} in the store (it holds no flexflip runs)")
-        with conn.transaction():
-            _run_row(conn, ref.name)
-            asked = conn.execute(
-                f"UPDATE flexflip_workers SET status = '{STOPPING}' WHERE run = %s AND status IN ('running', 'paused')"
-                " AND (lease_s IS NULL OR last_seen > now() - make_interval(secs => lease_s)) RETURNING worker",
-                (ref.name,)).fetchall()
-    except _db_errors() as exc:
-        raise _lost(exc, ref.url) from None
-    finally:
-        conn.close()
-    if not asked:
-        raise InputError(f"no worker is working shared run {ref.name!r}: nothing to stop")
-    return [w[0] for w in asked]
 
 
 def read_shared_status(ref: SharedRun) -> dict[str, Any]:
