@@ -13,7 +13,7 @@ mode, so it is safe beside a sweep that is writing the same run.
 from __future__ import annotations
 
 import sqlite3
-from typing import Any
+from typing import Any, Iterable
 
 TABLE = "exclusions"
 CREATE_TABLE = (f"CREATE TABLE IF NOT EXISTS {TABLE} (id INTEGER PRIMARY KEY AUTOINCREMENT,"
@@ -27,9 +27,14 @@ def active_exclusions(conn: sqlite3.Connection) -> dict[int, dict[str, str]]:
     has = conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (TABLE,)).fetchone()
     if not has:
         return {}
+    return fold_exclusions(conn.execute(f"SELECT trial_index, action, reason, who, at FROM {TABLE} ORDER BY id"))
+
+
+def fold_exclusions(rows: Iterable[tuple]) -> dict[int, dict[str, str]]:
+    """The exclusions in force after these (trial_index, action, reason, who, at) rows, in the
+    order they were written (a run directory's journal or a shared store's table)."""
     active: dict[int, dict[str, str]] = {}
-    for trial, action, reason, who, at in conn.execute(
-            f"SELECT trial_index, action, reason, who, at FROM {TABLE} ORDER BY id"):
+    for trial, action, reason, who, at in rows:
         if action == "exclude":
             active[int(trial)] = {"reason": reason, "who": who, "at": at}
         else:

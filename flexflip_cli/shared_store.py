@@ -50,7 +50,7 @@ CREATE TABLE IF NOT EXISTS flexflip_plan (
     run TEXT NOT NULL REFERENCES flexflip_runs(run) ON DELETE CASCADE, trial_index INTEGER NOT NULL,
     config_index INTEGER NOT NULL, repeat INTEGER NOT NULL,
     x_mm DOUBLE PRECISION NOT NULL, z_mm DOUBLE PRECISION NOT NULL, theta_deg DOUBLE PRECISION NOT NULL,
-    batch INTEGER NOT NULL DEFAULT 0,
+    batch INTEGER DEFAULT 0, sentinel INTEGER NOT NULL DEFAULT 0 CHECK (sentinel IN (0, 1)),
     state TEXT NOT NULL DEFAULT 'queued' CHECK (state IN ('queued', 'claimed', 'done')),
     owner TEXT, claimed_at TIMESTAMPTZ, lease_expires_at TIMESTAMPTZ,
     PRIMARY KEY (run, trial_index));
@@ -66,6 +66,7 @@ CREATE TABLE IF NOT EXISTS flexflip_trials (
     tcp_x_mm DOUBLE PRECISION, tcp_y_mm DOUBLE PRECISION, tcp_z_mm DOUBLE PRECISION,
     p1_readback_mpa DOUBLE PRECISION, p2_readback_mpa DOUBLE PRECISION, phase_s TEXT, evidence TEXT,
     rig_profile TEXT, rig_profile_hash TEXT, rig_host TEXT, worker TEXT, batch INTEGER,
+    sentinel INTEGER DEFAULT 0 CHECK (sentinel IN (0, 1)),
     committed_at TIMESTAMPTZ NOT NULL DEFAULT now(),
     PRIMARY KEY (run, trial_index),
     FOREIGN KEY (run, trial_index) REFERENCES flexflip_plan(run, trial_index) ON DELETE CASCADE);
@@ -77,8 +78,15 @@ CREATE TABLE IF NOT EXISTS flexflip_attempts (
 CREATE INDEX IF NOT EXISTS flexflip_attempts_trial ON flexflip_attempts (run, trial_index);
 CREATE TABLE IF NOT EXISTS flexflip_batches (
     run TEXT NOT NULL REFERENCES flexflip_runs(run) ON DELETE CASCADE, batch INTEGER NOT NULL,
-    n_trials_before INTEGER NOT NULL, created_at TEXT NOT NULL, decision JSONB NOT NULL,
+    n_trials_before INTEGER NOT NULL, created_at TEXT NOT NULL, decision JSONB NOT NULL, decision_text TEXT,
     PRIMARY KEY (run, batch));
+CREATE TABLE IF NOT EXISTS flexflip_exclusions (
+    id BIGSERIAL PRIMARY KEY, run TEXT NOT NULL REFERENCES flexflip_runs(run) ON DELETE CASCADE,
+    trial_index INTEGER NOT NULL, action TEXT NOT NULL CHECK (action IN ('exclude', 'include')),
+    reason TEXT NOT NULL, who TEXT NOT NULL, at TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS flexflip_events (
+    id BIGSERIAL PRIMARY KEY, run TEXT NOT NULL REFERENCES flexflip_runs(run) ON DELETE CASCADE,
+    line TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS flexflip_workers (
     run TEXT NOT NULL REFERENCES flexflip_runs(run) ON DELETE CASCADE, worker TEXT NOT NULL,
     rig_profile TEXT, rig_profile_hash TEXT, rig_host TEXT, pid INTEGER,
@@ -88,22 +96,31 @@ CREATE TABLE IF NOT EXISTS flexflip_workers (
 """
 _SCHEMA_LOCK = 0x666C6578  # advisory lock id: two first workers never race on CREATE TABLE
 
-_PLAN_COLUMNS = ("trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "batch")
+# A store made by an older flexflip gets what it lacks when a run is next created, pushed or
+# worked in it (each step only if missing: an ALTER takes a lock that would stall the workers).
+# Its runs read as before: no sentinel trial, no exclusion, no event, a decision's text as JSONB
+# gives it back.
+_MIGRATIONS = (
+    ("flexflip_plan", "sentinel", "ALTER TABLE flexflip_plan ADD COLUMN sentinel INTEGER NOT NULL DEFAULT 0"),
+    ("flexflip_trials", "sentinel", "ALTER TABLE flexflip_trials ADD COLUMN sentinel INTEGER DEFAULT 0"),
+    ("flexflip_batches", "decision_text", "ALTER TABLE flexflip_batches ADD COLUMN decision_text TEXT"),
+)
+# A pushed grid run's plan keeps its batch NULL (the SQLite journal's), so push + pull is exact.
+_BATCH_NULLABLE = "ALTER TABLE flexflip_plan ALTER COLUMN batch DROP NOT NULL"
+
+_PLAN_COLUMNS = ("trial_index", "config_index", "repeat", "x_mm", "z_mm", "theta_deg", "batch", "sentinel")
 
 
 def _planned(row) -> PlannedTrial:
-    """A plan row as a PlannedTrial (with its batch number where PlannedTrial has one)."""
-    t = PlannedTrial(int(row[0]), int(row[1]), int(row[2]), row[3], row[4], row[5])
-    if "batch" in getattr(PlannedTrial, "__dataclass_fields__", {}):
-        from dataclasses import replace
-
-        t = replace(t, batch=row[6])
-    return t
+    """A plan row (`_PLAN_COLUMNS`) as a PlannedTrial."""
+    batch = row[6]
+    return PlannedTrial(int(row[0]), int(row[1]), int(row[2]), row[3], row[4], row[5],
+                        None if batch is None else int(batch), sentinel=bool(row[7]))
 
 
-def _batch_of(t: PlannedTrial, default: int) -> int:
-    batch = getattr(t, "batch", None)
-    return default if batch is None else int(batch)
+def _batch_of(t: PlannedTrial, default: int | None) -> int | None:
+    return default if t.batch is None else int(t.batch)
+
 _ISO = "YYYY-MM-DD\"T\"HH24:MI:SS.MS\"+00:00\""  # the SQLite journal's started_at format, in UTC
 
 
@@ -121,8 +138,9 @@ class SharedRun:
         return f"{redact(self.url)} run {self.name}"
 
     def read_trials(self):
-        """The final trial rows, in run order, as the SQLite journal's DataFrame (plus worker, batch)."""
-        return read_table(self, "trials")
+        """The final trial rows, in run order, as the SQLite journal's DataFrame (plus worker), as
+        `flexflip exclude` left them."""
+        return read_shared_trials(self)
 
     def read_manifest(self) -> dict[str, Any]:
         """The run's manifest, as `manifest.json` holds a local run's."""
@@ -207,9 +225,38 @@ def _db_errors():
 
 
 def ensure_schema(conn) -> None:
+    """The store's tables, made on first use, and what an older flexflip's store lacks added."""
+    if _schema_current(conn):
+        return
     with conn.transaction():
         conn.execute("SELECT pg_advisory_xact_lock(%s)", (_SCHEMA_LOCK,))
         conn.execute(_SCHEMA)
+        for table, column, alter in _MIGRATIONS:
+            if not _has_column(conn, table, column):
+                conn.execute(alter)
+        nullable = conn.execute(
+            "SELECT NOT attnotnull FROM pg_attribute WHERE attrelid = to_regclass('flexflip_plan') AND attname = 'batch'"
+        ).fetchone()[0]
+        if not nullable:
+            conn.execute(_BATCH_NULLABLE)
+
+
+def _has_column(conn, table: str, column: str) -> bool:
+    return conn.execute(
+        "SELECT 1 FROM pg_attribute WHERE attrelid = to_regclass(%s) AND attname = %s AND NOT attisdropped",
+        (table, column)).fetchone() is not None
+
+
+def _schema_current(conn) -> bool:
+    """Whether every table and column of this flexflip's schema is there (one cheap query)."""
+    return conn.execute(
+        "SELECT to_regclass('flexflip_events') IS NOT NULL AND to_regclass('flexflip_exclusions') IS NOT NULL"
+        " AND (SELECT COUNT(*) FROM pg_attribute WHERE NOT attisdropped AND ("
+        "  (attrelid = to_regclass('flexflip_plan') AND attname = 'sentinel')"
+        "  OR (attrelid = to_regclass('flexflip_trials') AND attname = 'sentinel')"
+        "  OR (attrelid = to_regclass('flexflip_batches') AND attname = 'decision_text')"
+        "  OR (attrelid = to_regclass('flexflip_plan') AND attname = 'batch' AND NOT attnotnull))) = 4"
+    ).fetchone()[0]
 
 
 def _run_row(conn, run: str) -> dict[str, Any]:
@@ -255,14 +302,17 @@ def create_shared_run(
         conn.close()
 
 
-def _insert_plan(conn, run: str, plan: list[PlannedTrial], batch: int, done: set[int] = frozenset()) -> None:
+def _insert_plan(conn, run: str, plan: list[PlannedTrial], batch: int | None, done: set[int] = frozenset()) -> None:
+    """COPY planned trials into the queue; a trial without a batch number gets `batch` (None:
+    kept without one, as a pushed grid run's plan)."""
     with conn.cursor().copy(
-        "COPY flexflip_plan (run, trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch, state) FROM STDIN"
+        "COPY flexflip_plan (run, trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch, sentinel, state)"
+        " FROM STDIN"
     ) as copy:
         for t in plan:
             state = "done" if t.trial_index in done else "queued"
             copy.write_row((run, t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg,
-                            _batch_of(t, batch), state))
+                            _batch_of(t, batch), int(t.sentinel), state))
 
 
 def append_plan(ref: SharedRun, trials: list[PlannedTrial], batch: int, *, design_open: bool | None = None) -> None:
@@ -365,6 +415,7 @@ class SharedRunStore:
             if not _has_schema(self.conn):
                 raise StoreError(f"no run named {ref.name!r} in the store (it holds no flexflip runs)")
             self.manifest = _run_row(self.conn, ref.name)
+            ensure_schema(self.conn)  # a run made by an older flexflip: its store gets the sentinel columns
         except BaseException:
             self.conn.close()
             raise
@@ -628,10 +679,10 @@ class SharedRunStore:
                 if taken:
                     return False
                 n_before = self.conn.execute("SELECT COUNT(*) FROM flexflip_plan WHERE run = %s", (self.ref.name,)).fetchone()[0]
+                text = json.dumps({**decision, "planned_by": self.worker}, default=float)
                 self.conn.execute(
-                    "INSERT INTO flexflip_batches (run, batch, n_trials_before, created_at, decision) VALUES (%s, %s, %s, %s, %s)",
-                    (self.ref.name, number, n_before, _utc_now(),
-                     json.dumps({**decision, "planned_by": self.worker}, default=float)),
+                    "INSERT INTO flexflip_batches (run, batch, n_trials_before, created_at, decision, decision_text)"
+                    " VALUES (%s, %s, %s, %s, %s, %s)", (self.ref.name, number, n_before, _utc_now(), text, text),
                 )
                 _insert_plan(self.conn, self.ref.name, trials, number)
         except psycopg.errors.UniqueViolation:
@@ -646,11 +697,19 @@ class SharedRunStore:
         return [r[0] for r in rows]
 
     def judged_trials(self) -> list[tuple[float, float, float, int]]:
-        """(x_mm, z_mm, theta_deg, success) of every success/failure trial of the run, in run order."""
+        """(x_mm, z_mm, theta_deg, success) of every success/failure trial but the sentinel's, in run order."""
         with self._db():
             return [tuple(r) for r in self.conn.execute(
                 "SELECT x_mm, z_mm, theta_deg, success FROM flexflip_trials WHERE run = %s AND success IS NOT NULL"
-                " ORDER BY trial_index", (self.ref.name,))]
+                " AND COALESCE(sentinel, 0) = 0 ORDER BY trial_index", (self.ref.name,))]
+
+    def sentinel_history(self) -> list[tuple[int, bool]]:
+        """(trial_index, success) of every judged sentinel trial, in run order (every rig's)."""
+        with self._db():
+            rows = self.conn.execute(
+                "SELECT trial_index, success FROM flexflip_trials WHERE run = %s AND sentinel = 1"
+                " AND outcome IN ('success', 'failure') ORDER BY trial_index", (self.ref.name,)).fetchall()
+        return [(int(i), bool(s)) for i, s in rows]
 
     def _reap_expired(self) -> int:
         """Return expired leases to the queue, recording each abandoned attempt as aborted."""
@@ -724,14 +783,14 @@ class SharedRunStore:
             with self.conn.transaction():
                 done = self.conn.execute(
                     "UPDATE flexflip_plan SET state = 'done', owner = NULL, lease_expires_at = NULL"
-                    " WHERE run = %s AND trial_index = %s AND owner = %s AND state = 'claimed' RETURNING batch",
+                    " WHERE run = %s AND trial_index = %s AND owner = %s AND state = 'claimed' RETURNING trial_index",
                     (self.ref.name, i, self.worker),
                 ).fetchone()
                 if done is None:
                     lost = True
                     raise _psycopg().Rollback()
-                extra = () if "batch" in TRIAL_COLUMNS else (done[0],)
-                self.conn.execute(_INSERT_TRIAL, (self.ref.name, *row.values(), *self.rig.values(), self.worker, *extra))
+                self.conn.execute(_INSERT_TRIAL, (self.ref.name, *row.values(), *self.rig.values(), self.worker,
+                                                  int(row.trial.sentinel)))
                 self.conn.execute(
                     "UPDATE flexflip_workers SET rig_time_s = %s, current_trial = NULL, last_seen = now()"
                     " WHERE run = %s AND worker = %s",
@@ -768,8 +827,8 @@ class SharedRunStore:
             )
 
 
-# The journal's columns, then the rig's, the worker and (unless the journal has it) the batch.
-_TRIAL_INSERT_COLUMNS = TRIAL_COLUMNS + RIG_COLUMNS + ("worker",) + (() if "batch" in TRIAL_COLUMNS else ("batch",))
+# The journal's columns, then the rig's, the worker and the sentinel flag.
+_TRIAL_INSERT_COLUMNS = TRIAL_COLUMNS + RIG_COLUMNS + ("worker", "sentinel")
 _INSERT_TRIAL = (
     f"INSERT INTO flexflip_trials (run, {', '.join(_TRIAL_INSERT_COLUMNS)})"
     f" VALUES ({', '.join(['%s'] * (len(_TRIAL_INSERT_COLUMNS) + 1))})"
@@ -803,28 +862,63 @@ def _utc_now() -> str:
 # --- reading a shared run whole (analysis, status, pull) ---------------------------------
 
 
-def read_table(ref: SharedRun, table: str):
-    """One table of a shared run as a DataFrame: `trials` (run order), `attempts`, `plan`, `workers`."""
+_ORDER = {"trials": "trial_index", "attempts": "id", "plan": "trial_index", "workers": "started_at",
+          "batches": "batch", "exclusions": "id", "events": "id"}
+# The tables a store made by an older flexflip may lack, read as empty.
+_ADDED_TABLES = {"exclusions": ["id", "trial_index", "action", "reason", "who", "at"], "events": ["id", "line"]}
+
+
+def read_tables(ref: SharedRun, *tables: str) -> dict[str, Any]:
+    """Tables of a shared run as DataFrames (the `run` column dropped), from one snapshot of the
+    store: `trials` (as committed, run order), `attempts`, `plan`, `workers`, `batches`,
+    `exclusions`, `events`."""
     import pandas as pd
 
-    order = {"trials": "trial_index", "attempts": "id", "plan": "batch, trial_index", "workers": "started_at",
-             "batches": "batch"}[table]
     conn = connect(ref.url)
+    frames = {}
     try:
         if not _has_schema(conn):
             raise StoreError(f"no run named {ref.name!r} in the store (it holds no flexflip runs)")
-        _run_row(conn, ref.name)
-        cur = conn.execute(f"SELECT * FROM flexflip_{table} WHERE run = %s ORDER BY {order}", (ref.name,))
-        columns = [d.name for d in cur.description]
-        df = pd.DataFrame(cur.fetchall(), columns=columns)
+        with conn.transaction():
+            conn.execute("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY")
+            _run_row(conn, ref.name)
+            for table in tables:
+                if table in _ADDED_TABLES and not conn.execute("SELECT to_regclass(%s) IS NOT NULL",
+                                                               (f"flexflip_{table}",)).fetchone()[0]:
+                    frames[table] = pd.DataFrame(columns=_ADDED_TABLES[table])
+                    continue
+                cur = conn.execute(f"SELECT * FROM flexflip_{table} WHERE run = %s ORDER BY {_ORDER[table]}", (ref.name,))
+                frames[table] = pd.DataFrame(cur.fetchall(), columns=[d.name for d in cur.description]).drop(
+                    columns=["run", "committed_at"], errors="ignore")
     except _db_errors() as exc:
         raise _lost(exc, ref.url) from None
     finally:
         conn.close()
-    df = df.drop(columns=["run"])
-    if table == "trials":
-        df = df.drop(columns=["committed_at"])
-    return df
+    return frames
+
+
+def read_table(ref: SharedRun, table: str):
+    """One table of a shared run as a DataFrame (`read_tables`)."""
+    return read_tables(ref, table)[table]
+
+
+def read_shared_trials(ref: SharedRun):
+    """The trial rows as the analyses read them: run order, `flexflip exclude`'s exclusions applied."""
+    from flexflip_cli.exclusions import apply_exclusions, fold_exclusions
+
+    frames = read_tables(ref, "trials", "exclusions")
+    excl = frames["exclusions"]
+    return apply_exclusions(frames["trials"], fold_exclusions(
+        excl[["trial_index", "action", "reason", "who", "at"]].itertuples(index=False, name=None)))
+
+
+def _active_exclusions(conn, run: str) -> dict[int, dict[str, str]]:
+    from flexflip_cli.exclusions import fold_exclusions
+
+    if not conn.execute("SELECT to_regclass('flexflip_exclusions') IS NOT NULL").fetchone()[0]:
+        return {}
+    return fold_exclusions(conn.execute(
+        "SELECT trial_index, action, reason, who, at FROM flexflip_exclusions WHERE run = %s ORDER BY id", (run,)))
 
 
 def read_shared_status(ref: SharedRun) -> dict[str, Any]:
@@ -841,6 +935,13 @@ def read_shared_status(ref: SharedRun) -> dict[str, Any]:
                 "SELECT state, COUNT(*) FROM flexflip_plan WHERE run = %s GROUP BY state", (ref.name,)).fetchall())
             outcomes = dict(conn.execute(
                 "SELECT outcome, COUNT(*) FROM flexflip_trials WHERE run = %s GROUP BY outcome", (ref.name,)).fetchall())
+            excluded = _active_exclusions(conn, ref.name)
+            if excluded:  # trials excluded after the fact count as excluded, as in a run directory's status
+                for outcome, n in conn.execute(
+                        "SELECT outcome, COUNT(*) FROM flexflip_trials WHERE run = %s AND trial_index = ANY(%s)"
+                        " GROUP BY outcome", (ref.name, sorted(excluded))).fetchall():
+                    outcomes[outcome] -= n
+                    outcomes["excluded"] = outcomes.get("excluded", 0) + n
             retried = conn.execute(
                 "SELECT COUNT(*) FROM flexflip_attempts WHERE run = %s AND outcome = 'fault'", (ref.name,)).fetchone()[0]
             workers = conn.execute(
@@ -923,24 +1024,27 @@ def format_shared_status(st: dict[str, Any]) -> str:
 
 
 def pull_run(ref: SharedRun, out) -> Any:
-    """Write the shared run as an ordinary run directory (manifest + SQLite journal), atomically."""
+    """Write the shared run as an ordinary run directory, atomically: the manifest, and a SQLite
+    journal with every row the store holds of the run (plan with its batches and sentinel trials,
+    trials, attempts, decisions, exclusions) and its events as `events.jsonl`."""
     import shutil
     import sqlite3
     import tempfile
     from pathlib import Path
 
+    from flexflip_cli.events import EVENTS_FILE
+    from flexflip_cli.exclusions import CREATE_TABLE as CREATE_EXCLUSIONS
     from flexflip_cli.store import JOURNAL, RunStore, utc_now
 
     out = Path(out)
     if out.exists():
         raise StoreError(f"{out} already exists; pull writes a new run directory")
     manifest = read_shared_manifest(ref)
-    plan_df = read_table(ref, "plan")
-    trials = read_table(ref, "trials")
-    attempts = read_table(ref, "attempts")
-    batches = read_table(ref, "batches")
-    plan = [PlannedTrial(int(r.trial_index), int(r.config_index), int(r.repeat), r.x_mm, r.z_mm, r.theta_deg)
-            for r in plan_df.itertuples()]
+    f = read_tables(ref, "plan", "trials", "attempts", "batches", "exclusions", "events")
+    plan_df = f["plan"] if "sentinel" in f["plan"].columns else f["plan"].assign(sentinel=0)  # an older store's
+    plan = [_planned([_plain(v) for v in r]) for r in plan_df[list(_PLAN_COLUMNS)].itertuples(index=False, name=None)]
+    trials = _without_empty(f["trials"], ("worker",))
+    attempts = _without_empty(f["attempts"].drop(columns=["id"]), ("worker", *RIG_COLUMNS))
     parent = out.resolve().parent
     parent.mkdir(parents=True, exist_ok=True)
     tmp_root = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".pull", dir=parent))
@@ -951,16 +1055,16 @@ def pull_run(ref: SharedRun, out) -> Any:
         store.close()
         conn = sqlite3.connect(tmp_root / "run" / JOURNAL)
         try:
-            _add_columns(conn, "plan", {"batch": "INTEGER"})
-            conn.executemany("UPDATE plan SET batch = ? WHERE trial_index = ?",
-                             list(zip(plan_df["batch"].astype(int).tolist(), plan_df["trial_index"].astype(int).tolist())))
             _copy_frame(conn, "trials", trials)
-            _copy_frame(conn, "attempts", attempts.drop(columns=["id"]))
-            if len(batches):
-                conn.execute(_SQLITE_BATCHES)
-                conn.executemany("INSERT INTO batches (batch, n_trials_before, created_at, decision) VALUES (?, ?, ?, ?)",
-                                 [(int(b.batch), int(b.n_trials_before), b.created_at, json.dumps(b.decision))
-                                  for b in batches.itertuples()])
+            _copy_frame(conn, "attempts", attempts)
+            conn.executemany("INSERT INTO batches (batch, n_trials_before, created_at, decision) VALUES (?, ?, ?, ?)",
+                             [(int(b.batch), int(b.n_trials_before), b.created_at,
+                               b.decision_text if isinstance(getattr(b, "decision_text", None), str) else json.dumps(b.decision))
+                              for b in f["batches"].itertuples()])
+            if len(f["exclusions"]):
+                conn.execute(CREATE_EXCLUSIONS)
+                conn.executemany("INSERT INTO exclusions (trial_index, action, reason, who, at) VALUES (?, ?, ?, ?, ?)",
+                                 [(int(e.trial_index), e.action, e.reason, e.who, e.at) for e in f["exclusions"].itertuples()])
             status = "finished" if len(trials) == len(plan) else "stopped"
             conn.executemany("INSERT OR REPLACE INTO state VALUES (?, ?)",
                              [("status", status), ("current_trial", ""), ("updated_at", utc_now()),
@@ -968,15 +1072,19 @@ def pull_run(ref: SharedRun, out) -> Any:
             conn.commit()
         finally:
             conn.close()
+        if len(f["events"]):
+            # Each stored line keeps its own end, so the file comes back byte for byte.
+            (tmp_root / "run" / EVENTS_FILE).write_text("".join(f["events"]["line"]), encoding="utf-8")
         os.rename(tmp_root / "run", out)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     return out
 
 
-# The SQLite journal's table of an adaptive design's decisions (as store.py defines it).
-_SQLITE_BATCHES = ("CREATE TABLE IF NOT EXISTS batches (batch INTEGER PRIMARY KEY, n_trials_before INTEGER NOT NULL,"
-                   " created_at TEXT NOT NULL, decision TEXT NOT NULL)")
+def _without_empty(df, columns: tuple[str, ...]):
+    """`df` without those of `columns` that hold no value (a store's columns a run directory lacks:
+    a pushed run's rows have no worker, so its pull has no worker column, as before the push)."""
+    return df.drop(columns=[c for c in columns if c in df.columns and df[c].isna().all()])
 
 
 def _add_columns(conn, table: str, columns: dict[str, str]) -> None:
@@ -993,20 +1101,21 @@ def _copy_frame(conn, table: str, df) -> None:
     kinds = {c: ("REAL" if pd.api.types.is_float_dtype(df[c]) else "INTEGER" if pd.api.types.is_integer_dtype(df[c])
                  else "TEXT") for c in df.columns}
     _add_columns(conn, table, kinds)
-    rows = [tuple(None if (isinstance(v, float) and math.isnan(v)) else (v.item() if hasattr(v, "item") else v)
-                  for v in rec) for rec in df.itertuples(index=False, name=None)]
+    rows = [tuple(_plain(v) for v in rec) for rec in df.itertuples(index=False, name=None)]
     cols = ", ".join(df.columns)
     conn.executemany(f"INSERT INTO {table} ({cols}) VALUES ({', '.join('?' * len(df.columns))})", rows)
 
 
 def push_run(run_dir, ref: SharedRun) -> int:
-    """Upload a local run (manifest, plan, trials, attempts) as a new shared run; returns its row count."""
+    """Upload a local run as a new shared run, in one transaction: manifest, plan (batches and
+    sentinel trials), trials, attempts, decisions, exclusions and events; returns its trial rows."""
     import fcntl
     from pathlib import Path
 
     import pandas as pd
 
     from flexflip_cli.analysis.journal import connect_readonly
+    from flexflip_cli.events import EVENTS_FILE
     from flexflip_cli.store import JOURNAL, read_manifest, utc_now
 
     check_run_name(ref.name)
@@ -1020,14 +1129,23 @@ def push_run(run_dir, ref: SharedRun) -> int:
             raise StoreError(f"{run_dir} is in use by a sweep; push it when the sweep has stopped") from None
         sq = connect_readonly(run_dir / JOURNAL)
         try:
+            sq.execute("BEGIN")  # every table from one committed state
+            tables = {r[0] for r in sq.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
             plan = pd.read_sql_query("SELECT * FROM plan ORDER BY trial_index", sq)
             trials = pd.read_sql_query("SELECT * FROM trials ORDER BY trial_index", sq)
             attempts = pd.read_sql_query("SELECT * FROM attempts ORDER BY id", sq)
             state = {r[0]: r[1] for r in sq.execute("SELECT key, value FROM state")}
-            has_batches = sq.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'batches'").fetchone()
-            batches = pd.read_sql_query("SELECT * FROM batches ORDER BY batch", sq) if has_batches else None
+            batches = sq.execute("SELECT batch, n_trials_before, created_at, decision FROM batches ORDER BY batch"
+                                 ).fetchall() if "batches" in tables else []
+            exclusions = sq.execute("SELECT trial_index, action, reason, who, at FROM exclusions ORDER BY id"
+                                    ).fetchall() if "exclusions" in tables else []
         finally:
             sq.close()
+        events_path = run_dir / EVENTS_FILE
+        # Each line with its own end (a torn last line has none); a NUL, which a kill can leave and
+        # PostgreSQL text cannot hold, is replaced.
+        text = events_path.read_bytes().decode("utf-8", "replace").replace("\x00", "\ufffd") if events_path.is_file() else ""
+        events = text.splitlines(keepends=True)
     finally:
         os.close(fd)
     rig = RigIdentity.of(manifest.get("profile") or {}, manifest.get("host"))
@@ -1035,14 +1153,20 @@ def push_run(run_dir, ref: SharedRun) -> int:
         if column not in trials.columns:
             trials[column] = value
         trials[column] = trials[column].where(trials[column].notna(), value)
+    cols = list(TRIAL_COLUMNS + RIG_COLUMNS + ("sentinel",))
+    for column in cols:  # a journal no sweep opened since these columns came
+        if column not in trials.columns:
+            trials[column] = 0 if column == "sentinel" else None
+    for column in ("batch", "sentinel"):
+        if column not in plan.columns:
+            plan[column] = 0 if column == "sentinel" else None
     current = state.get("current_trial", "")
     done = set(trials["trial_index"].astype(int).tolist())
     if current and int(current) not in done:
         attempts = pd.concat([attempts, pd.DataFrame([{
             "trial_index": int(current), "attempt": 0, "outcome": "aborted",
             "reason": "the sweep process ended during this trial", "started_at": utc_now(), "duration_s": 0.0}])])
-    planned = [PlannedTrial(int(r.trial_index), int(r.config_index), int(r.repeat), r.x_mm, r.z_mm, r.theta_deg)
-               for r in plan.itertuples()]
+    planned = [_planned([_plain(v) for v in r]) for r in plan[list(_PLAN_COLUMNS)].itertuples(index=False, name=None)]
     conn = connect(ref.url)
     try:
         ensure_schema(conn)
@@ -1053,14 +1177,7 @@ def push_run(run_dir, ref: SharedRun) -> int:
             full = {**manifest, "store": "postgresql", "run": ref.name,
                     "pushed_from": {"path": str(run_dir.resolve()), "pushed_at": utc_now()}}
             conn.execute("INSERT INTO flexflip_runs (run, manifest) VALUES (%s, %s)", (ref.name, json.dumps(full, default=str)))
-            plan_batches = plan["batch"].fillna(0).astype(int).tolist() if "batch" in plan.columns else [0] * len(plan)
-            with conn.cursor().copy(
-                "COPY flexflip_plan (run, trial_index, config_index, repeat, x_mm, z_mm, theta_deg, batch, state) FROM STDIN"
-            ) as copy:
-                for t, b in zip(planned, plan_batches):
-                    copy.write_row((ref.name, t.trial_index, t.config_index, t.repeat, t.x_mm, t.z_mm, t.theta_deg, b,
-                                    "done" if t.trial_index in done else "queued"))
-            cols = list(TRIAL_COLUMNS + RIG_COLUMNS)
+            _insert_plan(conn, ref.name, planned, None, done)
             with conn.cursor().copy(f"COPY flexflip_trials (run, {', '.join(cols)}) FROM STDIN") as copy:
                 for rec in trials[cols].itertuples(index=False, name=None):
                     copy.write_row((ref.name, *(_plain(v) for v in rec)))
@@ -1070,9 +1187,14 @@ def push_run(run_dir, ref: SharedRun) -> int:
             ) as copy:
                 for rec in attempts[a_cols].itertuples(index=False, name=None):
                     copy.write_row((ref.name, *(_plain(v) for v in rec), *rig.values()))
-            for b in ([] if batches is None else batches.itertuples()):
-                conn.execute("INSERT INTO flexflip_batches (run, batch, n_trials_before, created_at, decision)"
-                             " VALUES (%s, %s, %s, %s, %s)", (ref.name, int(b.batch), int(b.n_trials_before), b.created_at, b.decision))
+            conn.cursor().executemany(
+                "INSERT INTO flexflip_batches (run, batch, n_trials_before, created_at, decision, decision_text)"
+                " VALUES (%s, %s, %s, %s, %s, %s)", [(ref.name, *b, b[3]) for b in batches])
+            conn.cursor().executemany(
+                "INSERT INTO flexflip_exclusions (run, trial_index, action, reason, who, at) VALUES (%s, %s, %s, %s, %s, %s)",
+                [(ref.name, *e) for e in exclusions])
+            conn.cursor().executemany("INSERT INTO flexflip_events (run, line) VALUES (%s, %s)",
+                                      [(ref.name, line) for line in events])
     except _db_errors() as exc:
         raise _lost(exc, ref.url) from None
     finally:
