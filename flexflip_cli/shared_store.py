@@ -1160,6 +1160,9 @@ def push_run(run_dir, ref: SharedRun) -> int:
     for column in ("batch", "sentinel"):
         if column not in plan.columns:
             plan[column] = 0 if column == "sentinel" else None
+    # A NULL makes pandas read an integer column as floats; COPY wants `1`, not `1.0`.
+    for column in ("trial_index", "config_index", "repeat", "success", "attempt", "batch", "sentinel"):
+        trials[column] = trials[column].astype("Int64")
     current = state.get("current_trial", "")
     done = set(trials["trial_index"].astype(int).tolist())
     if current and int(current) not in done:
