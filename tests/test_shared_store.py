@@ -573,6 +573,21 @@ def test_unknown_run_exits_2_and_writes_nothing(pg_server):
     assert not Path("/tmp/never-written-pull").exists()
 
 
+def test_unknown_database_exits_3_and_writes_nothing(pg_server, tmp_path):
+    """A server that answers but holds no such database: the store cannot be reached (exit 3,
+    as README's exit codes say), for every command that takes --store; nothing is created."""
+    url = pg_server.url.rsplit("/", 1)[0] + "/no_such_db"
+    out = tmp_path / "never-written-pull"
+    for args in (["worker", "--run", "x"], ["status", "--run", "x"], ["fit", "--run", "x"], ["runs"],
+                 ["pull", "--run", "x", "--out", out], ["sweep", "--run", "x", "--no-progress"]):
+        r = flexflip(*args, "--store", url)
+        assert r.returncode == 3, (args, r.stderr)
+        line = _one_error_line(r)
+        assert "cannot reach the run store" in line and 'database "no_such_db" does not exist' in line, line
+    assert not out.exists()
+    assert query(pg_server.url, "SELECT COUNT(*) FROM pg_database WHERE datname = 'no_such_db'")[0][0] == 0
+
+
 def test_a_profile_whose_limits_refuse_part_of_the_plan_exits_2_and_writes_nothing(pg_server, tmp_path):
     url = pg_server.url
     ref = new_run(url, GridSpec(AxisRange(40, 80, 20), AxisRange(116, 135, 1), AxisRange(0, 12, 6), 1))
