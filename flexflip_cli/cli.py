@@ -541,7 +541,7 @@ def export(
 ) -> None:
     """Export a run's trial table, or the whole run as a publishable data package."""
     from flexflip_cli.cli_shared import pulled_copy, source_of
-    from flexflip_cli.store import export_run
+    from flexflip_cli.stores.sqlite import export_run
 
     source = source_of(run, store, run_name)
     if package is not None:

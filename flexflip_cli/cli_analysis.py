@@ -111,7 +111,7 @@ def fit(
             paths = write_figures(df, result.law, plot)
             if not isinstance(source, Path) or source.is_dir():  # a run directory or a shared run
                 from flexflip_cli.adaptive.figures import write_adaptive_figures
-                from flexflip_cli.store import read_batches
+                from flexflip_cli.stores.sqlite import read_batches
 
                 paths += write_adaptive_figures(df, read_batches(source), figure_target(plot)[0])
     except FlexflipError as exc:
@@ -309,7 +309,7 @@ def status(
 
 
 def _shared_status(ref, watch: bool, interval_s: float, max_updates: int, as_json: bool = False) -> None:
-    from flexflip_cli.shared_store import format_shared_status, read_shared_status
+    from flexflip_cli.stores.postgres import format_shared_status, read_shared_status
 
     updates = 0
     while True:
@@ -336,7 +336,7 @@ def runs(
 
     try:
         if store is not None:
-            from flexflip_cli.shared_store import SharedRun, check_url, list_shared_runs, redact
+            from flexflip_cli.stores.postgres import SharedRun, check_url, list_shared_runs, redact
 
             if folder is not None:
                 raise InputError("give a folder of runs or --store URL, not both")
@@ -366,7 +366,7 @@ def exclude(
     undo: Annotated[bool, typer.Option("--undo", help="Count the trial(s) again.")] = False,
 ) -> None:
     """Exclude trials after the fact (a strip that slipped, a bumped camera): journaled, never deleted."""
-    from flexflip_cli.store import exclude_trials
+    from flexflip_cli.stores.sqlite import exclude_trials
 
     try:
         active = exclude_trials(run, list(trial), reason, undo=undo)

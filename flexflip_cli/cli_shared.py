@@ -22,7 +22,7 @@ def shared_ref(store: str | None, run_name: str | None):
     """`--store URL --run NAME` as a SharedRun (both or neither), or None."""
     if store is None and run_name is None:
         return None
-    from flexflip_cli.shared_store import SharedRun, check_run_name, check_url
+    from flexflip_cli.stores.postgres import SharedRun, check_run_name, check_url
 
     if store is None or run_name is None:
         raise InputError("a shared run needs both --store URL and --run NAME")
@@ -47,7 +47,7 @@ def pulled_copy(source) -> Iterator[Path]:
         return
     import tempfile
 
-    from flexflip_cli.shared_store import pull_run
+    from flexflip_cli.stores.postgres import pull_run
 
     with tempfile.TemporaryDirectory(prefix="flexflip-pull-") as tmp:
         yield pull_run(source, Path(tmp) / source.name.replace("/", "_"))
@@ -110,7 +110,7 @@ def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: b
     """`sweep --store URL --run NAME [--adaptive]`: create the shared run (plan, or every candidate
     of an adaptive one, checked first), then work it."""
     from flexflip_cli import sweeps
-    from flexflip_cli.shared_store import create_shared_run
+    from flexflip_cli.stores.postgres import create_shared_run
 
     if adaptive is not None:
         trials, manifest = [], sweeps.adaptive_manifest(prof, spec, adaptive, seed, label=label)
@@ -154,7 +154,7 @@ def pull(
     out: Annotated[Path, typer.Option("--out", "-o", help="New run directory (refused if it exists).")],
 ) -> None:
     """Write a shared run as an ordinary run directory (manifest + SQLite journal), for archiving."""
-    from flexflip_cli.shared_store import pull_run
+    from flexflip_cli.stores.postgres import pull_run
 
     try:
         path = pull_run(shared_ref(store, run_name), out)
@@ -170,7 +170,7 @@ def push(
     = None,
 ) -> None:
     """Upload a local run to a shared store, so more rigs can finish it with `flexflip worker`."""
-    from flexflip_cli.shared_store import push_run
+    from flexflip_cli.stores.postgres import push_run
 
     try:
         ref = shared_ref(store, run_name or run.resolve().name)

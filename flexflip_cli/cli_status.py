@@ -185,7 +185,7 @@ def run_summary(run: Path) -> dict[str, Any]:
 def shared_run_summary(ref: Any) -> dict[str, Any]:
     """One shared run's line of `flexflip runs --store`: as a run directory's, the rigs for the heartbeat."""
     from flexflip_cli.analysis.provenance import source_of_manifest
-    from flexflip_cli.shared_store import read_shared_manifest, read_shared_status
+    from flexflip_cli.stores.postgres import read_shared_manifest, read_shared_status
 
     st, manifest = read_shared_status(ref), read_shared_manifest(ref)
     seen = [r["last_seen_s"] for r in st["rigs"] if r["last_seen_s"] is not None]

@@ -115,7 +115,7 @@ def _slug(text: str) -> str:
 def write_package(run_dir: Path, out_dir: Path) -> list[Path]:
     """Write the run at run_dir as a data package in out_dir (which must not exist); the files written."""
     from flexflip_cli.backends.judges import FAILURE_MODES
-    from flexflip_cli.store import read_attempts, read_manifest, read_trials_with_source
+    from flexflip_cli.stores.sqlite import read_attempts, read_manifest, read_trials_with_source
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     if out_dir.exists() or out_dir.is_symlink():

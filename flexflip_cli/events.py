@@ -130,7 +130,7 @@ class Notifier:
             self._failed(event, problem)
 
     def _failed(self, event: Event, problem: str) -> None:
-        from flexflip_cli.store import utc_now
+        from flexflip_cli.stores.sqlite import utc_now
 
         print(f"flexflip: warning: notify command failed for the {event.kind} event: {problem}", file=sys.stderr)
         self.on_failure(Event("notify_failed", utc_now(), problem, {"for_event": event.kind, "command": self.command}))

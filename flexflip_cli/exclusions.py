@@ -1,7 +1,7 @@
 """Trials excluded after the fact (a strip that slipped, a bumped camera), kept in the journal.
 
 `flexflip exclude RUN --trial N --reason TEXT` appends a row to the journal's `exclusions` table
-(written by store.exclude_trials)
+(written by stores.sqlite.exclude_trials)
 (the trial, `exclude` or `include` for an undo, the reason, who and when); no trial row is ever
 changed or deleted. Readers fold the table: a trial whose latest row is `exclude` is read with
 outcome `excluded` (so success rates, fits, tables and reports leave it out, as they leave out

@@ -212,7 +212,7 @@ _RUNNER = {
     "on_event": Key("str", ""),
     "on_event_timeout_s": Key("float", 10.0, positive),
     # Shared runs: a claimed trial returns to the queue when its lease is not renewed for this
-    # long (wall seconds); 0 = a few times the trial time (see shared_store.lease_seconds).
+    # long (wall seconds); 0 = a few times the trial time (see stores.postgres.lease_seconds).
     "lease_s": Key("float", 0.0, non_negative),
 }
 

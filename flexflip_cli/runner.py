@@ -24,7 +24,7 @@ from flexflip_cli.rig import Rig, build_mock_rig, outcome_model  # noqa: F401
 from flexflip_cli.stop_control import DecisionStopped, StopControl, signals_held, stop_in  # noqa: F401
 
 if TYPE_CHECKING:  # the journal is imported where a sweep runs, not where a plan is checked
-    from flexflip_cli.store import RunStore
+    from flexflip_cli.stores.protocol import RunJournal as RunStore  # either store: SQLite or PostgreSQL
 
 
 class PlannedBatch(Protocol):
@@ -308,7 +308,7 @@ class Sweep:
 
     def _emit(self, kind: str, reason: str = "", **details: Any) -> None:
         done, total = self._progress
-        from flexflip_cli.store import utc_now
+        from flexflip_cli.stores.sqlite import utc_now
 
         self.on_event(Event(kind, utc_now(), reason, {"done": done, "total": total, **details}))
 
@@ -343,7 +343,7 @@ class Sweep:
 
     def _run(self) -> SweepResult:
         from flexflip_cli.run_state import this_process
-        from flexflip_cli.store import TrialRow, utc_now
+        from flexflip_cli.stores.sqlite import TrialRow, utc_now
 
         store, rig, control = self.store, self.rig, self.control
         wall0 = time.monotonic()
@@ -547,10 +547,10 @@ class Sweep:
         """A trial that was in progress when the process ended is recorded as aborted, then rerun.
 
         A run directory's journal marks a trial in progress from the commit of the trial before
-        it (store.py), so the marked trial may also have been about to start when the process
+        it (stores/sqlite.py), so the marked trial may also have been about to start when the process
         ended: either way it is run again.
         """
-        from flexflip_cli.store import utc_now
+        from flexflip_cli.stores.sqlite import utc_now
 
         current = self.store.state().get("current_trial", "")
         if current and int(current) not in done:

@@ -24,8 +24,8 @@ from flexflip_cli.errors import ClaimLost, StoreUnavailable
 from flexflip_cli.geometry import Pose
 from flexflip_cli.profile import Profile
 from flexflip_cli.runner import Rig, StopControl, Sweep, SweepProgress, SweepResult, check_plan
-from flexflip_cli.shared_store import SharedRun, SharedRunStore, lease_seconds
-from flexflip_cli.store import RigIdentity
+from flexflip_cli.stores.postgres import SharedRun, SharedRunStore, lease_seconds
+from flexflip_cli.stores.sqlite import RigIdentity
 
 
 class _Interlocked:

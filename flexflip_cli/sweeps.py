@@ -13,7 +13,7 @@ from flexflip_cli.profile import Profile, load_profile, profile_from_manifest
 from flexflip_cli.rig import Rig, build_rig
 from flexflip_cli.runner import StopControl, Sweep, SweepProgress, SweepResult, check_plan, estimate_rig_time
 from flexflip_cli.sentinel import SentinelMonitor, SentinelSpec, design_chart, insert_sentinels
-from flexflip_cli.store import RunStore
+from flexflip_cli.stores.sqlite import RunStore
 
 if TYPE_CHECKING:
     from flexflip_cli.adaptive.planner import AdaptivePlanner, AdaptiveSettings
@@ -197,7 +197,7 @@ def planner_for(store: RunStore, on_decision: Callable[[dict[str, Any]], None] |
 
 
 def open_run(path: Path) -> tuple[RunStore, Profile]:
-    from flexflip_cli.store import MANIFEST, read_manifest, validate_manifest
+    from flexflip_cli.stores.sqlite import MANIFEST, read_manifest, validate_manifest
 
     manifest = read_manifest(path)
     validate_manifest(manifest, Path(path) / MANIFEST)

@@ -28,7 +28,7 @@ def _is_shared(source: object) -> bool:
 def read_manifest(run_dir: Path | object) -> dict[str, object]:
     """The run's manifest.json (or a shared run's manifest) as a dict; {} for a CSV or a run without one."""
     if _is_shared(run_dir):
-        return run_dir.read_manifest()  # a shared_store.SharedRun reads its own from the store
+        return run_dir.read_manifest()  # a stores.postgres.SharedRun reads its own from the store
     path = Path(run_dir) / "manifest.json"
     if not path.is_file():
         return {}

@@ -77,7 +77,7 @@ def _success_column(raw: pd.Series, path: Path) -> pd.Series:
 
 
 def load_trials(path: Path | str | object) -> pd.DataFrame:
-    """Trials of a run directory (its journal), a CSV or a shared run (`shared_store.SharedRun`),
+    """Trials of a run directory (its journal), a CSV or a shared run (`stores.postgres.SharedRun`),
     with `success` as 1.0 / 0.0 / NaN."""
     if _is_shared(path):
         df = path.read_trials()

@@ -279,7 +279,7 @@ def _x_cell(law: dict) -> str:
 def _adaptive_section(run_dir: Path, df: pd.DataFrame, fig_dir: Path) -> str:
     """Each batch's decision and the law at that point, and where the trials went."""
     from flexflip_cli.adaptive.figures import write_adaptive_figures
-    from flexflip_cli.store import read_batches
+    from flexflip_cli.stores.sqlite import read_batches
 
     decisions = read_batches(run_dir)
     rows = []

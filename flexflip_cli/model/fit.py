@@ -92,7 +92,7 @@ def context_of(source: object, *, x_rule: str | None = None, x_tolerance: float 
     kw: dict[str, object] = {"seed": seed}
     note = None
     if isinstance(adaptive, dict):
-        from flexflip_cli.store import read_batches
+        from flexflip_cli.stores.sqlite import read_batches
 
         run_rule = str(adaptive.get("x_rule", "rates"))
         run_tol = adaptive.get("x_tolerance")
