@@ -540,7 +540,8 @@ def export(
     package: Optional[Path] = typer.Option(None, "--package", help="Write a Frictionless data package into this new directory."),
 ) -> None:
     """Export a run's trial table, or the whole run as a publishable data package."""
-    from flexflip_cli.cli_shared import pulled_copy, source_of
+    from flexflip_cli.cli_shared import source_of
+    from flexflip_cli.stores.reading import local_copy
     from flexflip_cli.stores.sqlite import export_run
 
     source = source_of(run, store, run_name)
@@ -549,13 +550,13 @@ def export(
 
         if csv is not None or parquet is not None:
             raise InputError("--package writes its own CSV and Parquet; give it alone")
-        with pulled_copy(source) as run_dir:
+        with local_copy(source) as run_dir:
             write_package(run_dir, package)
         typer.echo(str(package / "datapackage.json"))
         return
     if csv is None and parquet is None:
         raise InputError("give --csv PATH and/or --parquet PATH, or --package DIR")
-    with pulled_copy(source) as run_dir:
+    with local_copy(source) as run_dir:
         written_paths = export_run(run_dir, csv=csv, parquet=parquet)
     for written in written_paths:
         typer.echo(str(written))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -73,6 +72,7 @@ def fit(
     from flexflip_cli.analysis.load import check_fit_options, load_trials
     from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.cli_shared import source_of
+    from flexflip_cli.stores.reading import is_run
 
     try:
         check_fit_options(seed=seed, plot=plot)
@@ -109,7 +109,7 @@ def fit(
             from flexflip_cli.analysis.plotpaths import figure_target
 
             paths = write_figures(df, result.law, plot)
-            if not isinstance(source, Path) or source.is_dir():  # a run directory or a shared run
+            if is_run(source):  # not a CSV
                 from flexflip_cli.adaptive.figures import write_adaptive_figures
                 from flexflip_cli.stores.sqlite import read_batches
 
@@ -189,7 +189,8 @@ def report(
     from flexflip_cli.analysis.methods import validate_fit_options
     from flexflip_cli.analysis.load import check_fit_options
     from flexflip_cli.analysis.report import write_report
-    from flexflip_cli.cli_shared import pulled_copy, source_of
+    from flexflip_cli.cli_shared import source_of
+    from flexflip_cli.stores.reading import is_run, local_copy
 
     try:
         validate_fit_options(DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, n_boot)
@@ -199,9 +200,9 @@ def report(
         if out.exists() and not out.is_dir() and not is_page_path(out):
             raise InputError(f"--out {out} is an existing file; give a directory for report.html or a page NAME.html")
         source = source_of(run, store, run_name)
-        if isinstance(source, Path) and not source.is_dir():
+        if not is_run(source):
             raise InputError(f"{run} is not a run directory")
-        with pulled_copy(source) as run_dir:
+        with local_copy(source) as run_dir:
             path = write_report(run_dir, out, n_boot=n_boot, seed=seed)
     except FlexflipError as exc:
         raise _fail(exc) from None
@@ -223,6 +224,7 @@ def table(
     from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.analysis.table import format_table, n_configurations, table_records, table_rows
     from flexflip_cli.cli_shared import shared_ref
+    from flexflip_cli.stores.reading import is_run, run_label, run_name
 
     try:
         sources: list = list(runs or [])
@@ -237,7 +239,7 @@ def table(
             df = load_trials(run)
             _note_exclusions(df)
             n_configs = n_configurations(df)
-            name = run if isinstance(run, Path) else run.name
+            name = run_name(run)
             if n_configs > 1 and not pool:
                 # Table II rows are validation runs at one configuration; pooling a grid's rates is
                 # a different number, given only when asked for.
@@ -245,13 +247,8 @@ def table(
                                  f"(flexflip trials); `flexflip rates` gives each, --pool one row of them all")
             if n_configs > 1:
                 pooled.append(f"{name}: one row pooling {n_configs} configurations")
-            manifest = read_manifest(run) if not isinstance(run, Path) or run.is_dir() else {}
-            if not isinstance(run, Path):
-                label = manifest.get("label") or run.name
-            else:
-                label = manifest.get("label") if run.is_dir() else None
-                label = label or (run.name if run.is_dir() else run.stem)
-            labelled.append((str(label), df, source_of_trials(run, df)))
+            manifest = read_manifest(run) if is_run(run) else {}
+            labelled.append((run_label(run, manifest), df, source_of_trials(run, df)))
             grammages.append(_run_gsm(manifest))
         rows = table_rows(labelled)
     except FlexflipError as exc:
@@ -295,35 +292,14 @@ def status(
     """Show a run's state (running, finished, stopped, ..., or stopped because its process is gone),
     progress, successes, faults, ETA and current configuration (per rig on a shared run)."""
     from flexflip_cli.cli_shared import source_of
-    from flexflip_cli.cli_status import directory_status
+    from flexflip_cli.cli_status import show_status
 
     try:
         check_bounds("--interval-s", interval_s, 0.0, MAX_INTERVAL_S, unit=" s", low_open=True)
         source = source_of(run, store, run_name, "a run directory")
     except FlexflipError as exc:
         raise _fail(exc) from None
-    if not isinstance(source, Path):
-        _shared_status(source, watch, interval_s, max_updates, as_json)
-        return
-    directory_status(source, watch=watch, interval_s=interval_s, as_json=as_json, max_updates=max_updates)
-
-
-def _shared_status(ref, watch: bool, interval_s: float, max_updates: int, as_json: bool = False) -> None:
-    from flexflip_cli.stores.postgres import format_shared_status, read_shared_status
-
-    updates = 0
-    while True:
-        try:
-            st = read_shared_status(ref)
-        except FlexflipError as exc:
-            raise _fail(exc) from None
-        typer.echo(json.dumps(st) if as_json else format_shared_status(st))
-        updates += 1
-        if not watch or st["state"] != "running" or (max_updates and updates >= max_updates):
-            return
-        if not as_json:
-            typer.echo("")
-        time.sleep(interval_s)
+    show_status(source, watch=watch, interval_s=interval_s, as_json=as_json, max_updates=max_updates)
 
 
 def runs(
@@ -332,20 +308,12 @@ def runs(
     store: StoreOpt = None,
 ) -> None:
     """List the runs in a folder (or a shared store): state, trials done, kind, outcome source, last heartbeat."""
-    from flexflip_cli.cli_status import find_runs, format_runs, run_summary, shared_run_summary
+    from flexflip_cli.stores.reading import format_runs, run_summaries
 
     try:
-        if store is not None:
-            from flexflip_cli.stores.postgres import SharedRun, check_url, list_shared_runs, redact
-
-            if folder is not None:
-                raise InputError("give a folder of runs or --store URL, not both")
-            url = check_url(store)
-            rows = [shared_run_summary(SharedRun(url, name)) for name in list_shared_runs(url)]
-            folder = redact(url)
-        else:
-            folder = folder if folder is not None else Path("runs")
-            rows = [run_summary(run) for run in find_runs(folder)]
+        if store is not None and folder is not None:
+            raise InputError("give a folder of runs or --store URL, not both")
+        rows, folder = run_summaries(folder, store)
     except FlexflipError as exc:
         raise _fail(exc) from None
     if as_json:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Iterator, Optional
+from typing import Annotated, Optional
 
 import typer
 
@@ -37,20 +37,6 @@ def source_of(run: Path | None, store: str | None, run_name: str | None, what: s
     if ref is None and run is None:
         raise InputError(f"give {what}, or --store URL --run NAME for a shared run")
     return ref if ref is not None else run
-
-
-@contextmanager
-def pulled_copy(source) -> Iterator[Path]:
-    """A run directory for `source`: itself, or a shared run pulled into a temporary one."""
-    if isinstance(source, Path):
-        yield source
-        return
-    import tempfile
-
-    from flexflip_cli.stores.postgres import pull_run
-
-    with tempfile.TemporaryDirectory(prefix="flexflip-pull-") as tmp:
-        yield pull_run(source, Path(tmp) / source.name.replace("/", "_"))
 
 
 def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0, as_json: bool = False) -> None:

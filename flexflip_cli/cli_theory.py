@@ -269,7 +269,8 @@ def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directo
     by maximum likelihood; write a copy of the profile with the fitted values marked `calibrated from RUN`."""
     from datetime import datetime, timezone
 
-    from flexflip_cli.cli_shared import pulled_copy, source_of
+    from flexflip_cli.cli_shared import source_of
+    from flexflip_cli.stores.reading import local_copy
     from flexflip_cli.grid import check_seed
     from flexflip_cli.profile import load_profile
 
@@ -289,7 +290,7 @@ def calibrate_model(run: Optional[Path] = typer.Argument(None, help="run directo
 
         import numpy as np
 
-        with pulled_copy(source) as run_dir:  # a shared run: pulled into a temporary run directory
+        with local_copy(source) as run_dir:  # a shared run: pulled into a temporary run directory
             try:
                 cal = calibrate(run_dir, prof, n_boot=n_boot, seed=seed)
             except (ArithmeticError, np.linalg.LinAlgError) as err:
