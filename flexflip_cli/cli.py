@@ -360,12 +360,11 @@ def sweep(
         ref = shared_ref(store, run_name)
         if out is not None or resume is not None:
             raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
-        if sentinel is not None or given_sentinel:
-            raise InputError("--sentinel works with a run directory (--out), not a shared --store run")
         settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
+        watch = _sentinel(sentinel, sentinel_options)
         spec = _grid(grid, x, z, theta, repeats)
         sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
-                     progress, adaptive=settings, as_json=json_out)
+                     progress, adaptive=settings, as_json=json_out, sentinel=watch)
         return
     if resume is not None:
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),

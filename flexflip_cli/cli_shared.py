@@ -66,8 +66,9 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0, as_
     c = result.counts
     judged = c.get("success", 0) + c.get("failure", 0)
     rate = f"{100 * c.get('success', 0) / judged:.1f} %" if judged else "n/a"
+    share = "stopped at the sentinel's alarm" if result.status == "alarm" else result.message  # (the alarm: below)
     typer.echo(
-        f"{result.status}: {result.done}/{result.total} trials of the run done, {result.message}; success {c.get('success', 0)}/{judged} "
+        f"{result.status}: {result.done}/{result.total} trials of the run done, {share}; success {c.get('success', 0)}/{judged} "
         f"({rate}), faults {c.get('fault', 0)}, this rig's time {_hms(result.rig_time_s)}, wall {result.wall_s:.1f} s",
         err=True,
     )
@@ -79,6 +80,11 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0, as_
         typer.echo(json.dumps(result_json(str(ref), result), indent=2))
     else:
         typer.echo(str(ref))
+    if result.status == "alarm":  # the sentinel's chart (the store's, every rig's trials): as `sweep`, exit 3
+        from flexflip_cli.cli_common import EXIT_HARDWARE
+
+        typer.echo(f"flexflip: {result.message}", err=True)
+        raise typer.Exit(EXIT_HARDWARE)
     if result.status != "finished":
         typer.echo(f"flexflip: {result.message}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED)
@@ -92,17 +98,17 @@ def _no_decisions(display):
 
 
 def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: bool, adaptive=None,
-                 as_json: bool = False) -> None:
-    """`sweep --store URL --run NAME [--adaptive]`: create the shared run (plan, or every candidate
-    of an adaptive one, checked first), then work it."""
+                 as_json: bool = False, sentinel=None) -> None:
+    """`sweep --store URL --run NAME [--adaptive] [--sentinel X,Z,THETA]`: create the shared run
+    (plan, or every candidate of an adaptive one, checked first), then work it."""
     from flexflip_cli import sweeps
     from flexflip_cli.stores.postgres import create_shared_run
 
     if adaptive is not None:
-        trials, manifest = [], sweeps.adaptive_manifest(prof, spec, adaptive, seed, label=label)
+        trials, manifest = [], sweeps.adaptive_manifest(prof, spec, adaptive, seed, label=label, sentinel=sentinel)
         what = f"adaptive, at most {adaptive.max_trials} trials"
     else:
-        trials, manifest = sweeps.plan_run(prof, spec, order, seed, label=label, command="sweep")
+        trials, manifest = sweeps.plan_run(prof, spec, order, seed, label=label, command="sweep", sentinel=sentinel)
         what = f"{len(trials)} trials"
     create_shared_run(ref, manifest, trials)
     typer.echo(f"run        {ref} created ({what}); more rigs: flexflip worker --store URL --run {ref.name} --profile P",

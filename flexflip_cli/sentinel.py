@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -329,6 +329,29 @@ def format_plan_summary(s: dict[str, Any]) -> str:
         f"{100 * c['false_alarm_probability']:.1f} %"
     )
 
+
+
+class SharedChart:
+    """The sentinel chart of a run several rigs share (a shared store): each judged sentinel
+    trial goes on the chart after every sentinel trial committed before it in run order, whichever
+    rig ran them, so every worker watches the one chart `status --store` shows. An alarm is the
+    worker's that ran the trial crossing h; it pauses or stops that worker as on one rig."""
+
+    def __init__(self, spec: SentinelSpec, history: Callable[[], list[tuple[int, bool]]]) -> None:
+        self.spec = spec
+        self._history = history
+        self.monitor = SentinelMonitor.replay(spec, history())
+
+    def observe(self, success: bool, trial_index: int | None = None) -> Alarm | None:
+        before = [(i, s) for i, s in self._history() if trial_index is None or i < trial_index]
+        self.monitor = SentinelMonitor.replay(self.spec, before)
+        return self.monitor.observe(success, trial_index)
+
+    def acknowledge(self) -> None:
+        self.monitor.acknowledge()
+
+    def summary(self) -> dict[str, Any]:
+        return self.monitor.summary()
 
 def format_summary(s: dict[str, Any]) -> str:
     """One line for `flexflip status`."""

@@ -139,13 +139,18 @@ def run_worker(
     store.notify = notify
     store.should_stop = lambda: control.stop_requested
     guarded = interlock_rig(rig, store.check_link, real_time_factor)
+    monitor = None
+    if store.manifest.get("sentinel"):  # one chart for every rig: the store's sentinel trials
+        from flexflip_cli.sentinel import SentinelSpec, SharedChart
+
+        monitor = SharedChart(SentinelSpec.from_mapping(store.manifest["sentinel"]), store.sentinel_history)
     wall0 = time.monotonic()
     try:
         with control.installed():
             while True:
                 try:
                     result = Sweep(store, prof, guarded, control=control, on_progress=on_progress, on_pause=on_pause,
-                                   planner=planner).run()
+                                   planner=planner, monitor=monitor).run()
                 except StoreUnavailable as exc:
                     problems = rig.make_safe()  # the runner did it too; once more costs nothing
                     notify(f"flexflip: {exc}; rig made safe" + (f" (but: {'; '.join(problems)})" if problems else ""))
@@ -157,7 +162,9 @@ def run_worker(
         # The plan is the store's: an adaptive run's batches may have been planned by other workers.
         counts, done, own, total = store.counts(), len(store.done_indices()), store.own_count(), len(store.plan())
         status, message = "finished", f"{own} trial(s) by this rig"
-        if control.stop_requested and done < total:
+        if result.status == "alarm":
+            status, message = "alarm", f"{result.message.replace('resume with --resume', 'start the worker again to go on')}"
+        elif control.stop_requested and done < total:
             status, message = "stopped", f"stopped after the current trial ({own} by this rig); start the worker again to go on"
         return replace(result, status=status, done=done, total=total, counts=counts, message=message,
                        wall_s=time.monotonic() - wall0)

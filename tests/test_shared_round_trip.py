@@ -261,3 +261,31 @@ def test_sentinel_sweep_with_exclusions_fit_rates_status_on_the_store_equal_the_
     assert flexflip("pull", "--store", url, "--run", name, "--out", out).returncode == 0
     assert flexflip("fit", out, "--json").stdout == flexflip("fit", run, "--json").stdout
     assert int(load_trials(out)["sentinel"].sum()) == n_sentinel
+
+
+def test_a_shared_sentinel_sweep_on_a_worn_rig_alarms_on_the_stores_chart(pg_server, tmp_path):
+    """`sweep --store --sentinel`: the sentinel trials are planned into the shared run, the worker
+    watches the store's chart and stops at its alarm (exit 3, one alarm line); `status --store`
+    shows the chart, and the pulled run's own status replays the same one."""
+    from tests.test_sentinel import GRID as WORN_GRID, drift_profile
+
+    url, name = pg_server.url, f"worn-{uuid.uuid4().hex[:8]}"
+    profile = drift_profile(tmp_path, after=100, peak=0.3, over=50)
+    r = flexflip("sweep", "--store", url, "--run", name, "--profile", profile, "--no-progress", *WORN_GRID,
+                 "--sentinel", "60,127,6.2", "--sentinel-every", "5", "--sentinel-baseline", "0.96", timeout=600)
+    assert r.returncode == 3, r.stderr
+    alarms = [ln for ln in r.stderr.splitlines() if "sentinel alarm" in ln]
+    assert len(alarms) == 1 and alarms[0].startswith("flexflip: sentinel alarm at trial ")
+    assert "start the worker again" in alarms[0]
+    first = int(alarms[0].split("at trial ")[1].split(":")[0])
+    assert first > 100  # not before the wear starts
+    doc = json.loads(flexflip("status", "--store", url, "--run", name, "--json").stdout)
+    assert doc["sentinel"]["alarms"] == 1 and doc["done"] < doc["planned"]
+    assert "sentinel  x 60 z 127 θ 6.2:" in flexflip("status", "--store", url, "--run", name).stdout
+    df = load_trials(SharedRun(url, name))
+    assert df["sentinel"].sum() >= first // 6 and df.loc[df["sentinel"] == 1, "x_mm"].eq(60.0).all()
+    out = tmp_path / "pulled"
+    assert flexflip("pull", "--store", url, "--run", name, "--out", out).returncode == 0
+    local = json.loads(flexflip("status", out, "--json").stdout)
+    for key in ("n", "successes", "alarms", "cusum", "baseline"):
+        assert local["sentinel"][key] == doc["sentinel"][key], key

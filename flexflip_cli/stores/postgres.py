@@ -966,6 +966,10 @@ def read_shared_status(ref: SharedRun) -> dict[str, Any]:
                     outcomes["excluded"] = outcomes.get("excluded", 0) + n
             retried = conn.execute(
                 "SELECT COUNT(*) FROM flexflip_attempts WHERE run = %s AND outcome = 'fault'", (ref.name,)).fetchone()[0]
+            sentinel_rows = conn.execute(
+                "SELECT trial_index, success FROM flexflip_trials WHERE run = %s AND sentinel = 1"
+                " AND outcome IN ('success', 'failure') ORDER BY trial_index", (ref.name,)).fetchall() \
+                if isinstance(manifest.get("sentinel"), dict) and _has_column(conn, "flexflip_trials", "sentinel") else []
             workers = conn.execute(
                 """
                 SELECT w.worker, w.rig_profile, w.rig_profile_hash, w.rig_host, w.status, w.current_trial,
@@ -1003,6 +1007,12 @@ def read_shared_status(ref: SharedRun) -> dict[str, Any]:
             "current_trial": None, "rig_time_s": None, "last_seen_s": None,
             "trials": int(p[2]), "successes": int(p[3]), "counted": int(p[4]), "faults": int(p[5]),
         })
+    sentinel = None
+    if isinstance(manifest.get("sentinel"), dict):  # the one chart of every rig's sentinel trials
+        from flexflip_cli.sentinel import SentinelMonitor, SentinelSpec
+
+        sentinel = SentinelMonitor.replay(SentinelSpec.from_mapping(manifest["sentinel"]),
+                                          [(int(i), bool(v)) for i, v in sentinel_rows]).summary()
     running = any(r["state"] == "running" for r in rigs)
     if done == planned and planned and not design_open:
         state = "finished"
@@ -1017,7 +1027,7 @@ def read_shared_status(ref: SharedRun) -> dict[str, Any]:
         "planned": planned, "done": done, "claimed": int(states.get("claimed", 0)), "queued": int(states.get("queued", 0)),
         "successes": int(outcomes.get("success", 0)), "failures": int(outcomes.get("failure", 0)),
         "faults": int(outcomes.get("fault", 0)) + int(retried), "excluded": int(outcomes.get("excluded", 0)),
-        "design_open": bool(design_open), "rigs": rigs,
+        "design_open": bool(design_open), "rigs": rigs, "sentinel": sentinel,
     }
 
 
@@ -1029,8 +1039,12 @@ def format_shared_status(st: dict[str, Any]) -> str:
         f"run       {st['run']} @ {st['store']}  [{st['label'] or st['run']}]  status: {st['state']}",
         f"progress  {st['done']}/{st['planned']} trials ({pct:.1f} %), {st['claimed']} claimed, {st['queued']} queued",
         f"success   {st['successes']}/{counted} counted ({rate})   faults {st['faults']}   excluded {st['excluded']}",
-        f"rigs      {len(st['rigs'])}",
     ]
+    if st.get("sentinel"):
+        from flexflip_cli.sentinel import format_summary
+
+        lines.append(format_summary(st["sentinel"]))
+    lines.append(f"rigs      {len(st['rigs'])}")
     for r in st["rigs"]:
         rate = f"{100.0 * r['successes'] / r['counted']:.1f} %" if r["counted"] else "–"
         current = f"trial {r['current_trial']}" if r["current_trial"] is not None else "idle"
