@@ -9,6 +9,7 @@ a store is opened (PostgreSQL's driver only for a shared run).
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,10 +22,11 @@ DEFAULT_LEASE_S = 30.0
 
 
 def is_shared(where: Any) -> bool:
-    """Whether `where` names a run in a shared store (else a run directory)."""
-    from flexflip_cli.stores.postgres import SharedRun
-
-    return isinstance(where, SharedRun)
+    """Whether `where` names a run in a shared store (else a run directory). A SharedRun exists only
+    once its module is imported, so a run directory's reader never imports it (nor what it imports:
+    `status` of a run directory starts without numpy or pandas)."""
+    postgres = sys.modules.get("flexflip_cli.stores.postgres")
+    return postgres is not None and isinstance(where, postgres.SharedRun)
 
 
 def create_store(where: Path | Any, manifest: dict[str, Any], plan: list[PlannedTrial], *, sync: str = "full",
