@@ -195,6 +195,9 @@ def _sentinel(text: str | None, options: dict[str, Any]):
 # --- plan ---------------------------------------------------------------------------------
 
 
+MAX_RIGS = 64  # `plan --rigs`: rigs of one shared run
+
+
 @app.command()
 @reports_errors
 def plan(
@@ -223,11 +226,13 @@ def plan(
     sentinel_drop: Optional[float] = SentinelDropOpt,
     sentinel_arl: Optional[float] = SentinelArlOpt,
     sentinel_warmup: Optional[int] = SentinelWarmupOpt,
+    rigs: Optional[int] = typer.Option(None, "--rigs", help=f"Adaptive: the wall-clock time on N rigs of a shared run (1 to {MAX_RIGS})."),
 ) -> None:
     """Trial count, order, estimated rig time, and every pose checked against the profile's limits.
 
     With --adaptive: the trials and rig time an adaptive sweep will take, by simulating it on the
-    profile's outcome model, next to the full grid's.
+    profile's outcome model, next to the full grid's; with --rigs N, its wall-clock time as a
+    shared run on N rigs and the share of it each rig waits at batch boundaries.
     """
     from flexflip_cli.grid import plan_order
     from flexflip_cli.profile import load_profile
@@ -237,6 +242,12 @@ def plan(
                                  "arl": sentinel_arl, "warmup": sentinel_warmup})  # fmt: skip
     settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
     order = order or "random"
+    if rigs is not None:
+        if settings is None:
+            raise InputError("--rigs estimates an adaptive shared run's wall-clock time; add --adaptive")
+        from flexflip_cli.cli_common import check_bounds
+
+        check_bounds("--rigs", rigs, 1, MAX_RIGS)
     if settings is None and (dry_run or outcome_model):
         raise InputError("--dry-run and --outcome-model choose the model --adaptive is simulated on; add --adaptive")
     if settings is not None:
@@ -269,7 +280,7 @@ def plan(
     if settings is not None and check.ok:
         from flexflip_cli.sweeps import estimate_adaptive
 
-        summary["adaptive"] = estimate_adaptive(prof, spec, settings, seed)
+        summary["adaptive"] = estimate_adaptive(prof, spec, settings, seed, rigs=rigs)
     if watch is not None:
         from flexflip_cli.sentinel import plan_summary
 
@@ -299,6 +310,13 @@ def plan(
                 x_text = verdicts_text(law)
                 typer.echo(f"           slope ±{law['slope_half_width']:.3f} deg/mm, θ̂({law['z_mid_mm']:g}) "
                            f"±{law['theta_half_width']:.2f}°, x {x_text}")
+            if "rigs" in a:
+                r = a["rigs"]
+                typer.echo(textwrap.fill(
+                    f"{r['n']} rig{'s' if r['n'] != 1 else ''}: wall ≈ {_hms(r['wall_s'])}, each rig idle "
+                    f"{100 * r['idle_fraction']:.1f} % of it (the last trials of each of {a['n_batches']} batches, "
+                    f"{_hms(r['idle_at_batch_ends_s'])} of rig time, and {r['planning_s']:g} s planning the next)",
+                    width=80, initial_indent="rigs       ", subsequent_indent=" " * 11, break_on_hyphens=False))
         if watch is not None:
             from flexflip_cli.sentinel import format_plan_summary
 

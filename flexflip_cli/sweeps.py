@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator
@@ -148,22 +150,48 @@ def sentinel_manifest(sentinel: SentinelSpec) -> dict[str, Any]:
     return entry
 
 
-def estimate_adaptive(prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int) -> dict[str, Any]:
-    """Trials and rig time of an adaptive sweep, by simulating it on the profile's outcome model."""
+def estimate_adaptive(prof: Profile, spec: GridSpec, settings: AdaptiveSettings, seed: int,
+                      rigs: int | None = None) -> dict[str, Any]:
+    """Trials and rig time of an adaptive sweep, by simulating it on the profile's outcome model;
+    with `rigs`, the wall-clock time of that sweep as a shared run on that many rigs (`rig_schedule`)."""
     from flexflip_cli.adaptive.planner import simulate
     from flexflip_cli.rig import outcome_model
 
     sim = simulate(spec, settings.checked(spec), seed, outcome_model(prof))
     trials = [PlannedTrial(i, 0, 0, float(x), float(z), float(t)) for i, (x, z, t) in enumerate(sim.trials[:, :3])]
     last = sim.decisions[-1]
-    return {
+    rig_s = estimate_rig_time(prof, trials)
+    out = {
         "n_trials": len(trials),
         "n_batches": len(sim.decisions) - 1,
-        "estimated_rig_time_s": round(estimate_rig_time(prof, trials), 1),
+        "estimated_rig_time_s": round(rig_s, 1),
         "outcome_model": prof.outcome_model,
         "reason": last.reason,
         "law": last.summary.to_json() if last.summary else None,
         "settings": settings.to_mapping(),
+    }
+    if rigs is not None:
+        out["rigs"] = rig_schedule([len(d.configs) for d in sim.decisions], [d.choose_s for d in sim.decisions],
+                                   rig_s / max(1, len(trials)), rigs)
+    return out
+
+
+def rig_schedule(batch_sizes: list[int], choose_s: list[float], trial_s: float, rigs: int) -> dict[str, Any]:
+    """Wall-clock time of an adaptive shared run on `rigs` rigs, as workers run it today: a batch
+    is planned (`choose_s`, on one worker, every rig waiting) only when the batch before it is
+    done, and a batch of b trials of `trial_s` each takes ceil(b / rigs) trial times, its last
+    round leaving rigs − (b mod rigs) rigs idle. `idle_fraction` is the share of the rigs' wall
+    time spent waiting: at the last trials of each batch and while the next one is planned."""
+    rounds = [math.ceil(b / rigs) for b in batch_sizes]
+    wall = sum(choose_s) + trial_s * sum(rounds)
+    busy = trial_s * sum(batch_sizes)
+    return {
+        "n": rigs,
+        "wall_s": round(wall, 1),
+        "trial_s": round(trial_s, 2),
+        "planning_s": round(sum(choose_s), 1),
+        "idle_fraction": round(1.0 - busy / (rigs * wall), 4) if wall > 0 else 0.0,
+        "idle_at_batch_ends_s": round(trial_s * sum(r * rigs - b for r, b in zip(rounds, batch_sizes)), 1),
     }
 
 
