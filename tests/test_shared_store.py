@@ -650,7 +650,7 @@ def test_sweep_store_then_analysis_pull_and_push_round_trip(pg_server, tmp_path)
     out = tmp_path / "pulled"
     assert flexflip("pull", "--store", url, "--run", name, "--out", out).returncode == 0
     pulled = load_trials(out)
-    columns = [c for c in pulled.columns if c not in ("worker", "batch", "sentinel")]  # sentinel: run directories only
+    columns = [c for c in pulled.columns if c not in ("worker", "batch", "sentinel")]  # the store's extra columns
     pd.testing.assert_frame_equal(pulled[columns].reset_index(drop=True), shared[columns].reset_index(drop=True),
                                   check_dtype=False)
     assert flexflip("fit", out, "--json").stdout == fit.stdout
