@@ -196,6 +196,9 @@ def _sentinel(text: str | None, options: dict[str, Any]):
 # --- plan ---------------------------------------------------------------------------------
 
 
+MAX_RIGS = 64  # `plan --rigs`: rigs of one shared run
+
+
 @app.command()
 @reports_errors
 def plan(
@@ -224,11 +227,13 @@ def plan(
     sentinel_drop: Optional[float] = SentinelDropOpt,
     sentinel_arl: Optional[float] = SentinelArlOpt,
     sentinel_warmup: Optional[int] = SentinelWarmupOpt,
+    rigs: Optional[int] = typer.Option(None, "--rigs", help=f"Adaptive: the wall-clock time on N rigs of a shared run (1 to {MAX_RIGS})."),
 ) -> None:
     """Trial count, order, estimated rig time, and every pose checked against the profile's limits.
 
     With --adaptive: the trials and rig time an adaptive sweep will take, by simulating it on the
-    profile's outcome model, next to the full grid's.
+    profile's outcome model, next to the full grid's; with --rigs N, its wall-clock time as a
+    shared run on N rigs and the share of it each rig waits at batch boundaries.
     """
     from flexflip_cli.grid import plan_order
     from flexflip_cli.profile import load_profile
@@ -238,6 +243,12 @@ def plan(
                                  "arl": sentinel_arl, "warmup": sentinel_warmup})  # fmt: skip
     settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
     order = order or "random"
+    if rigs is not None:
+        if settings is None:
+            raise InputError("--rigs estimates an adaptive shared run's wall-clock time; add --adaptive")
+        from flexflip_cli.cli_common import check_bounds
+
+        check_bounds("--rigs", rigs, 1, MAX_RIGS)
     if settings is None and (dry_run or outcome_model):
         raise InputError("--dry-run and --outcome-model choose the model --adaptive is simulated on; add --adaptive")
     if settings is not None:
@@ -270,7 +281,7 @@ def plan(
     if settings is not None and check.ok:
         from flexflip_cli.sweeps import estimate_adaptive
 
-        summary["adaptive"] = estimate_adaptive(prof, spec, settings, seed)
+        summary["adaptive"] = estimate_adaptive(prof, spec, settings, seed, rigs=rigs)
     if watch is not None:
         from flexflip_cli.sentinel import plan_summary
 
@@ -300,6 +311,13 @@ def plan(
                 x_text = verdicts_text(law)
                 typer.echo(f"           slope ±{law['slope_half_width']:.3f} deg/mm, θ̂({law['z_mid_mm']:g}) "
                            f"±{law['theta_half_width']:.2f}°, x {x_text}")
+            if "rigs" in a:
+                r = a["rigs"]
+                typer.echo(textwrap.fill(
+                    f"{r['n']} rig{'s' if r['n'] != 1 else ''}: wall ≈ {_hms(r['wall_s'])}, each rig idle "
+                    f"{100 * r['idle_fraction']:.1f} % of it (the last trials of each of {a['n_batches']} batches, "
+                    f"{_hms(r['idle_at_batch_ends_s'])} of rig time, and {r['planning_s']:g} s planning the next)",
+                    width=80, initial_indent="rigs       ", subsequent_indent=" " * 11, break_on_hyphens=False))
         if watch is not None:
             from flexflip_cli.sentinel import format_plan_summary
 
@@ -367,12 +385,11 @@ def sweep(
         ref = shared_ref(store, run_name)
         if out is not None or resume is not None:
             raise InputError("a shared run lives in --store; drop --out/--resume (resume it with `flexflip worker`)")
-        if sentinel is not None or given_sentinel:
-            raise InputError("--sentinel works with a run directory (--out), not a shared --store run")
         settings = _adaptive_settings(adaptive, order, target_slope, target_theta, max_trials, batch, targets, x_rule, x_tolerance)
+        watch = _sentinel(sentinel, sentinel_options)
         spec = _grid(grid, x, z, theta, repeats)
         sweep_shared(ref, sweeps.prepare_profile(profile, dry_run, outcome_model), spec, order or "random", seed, label,
-                     progress, adaptive=settings, as_json=json_out, confirm=confirm)
+                     progress, adaptive=settings, as_json=json_out, confirm=confirm, sentinel=watch)
         return
     if resume is not None:
         given = [n for n, v in (("--profile", profile), ("--out", out), ("--x", x), ("--z", z), ("--theta", theta),
@@ -554,8 +571,9 @@ def export(
     package: Optional[Path] = typer.Option(None, "--package", help="Write a Frictionless data package into this new directory."),
 ) -> None:
     """Export a run's trial table, or the whole run as a publishable data package."""
-    from flexflip_cli.cli_shared import pulled_copy, source_of
-    from flexflip_cli.store import export_run
+    from flexflip_cli.cli_shared import source_of
+    from flexflip_cli.stores.reading import local_copy
+    from flexflip_cli.stores.sqlite import export_run
 
     source = source_of(run, store, run_name)
     if package is not None:
@@ -563,13 +581,13 @@ def export(
 
         if csv is not None or parquet is not None:
             raise InputError("--package writes its own CSV and Parquet; give it alone")
-        with pulled_copy(source) as run_dir:
+        with local_copy(source) as run_dir:
             write_package(run_dir, package)
         typer.echo(str(package / "datapackage.json"))
         return
     if csv is None and parquet is None:
         raise InputError("give --csv PATH and/or --parquet PATH, or --package DIR")
-    with pulled_copy(source) as run_dir:
+    with local_copy(source) as run_dir:
         written_paths = export_run(run_dir, csv=csv, parquet=parquet)
     for written in written_paths:
         typer.echo(str(written))

@@ -76,6 +76,8 @@ def fit(
     """Fit the z–θ law and the x interval, with the band model's checks. Exit 2 on bad input."""
     from flexflip_cli.analysis.load import check_fit_options
     from flexflip_cli.analysis.provenance import source_of_trials
+    from flexflip_cli.cli_shared import source_of
+    from flexflip_cli.stores.reading import is_run
 
     try:
         check_fit_options(seed=seed, plot=plot)
@@ -130,9 +132,9 @@ def fit(
             from flexflip_cli.analysis.plotpaths import figure_target
 
             paths = write_figures(df, result.law, plot)
-            if not isinstance(source, Path) or source.is_dir():  # a run directory or a shared run
+            if is_run(source):  # not a CSV
                 from flexflip_cli.adaptive.figures import write_adaptive_figures
-                from flexflip_cli.store import read_batches
+                from flexflip_cli.stores.sqlite import read_batches
 
                 paths += write_adaptive_figures(df, read_batches(source), figure_target(plot)[0])
     except FlexflipError as exc:
@@ -217,7 +219,8 @@ def report(
     from flexflip_cli.analysis.methods import validate_fit_options
     from flexflip_cli.analysis.load import Pooling, check_fit_options, load_pooled
     from flexflip_cli.analysis.report import write_report
-    from flexflip_cli.cli_shared import pulled_copy, source_of
+    from flexflip_cli.cli_shared import source_of
+    from flexflip_cli.stores.reading import is_run, local_copy
 
     try:
         validate_fit_options(DEFAULT_THRESHOLD, DEFAULT_X_FRACTION, n_boot)
@@ -249,7 +252,7 @@ def report(
             lines.append(f"wrote {write_report(runs, out, n_boot=n_boot, seed=seed)}")
         else:
             source = source_of(runs[0] if runs else None, store, run_name)
-            with pulled_copy(source) as run_dir:
+            with local_copy(source) as run_dir:
                 lines.append(f"wrote {write_report(run_dir, out, n_boot=n_boot, seed=seed)}")
     except FlexflipError as exc:
         raise _fail(exc) from None
@@ -271,6 +274,7 @@ def table(
     from flexflip_cli.analysis.provenance import source_of_trials
     from flexflip_cli.analysis.table import format_table, n_configurations, table_records, table_rows
     from flexflip_cli.cli_shared import shared_ref
+    from flexflip_cli.stores.reading import is_run, run_label, run_name
 
     try:
         sources: list = list(runs or [])
@@ -285,7 +289,7 @@ def table(
             df = load_trials(run)
             _note_exclusions(df)
             n_configs = n_configurations(df)
-            name = run if isinstance(run, Path) else run.name
+            name = run_name(run)
             if n_configs > 1 and not pool:
                 # Table II rows are validation runs at one configuration; pooling a grid's rates is
                 # a different number, given only when asked for.
@@ -293,13 +297,8 @@ def table(
                                  f"(flexflip trials); `flexflip rates` gives each, --pool one row of them all")
             if n_configs > 1:
                 pooled.append(f"{name}: one row pooling {n_configs} configurations")
-            manifest = read_manifest(run) if not isinstance(run, Path) or run.is_dir() else {}
-            if not isinstance(run, Path):
-                label = manifest.get("label") or run.name
-            else:
-                label = manifest.get("label") if run.is_dir() else None
-                label = label or (run.name if run.is_dir() else run.stem)
-            labelled.append((str(label), df, source_of_trials(run, df)))
+            manifest = read_manifest(run) if is_run(run) else {}
+            labelled.append((run_label(run, manifest), df, source_of_trials(run, df)))
             grammages.append(_run_gsm(manifest))
         rows = table_rows(labelled)
     except FlexflipError as exc:
@@ -343,35 +342,14 @@ def status(
     """Show a run's state (running, finished, stopped, ..., or stopped because its process is gone),
     progress, successes, faults, ETA and current configuration (per rig on a shared run)."""
     from flexflip_cli.cli_shared import source_of
-    from flexflip_cli.cli_status import directory_status
+    from flexflip_cli.cli_status import show_status
 
     try:
         check_bounds("--interval-s", interval_s, 0.0, MAX_INTERVAL_S, unit=" s", low_open=True)
         source = source_of(run, store, run_name, "a run directory")
     except FlexflipError as exc:
         raise _fail(exc) from None
-    if not isinstance(source, Path):
-        _shared_status(source, watch, interval_s, max_updates, as_json)
-        return
-    directory_status(source, watch=watch, interval_s=interval_s, as_json=as_json, max_updates=max_updates)
-
-
-def _shared_status(ref, watch: bool, interval_s: float, max_updates: int, as_json: bool = False) -> None:
-    from flexflip_cli.shared_store import format_shared_status, read_shared_status
-
-    updates = 0
-    while True:
-        try:
-            st = read_shared_status(ref)
-        except FlexflipError as exc:
-            raise _fail(exc) from None
-        typer.echo(json.dumps(st) if as_json else format_shared_status(st))
-        updates += 1
-        if not watch or st["state"] != "running" or (max_updates and updates >= max_updates):
-            return
-        if not as_json:
-            typer.echo("")
-        time.sleep(interval_s)
+    show_status(source, watch=watch, interval_s=interval_s, as_json=as_json, max_updates=max_updates)
 
 
 def runs(
@@ -380,20 +358,12 @@ def runs(
     store: StoreOpt = None,
 ) -> None:
     """List the runs in a folder (or a shared store): state, trials done, kind, outcome source, last heartbeat."""
-    from flexflip_cli.cli_status import find_runs, format_runs, run_summary, shared_run_summary
+    from flexflip_cli.stores.reading import format_runs, run_summaries
 
     try:
-        if store is not None:
-            from flexflip_cli.shared_store import SharedRun, check_url, list_shared_runs, redact
-
-            if folder is not None:
-                raise InputError("give a folder of runs or --store URL, not both")
-            url = check_url(store)
-            rows = [shared_run_summary(SharedRun(url, name)) for name in list_shared_runs(url)]
-            folder = redact(url)
-        else:
-            folder = folder if folder is not None else Path("runs")
-            rows = [run_summary(run) for run in find_runs(folder)]
+        if store is not None and folder is not None:
+            raise InputError("give a folder of runs or --store URL, not both")
+        rows, folder = run_summaries(folder, store)
     except FlexflipError as exc:
         raise _fail(exc) from None
     if as_json:
@@ -414,7 +384,7 @@ def exclude(
     undo: Annotated[bool, typer.Option("--undo", help="Count the trial(s) again.")] = False,
 ) -> None:
     """Exclude trials after the fact (a strip that slipped, a bumped camera): journaled, never deleted."""
-    from flexflip_cli.store import exclude_trials
+    from flexflip_cli.stores.sqlite import exclude_trials
 
     try:
         active = exclude_trials(run, list(trial), reason, undo=undo)

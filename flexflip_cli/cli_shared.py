@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Iterator, Optional
+from typing import Annotated, Optional
 
 import typer
 
@@ -22,7 +22,7 @@ def shared_ref(store: str | None, run_name: str | None):
     """`--store URL --run NAME` as a SharedRun (both or neither), or None."""
     if store is None and run_name is None:
         return None
-    from flexflip_cli.shared_store import SharedRun, check_run_name, check_url
+    from flexflip_cli.stores.postgres import SharedRun, check_run_name, check_url
 
     if store is None or run_name is None:
         raise InputError("a shared run needs both --store URL and --run NAME")
@@ -37,20 +37,6 @@ def source_of(run: Path | None, store: str | None, run_name: str | None, what: s
     if ref is None and run is None:
         raise InputError(f"give {what}, or --store URL --run NAME for a shared run")
     return ref if ref is not None else run
-
-
-@contextmanager
-def pulled_copy(source) -> Iterator[Path]:
-    """A run directory for `source`: itself, or a shared run pulled into a temporary one."""
-    if isinstance(source, Path):
-        yield source
-        return
-    import tempfile
-
-    from flexflip_cli.shared_store import pull_run
-
-    with tempfile.TemporaryDirectory(prefix="flexflip-pull-") as tmp:
-        yield pull_run(source, Path(tmp) / source.name.replace("/", "_"))
 
 
 def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0, as_json: bool = False) -> None:
@@ -80,8 +66,9 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0, as_
     c = result.counts
     judged = c.get("success", 0) + c.get("failure", 0)
     rate = f"{100 * c.get('success', 0) / judged:.1f} %" if judged else "n/a"
+    share = "stopped at the sentinel's alarm" if result.status == "alarm" else result.message  # (the alarm: below)
     typer.echo(
-        f"{result.status}: {result.done}/{result.total} trials of the run done, {result.message}; success {c.get('success', 0)}/{judged} "
+        f"{result.status}: {result.done}/{result.total} trials of the run done, {share}; success {c.get('success', 0)}/{judged} "
         f"({rate}), faults {c.get('fault', 0)}, this rig's time {_hms(result.rig_time_s)}, wall {result.wall_s:.1f} s",
         err=True,
     )
@@ -93,6 +80,11 @@ def work_shared(ref, prof, *, progress: bool, real_time_factor: float = 0.0, as_
         typer.echo(json.dumps(result_json(str(ref), result), indent=2))
     else:
         typer.echo(str(ref))
+    if result.status == "alarm":  # the sentinel's chart (the store's, every rig's trials): as `sweep`, exit 3
+        from flexflip_cli.cli_common import EXIT_HARDWARE
+
+        typer.echo(f"flexflip: {result.message}", err=True)
+        raise typer.Exit(EXIT_HARDWARE)
     if result.status != "finished":
         typer.echo(f"flexflip: {result.message}", err=True)
         raise typer.Exit(EXIT_INTERRUPTED)
@@ -106,17 +98,17 @@ def _no_decisions(display):
 
 
 def sweep_shared(ref, prof, spec, order: str, seed: int, label: str, progress: bool, adaptive=None,
-                 as_json: bool = False, confirm=None) -> None:
-    """`sweep --store URL --run NAME [--adaptive]`: create the shared run (plan, or every candidate
-    of an adaptive one, checked first), then work it."""
+                 as_json: bool = False, confirm=None, sentinel=None) -> None:
+    """`sweep --store URL --run NAME [--adaptive] [--sentinel X,Z,THETA]`: create the shared run
+    (plan, or every candidate of an adaptive one, checked first), then work it."""
     from flexflip_cli import sweeps
-    from flexflip_cli.shared_store import create_shared_run
+    from flexflip_cli.stores.postgres import create_shared_run
 
     if adaptive is not None:
-        trials, manifest = [], sweeps.adaptive_manifest(prof, spec, adaptive, seed, label=label)
+        trials, manifest = [], sweeps.adaptive_manifest(prof, spec, adaptive, seed, label=label, sentinel=sentinel)
         what = f"adaptive, at most {adaptive.max_trials} trials"
     else:
-        trials, manifest = sweeps.plan_run(prof, spec, order, seed, label=label, command="sweep")
+        trials, manifest = sweeps.plan_run(prof, spec, order, seed, label=label, command="sweep", sentinel=sentinel)
         what = f"{len(trials)} trials"
     if confirm is not None:  # the question before a real rig moves, before the shared run is created
         confirm(prof, adaptive.max_trials if adaptive is not None else len(trials), manifest["estimated_rig_time_s"])
@@ -158,7 +150,7 @@ def pull(
     out: Annotated[Path, typer.Option("--out", "-o", help="New run directory (refused if it exists).")],
 ) -> None:
     """Write a shared run as an ordinary run directory (manifest + SQLite journal), for archiving."""
-    from flexflip_cli.shared_store import pull_run
+    from flexflip_cli.stores.postgres import pull_run
 
     try:
         path = pull_run(shared_ref(store, run_name), out)
@@ -174,7 +166,7 @@ def push(
     = None,
 ) -> None:
     """Upload a local run to a shared store, so more rigs can finish it with `flexflip worker`."""
-    from flexflip_cli.shared_store import push_run
+    from flexflip_cli.stores.postgres import push_run
 
     try:
         ref = shared_ref(store, run_name or run.resolve().name)

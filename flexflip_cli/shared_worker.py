@@ -24,8 +24,8 @@ from flexflip_cli.errors import ClaimLost, StoreUnavailable
 from flexflip_cli.geometry import Pose
 from flexflip_cli.profile import Profile
 from flexflip_cli.runner import Rig, StopControl, Sweep, SweepProgress, SweepResult, check_plan
-from flexflip_cli.shared_store import SharedRun, SharedRunStore, lease_seconds
-from flexflip_cli.store import RigIdentity
+from flexflip_cli.stores.postgres import SharedRun, SharedRunStore, lease_seconds
+from flexflip_cli.stores.sqlite import RigIdentity
 
 
 class _Interlocked:
@@ -147,13 +147,18 @@ def run_worker(
     store.should_stop = lambda: control.stop_requested
     store.on_stop_request = lambda: _asked_to_stop(control, notify)
     guarded = interlock_rig(rig, store.check_link, real_time_factor)
+    monitor = None
+    if store.manifest.get("sentinel"):  # one chart for every rig: the store's sentinel trials
+        from flexflip_cli.sentinel import SentinelSpec, SharedChart
+
+        monitor = SharedChart(SentinelSpec.from_mapping(store.manifest["sentinel"]), store.sentinel_history)
     wall0 = time.monotonic()
     try:
         with control.installed():
             while True:
                 try:
                     result = Sweep(store, prof, guarded, control=control, on_progress=on_progress, on_pause=on_pause,
-                                   planner=planner).run()
+                                   planner=planner, monitor=monitor).run()
                 except StoreUnavailable as exc:
                     problems = rig.make_safe()  # the runner did it too; once more costs nothing
                     notify(f"flexflip: {exc}; rig made safe" + (f" (but: {'; '.join(problems)})" if problems else ""))
@@ -165,7 +170,9 @@ def run_worker(
         # The plan is the store's: an adaptive run's batches may have been planned by other workers.
         counts, done, own, total = store.counts(), len(store.done_indices()), store.own_count(), len(store.plan())
         status, message = "finished", f"{own} trial(s) by this rig"
-        if control.stop_requested and done < total:
+        if result.status == "alarm":
+            status, message = "alarm", f"{result.message.replace('resume with --resume', 'start the worker again to go on')}"
+        elif control.stop_requested and done < total:
             status, message = "stopped", f"stopped after the current trial ({own} by this rig); start the worker again to go on"
         return replace(result, status=status, done=done, total=total, counts=counts, message=message,
                        wall_s=time.monotonic() - wall0)
