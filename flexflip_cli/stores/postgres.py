@@ -282,6 +282,14 @@ def _has_schema(conn) -> bool:
 # --- creating a run ----------------------------------------------------------------------
 
 
+def _refuse_taken(conn, name: str, advice: str) -> None:
+    """Inside the creating transaction: lock the runs table against a concurrent creator, and
+    refuse a name the store already holds."""
+    conn.execute("LOCK TABLE flexflip_runs IN SHARE ROW EXCLUSIVE MODE")
+    if conn.execute("SELECT 1 FROM flexflip_runs WHERE run = %s", (name,)).fetchone():
+        raise StoreError(f"the store already holds a run named {name!r}; {advice}")
+
+
 def create_shared_run(
     ref: SharedRun, manifest: dict[str, Any], plan: list[PlannedTrial], *, batch: int | None = None,
     design_open: bool = False
@@ -294,12 +302,7 @@ def create_shared_run(
     try:
         ensure_schema(conn)
         with conn.transaction():
-            conn.execute("LOCK TABLE flexflip_runs IN SHARE ROW EXCLUSIVE MODE")
-            if conn.execute("SELECT 1 FROM flexflip_runs WHERE run = %s", (ref.name,)).fetchone():
-                raise StoreError(
-                    f"the store already holds a run named {ref.name!r}; join it with "
-                    f"`flexflip worker --store URL --run {ref.name} --profile P`"
-                )
+            _refuse_taken(conn, ref.name, f"join it with `flexflip worker --store URL --run {ref.name} --profile P`")
             full = {**full_manifest(manifest, len(plan)), "store": "postgresql", "run": ref.name}
             conn.execute(
                 "INSERT INTO flexflip_runs (run, manifest, design_open) VALUES (%s, %s, %s)",
@@ -1223,9 +1226,7 @@ def push_run(run_dir, ref: SharedRun) -> int:
     try:
         ensure_schema(conn)
         with conn.transaction():
-            conn.execute("LOCK TABLE flexflip_runs IN SHARE ROW EXCLUSIVE MODE")
-            if conn.execute("SELECT 1 FROM flexflip_runs WHERE run = %s", (ref.name,)).fetchone():
-                raise StoreError(f"the store already holds a run named {ref.name!r}; choose another --run")
+            _refuse_taken(conn, ref.name, "choose another --run")
             full = {**manifest, "store": "postgresql", "run": ref.name,
                     "pushed_from": {"path": str(run_dir.resolve()), "pushed_at": utc_now()}}
             conn.execute("INSERT INTO flexflip_runs (run, manifest) VALUES (%s, %s)", (ref.name, json.dumps(full, default=str)))
