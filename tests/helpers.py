@@ -94,3 +94,15 @@ def docs_text() -> str:
     a passage lives."""
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
     return "\n\n".join(p.read_text() for p in pages)
+
+
+def serial_profile(tmp_path: Path, port: str, timeout_s: float = 3.0, name: str = "serial_rig.toml") -> Path:
+    """The mock rig with its regulators on the serial bridge at `port`, and a fast timing."""
+    text = MOCK_PROFILE.read_text().replace('regulators = "mock"', 'regulators = "serial"')
+    text = text.replace("readback_tolerance_mpa = 0.01\n",
+                        f'readback_tolerance_mpa = 0.01\n\n[regulators.serial]\nport = "{port}"\ntimeout_s = {timeout_s}\n')
+    for key in ("localize_s", "move_overhead_s", "fix_s", "flex_s", "judge_s", "reset_s"):
+        text = "\n".join(f"{key} = 0.01" if line.startswith(f"{key} =") else line for line in text.splitlines()) + "\n"
+    path = tmp_path / name
+    path.write_text(text)
+    return path

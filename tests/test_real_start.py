@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from helpers import MOCK_PROFILE, ROOT, flexflip, tree
+import helpers
+from helpers import ROOT, flexflip, tree
 from tests.fakes.serial_fakes import PtyBridge, pty_bridge
 
 pytestmark = pytest.mark.slow
@@ -25,16 +26,11 @@ pytestmark = pytest.mark.slow
 ONE = ["--x", "60:70:10", "--z", "127", "--theta", "6", "--repeats", "1", "--no-progress"]
 
 
+
+
 def serial_profile(tmp_path: Path, port: str) -> Path:
     """The mock profile with real (serial) regulators and quick phases."""
-    text = MOCK_PROFILE.read_text().replace('regulators = "mock"', 'regulators = "serial"')
-    text = text.replace("readback_tolerance_mpa = 0.01\n",
-                        f'readback_tolerance_mpa = 0.01\n\n[regulators.serial]\nport = "{port}"\ntimeout_s = 2.0\n')
-    for key in ("localize_s", "move_overhead_s", "fix_s", "flex_s", "judge_s", "reset_s"):
-        text = "\n".join(f"{key} = 0.01" if line.startswith(f"{key} =") else line for line in text.splitlines()) + "\n"
-    path = tmp_path / "rig.toml"
-    path.write_text(text)
-    return path
+    return helpers.serial_profile(tmp_path, port, timeout_s=2.0, name="rig.toml")
 
 
 def at_a_terminal(args: list, answer: str | None, cwd: Path) -> tuple[int, str, str]:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from helpers import MOCK_PROFILE, ROOT
+from helpers import ROOT, serial_profile
 from tests.fakes.serial_fakes import PtyBridge, pty_bridge
 
 pytestmark = pytest.mark.slow
@@ -28,16 +28,6 @@ pytestmark = pytest.mark.slow
 GRID = ["--x", "60:70:10", "--z", "127", "--theta", "6", "--repeats", "1", "--no-progress"]
 
 
-def serial_profile(tmp_path: Path, port: str) -> Path:
-    """The mock rig with its regulators on the serial bridge at `port`, and a fast timing."""
-    text = MOCK_PROFILE.read_text().replace('regulators = "mock"', 'regulators = "serial"')
-    text = text.replace("readback_tolerance_mpa = 0.01\n",
-                        f'readback_tolerance_mpa = 0.01\n\n[regulators.serial]\nport = "{port}"\ntimeout_s = 3.0\n')
-    for key in ("localize_s", "move_overhead_s", "fix_s", "flex_s", "judge_s", "reset_s"):
-        text = "\n".join(f"{key} = 0.01" if line.startswith(f"{key} =") else line for line in text.splitlines()) + "\n"
-    path = tmp_path / "serial_rig.toml"
-    path.write_text(text)
-    return path
 
 
 def sweep(*args: str) -> subprocess.Popen:
